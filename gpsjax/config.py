@@ -1,0 +1,109 @@
+"""GPS configuration: one frozen pytree whose shape-changing fields are static.
+
+``GPSConfig`` is a ``flax.struct.dataclass``: fields marked ``static`` live in the
+pytree's treedef (changing them changes array shapes and recompiles, by necessity);
+every other field is a traced leaf, so a caller can change step sizes, prior strengths
+or learning rates between iterations without a recompile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from flax import struct
+
+
+def static(default):
+    return struct.field(pytree_node=False, default=default)
+
+
+ALGORITHMS = ("badmm", "mdgps")
+
+
+@struct.dataclass
+class GPSConfig:
+    # --- static: shapes and program structure -------------------------------------
+    T: int = static(100)  # control steps per rollout (thesis: 100 x 10 ms)
+    conditions: int = static(4)  # N training initial states
+    samples: int = static(30)  # M rollouts per condition and iteration
+    algorithm: str = static("badmm")  # "badmm" (thesis 3.3) or "mdgps"
+    dynamics_clusters: int = static(8)  # fixed GMM size of the dynamics prior
+    dynamics_buffer: int = static(150)  # trajectories kept for the dynamics prior (facts §5)
+    policy_clusters: int = static(4)
+    policy_buffer: int = static(150)
+    em_iterations: int = static(10)
+    eta_iterations: int = static(50)  # max dual-search steps (facts §6: <= 50)
+    inner_iterations: int = static(1)  # BADMM inner loop (facts §5: 1)
+    policy_hidden: tuple = static((150,) * 6)
+    policy_steps: int = static(4000)  # Adam steps per S-step (thesis code: 10k)
+    policy_batch: int = static(100)
+    smooth_noise: bool = static(False)  # thesis code drew white noise
+    noise_smoothing_sigma: float = static(1.0)
+    diagonal_policy_cov: bool = static(True)  # thesis code: diagonal Sigma_pi
+
+    # --- traced: values that may change without recompiling ----------------------
+    kl_step: float = 0.2  # epsilon per time step: target KL = kl_step * step_mult * T
+    min_step_mult: float = 0.01
+    max_step_mult: float = 10.0
+    init_var: float = 1e-4  # initial controller covariance (facts §5: 1e-4 I)
+    init_gain: float = 0.0  # PD-style initial gain on position error (0 = thesis start)
+    dynamics_prior_strength: float = 100.0  # facts §5 (thesis code); cbfinn: 1
+    policy_prior_strength: float = 1.0
+    regularization: float = 1e-6
+    eta_init: float = 1.0
+    eta_min: float = 1e-8
+    eta_max: float = 1e16
+    policy_lr: float = 1e-3
+    policy_init_var: float = 0.1
+    nu_init: float = 0.01  # BADMM policy weight nu_0 (facts §5)
+    lagrange_rate: float = 0.0  # BADMM dual rate alpha (facts §5: 0, lambda stays 0)
+    policy_kl_target: float = 0.2  # per-step target for the nu_t update (facts §6)
+    nu_increase: float = 1.05
+    nu_decrease: float = 0.75
+    nu_min: float = 1e-6
+    nu_max: float = 1e6
+
+    def __post_init__(self):
+        problems = []
+        for name in ("T", "conditions", "samples", "dynamics_clusters", "dynamics_buffer",
+                     "policy_clusters", "policy_buffer", "em_iterations", "eta_iterations",
+                     "inner_iterations", "policy_steps", "policy_batch"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                problems.append(f"{name} must be a positive integer, got {value!r}")
+        if isinstance(self.T, int) and self.T < 2:
+            problems.append(f"T must be at least 2, got {self.T}")
+        if self.algorithm not in ALGORITHMS:
+            problems.append(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        for name in ("kl_step", "init_var", "policy_lr", "policy_init_var", "nu_init"):
+            value = getattr(self, name)
+            if isinstance(value, (int, float)) and not value > 0:
+                problems.append(f"{name} must be positive, got {value!r}")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+    def replace(self, **changes) -> "GPSConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "GPSConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - names
+        if unknown:
+            raise ValueError(f"unknown config fields: {sorted(unknown)}")
+        values = dict(values)
+        if "policy_hidden" in values:
+            values["policy_hidden"] = tuple(values["policy_hidden"])
+        return cls(**values)
+
+
+def _plain(value):
+    if isinstance(value, tuple):
+        return list(value)
+    try:
+        return value.item()  # a traced leaf that became a 0-d array
+    except AttributeError:
+        return value
