@@ -1,0 +1,302 @@
+"""KL-constrained local trajectory optimisation (thesis 3.4, eqs. 12-14).
+
+For one condition, finds the linear-Gaussian controller that minimises the expected
+(augmented) cost subject to ``KL(new trajectory || anchor trajectory) <= kl_target`` by a
+dual search over the KL multiplier ``eta``; the inner problem for fixed ``eta`` is the
+max-entropy LQR of ``gpsjax.lqr.backward_pass`` on the surrogate cost ``c~``. All
+functions are pure and jit/vmap-compatible; callers vmap over conditions.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+from gpsjax.lqr import (
+    backward_pass,
+    controller_log_prob_cost,
+    estimate_cost,
+    forward_pass,
+    trajectory_kl,
+)
+from gpsjax.types import (
+    LinearGaussianController,
+    LinearGaussianDynamics,
+    QuadraticCost,
+    symmetrize,
+)
+
+__all__ = [
+    "adapt_step_multiplier",
+    "augmented_cost",
+    "dual_search_eta",
+    "estimate_cost",
+]
+
+_LOG10 = math.log(10.0)
+
+
+def _tree_where(cond: jax.Array, on_true, on_false):
+    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), on_true, on_false)
+
+
+def augmented_cost(
+    cost: QuadraticCost,
+    eta: jax.Array,
+    anchor: LinearGaussianController,
+    nu: Optional[jax.Array] = None,
+    policy: Optional[LinearGaussianController] = None,
+    lagrange: Optional[jax.Array] = None,
+) -> QuadraticCost:
+    """Surrogate cost ``c~`` whose max-entropy LQR solves the Lagrangian (13) for fixed eta.
+
+    Thesis eq. (14) and below, with ``c_t = l_t - lagrange_t^T u - nu_t log policy(u|x)``:
+    ``c~_t = c_t / (eta + nu_t) + eta / (eta + nu_t) * (-log anchor(u|x))``
+    (normalising constants of the Gaussians dropped). ``anchor`` is the distribution
+    the KL step is measured from: the previous local controller (BADMM, plain trajectory
+    optimisation) or the linearised global policy (MDGPS). ``policy`` is the linearised
+    global policy of the BADMM policy-KL term, weighted by ``nu``.
+
+    Args:
+      cost: Cm [T, dXU, dXU], cv [T, dXU], cc [T].
+      eta: [] KL multiplier, > 0.
+      anchor: controller K [T, dU, dX], k [T, dU], inv_cov [T, dU, dU].
+      nu: [T] policy-KL weights (BADMM); None means 0.
+      policy: controller of the policy-KL term; required when ``nu`` is given.
+      lagrange: [T, dU] multipliers of the expected-action constraint; None means 0.
+
+    Returns:
+      QuadraticCost with the shapes of ``cost``.
+    """
+    T = cost.cc.shape[0]
+    dU = anchor.k.shape[-1]
+    dX = cost.cv.shape[-1] - dU
+    Cm, cv, cc = cost.Cm, cost.cv, cost.cc
+    if lagrange is not None:
+        cv = cv.at[:, dX:].add(-lagrange)
+    if nu is None:
+        nu = jnp.zeros((T,), dtype=cost.cc.dtype)
+    else:
+        if policy is None:
+            raise ValueError("augmented_cost: `nu` needs the `policy` it weights.")
+        nu = jnp.broadcast_to(jnp.asarray(nu, dtype=cost.cc.dtype), (T,))
+        pol = controller_log_prob_cost(policy)
+        Cm = Cm + nu[:, None, None] * pol.Cm
+        cv = cv + nu[:, None] * pol.cv
+        cc = cc + nu * pol.cc
+    anc = controller_log_prob_cost(anchor)
+    # eta > 0 by contract; the floor only keeps a bad caller from producing inf.
+    denom = jnp.maximum(eta + nu, jnp.finfo(cost.cc.dtype).tiny)
+    w_cost = 1.0 / denom
+    w_anchor = eta / denom
+    return QuadraticCost(
+        Cm=symmetrize(w_cost[:, None, None] * Cm + w_anchor[:, None, None] * anc.Cm),
+        cv=w_cost[:, None] * cv + w_anchor[:, None] * anc.cv,
+        cc=w_cost * cc + w_anchor * anc.cc,
+    )
+
+
+def _solve_at_eta(log_eta, cost, dynamics, anchor, nu, policy, lagrange):
+    """Controller, KL to the anchor and non-PD flag for the surrogate at exp(log_eta)."""
+    eta = jnp.exp(log_eta)
+    surrogate = augmented_cost(cost, eta, anchor, nu=nu, policy=policy, lagrange=lagrange)
+    controller, non_pd = backward_pass(surrogate, dynamics)
+    traj = forward_pass(controller, dynamics)
+    kl = jnp.sum(trajectory_kl(controller, anchor, traj))
+    return controller, kl, non_pd
+
+
+def dual_search_eta(
+    cost: QuadraticCost,
+    dynamics: LinearGaussianDynamics,
+    anchor: LinearGaussianController,
+    kl_target: jax.Array,
+    eta_init: jax.Array,
+    *,
+    nu: Optional[jax.Array] = None,
+    policy: Optional[LinearGaussianController] = None,
+    lagrange: Optional[jax.Array] = None,
+    eta_min: float = 1e-8,
+    eta_max: float = 1e16,
+    tolerance: float = 0.1,
+    max_iterations: int = 50,
+):
+    """Dual search over eta so that ``KL(new || anchor) ~= kl_target`` (thesis eq. 13).
+
+    ``KL`` is the trajectory KL ``sum_t trajectory_kl`` under ``dynamics``, measured under
+    the new controller's own marginals; it decreases monotonically in eta. The search is
+    a bracket ``[lo, hi]`` in log(eta) kept inside a ``lax.while_loop``:
+
+    * KL above target, or a non-PD backward pass (eta too small; counted as a repair):
+      ``lo = eta``;  KL at or below target: ``hi = eta``.
+    * With only one end evaluated, eta moves by a factor 10 (warm start from
+      ``eta_init``) and snaps to ``eta_min``/``eta_max`` when that is closer; with both
+      evaluated, the next point interpolates log(KL / target) linearly in log(eta),
+      kept within the inner 80% of the bracket (plain bisection if ``lo`` was non-PD).
+    * Stops when ``|KL - kl_target| <= tolerance * kl_target`` (converged), when the
+      constraint is inactive (KL below target already at ``eta_min``: accepted), when
+      eta reaches ``eta_max`` with KL still above target (saturated), when the bracket
+      collapses, or after ``max_iterations`` evaluations. Unconverged, it returns the
+      evaluated ``hi`` point (smallest eta known to satisfy the constraint) when there
+      is one.
+
+    The result is always finite: if even the selected solution is not, the anchor itself
+    is returned with ``eta = eta_max`` and ``kl = 0`` (``info['fallback']``).
+
+    Args:
+      cost, dynamics: the condition's quadratic cost and linear-Gaussian dynamics.
+      anchor: controller the KL step is measured from (see ``augmented_cost``).
+      kl_target: [] total KL bound epsilon (cbfinn: ``base_kl_step * step_mult * T``).
+      eta_init: [] warm start, clipped to ``[eta_min, eta_max]``.
+      nu, policy, lagrange: augmentation terms, see ``augmented_cost``.
+      eta_min, eta_max, tolerance, max_iterations: search settings (static floats/int).
+
+    Returns:
+      ``(controller, eta, kl, info)``; eta [], kl [] the KL of the returned controller;
+      info: dict of arrays ``iterations`` (int32), ``repairs`` (int32, non-PD
+      evaluations), ``converged``, ``inactive``, ``saturated``, ``non_pd`` (the returned
+      controller came from a non-PD pass), ``fallback`` (bool).
+    """
+    dtype = cost.cc.dtype
+    log_min = jnp.asarray(math.log(eta_min), dtype)
+    log_max = jnp.asarray(math.log(eta_max), dtype)
+    kl_target = jnp.asarray(kl_target, dtype)
+    log_target = jnp.log(jnp.maximum(kl_target, jnp.finfo(dtype).tiny))
+    log_eta0 = jnp.clip(jnp.log(jnp.asarray(eta_init, dtype)), log_min, log_max)
+    log_eta0 = jnp.where(jnp.isfinite(log_eta0), log_eta0, 0.0)
+    # Endpoints snap to the bounds within this margin, so "at eta_min" is testable.
+    snap = jnp.asarray(1e-4, dtype)
+
+    solve = lambda le: _solve_at_eta(le, cost, dynamics, anchor, nu, policy, lagrange)
+    ctrl_shape = jax.eval_shape(solve, log_eta0)[0]
+    empty_ctrl = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), ctrl_shape)
+    false = jnp.asarray(False)
+    zero = jnp.asarray(0.0, dtype)
+
+    init = dict(
+        it=jnp.asarray(0, jnp.int32),
+        repairs=jnp.asarray(0, jnp.int32),
+        log_eta=log_eta0,
+        lo=log_min, hi=log_max, has_lo=false, has_hi=false,
+        f_lo=zero, f_lo_known=false, f_hi=zero,
+        done=false, converged=false, inactive=false, saturated=false,
+        last=(empty_ctrl, log_eta0, zero, false),
+        feasible=(empty_ctrl, log_eta0, zero, false),
+        has_feasible=false,
+    )
+
+    def cond_fn(s):
+        return ~s["done"]
+
+    def body_fn(s):
+        log_eta = s["log_eta"]
+        controller, kl, non_pd = solve(log_eta)
+        kl_ok = jnp.isfinite(kl) & ~non_pd
+        kl_safe = jnp.where(kl_ok, kl, zero)
+        too_big = ~kl_ok | (kl_safe > kl_target)
+        f = jnp.log(jnp.maximum(kl_safe, jnp.finfo(dtype).tiny)) - log_target
+        within = kl_ok & (jnp.abs(kl_safe - kl_target) <= tolerance * kl_target)
+        at_min = log_eta <= log_min + snap
+        at_max = log_eta >= log_max - snap
+        inactive = ~within & ~too_big & at_min
+        saturated = ~within & too_big & at_max
+
+        lo = jnp.where(too_big, log_eta, s["lo"])
+        has_lo = s["has_lo"] | too_big
+        f_lo = jnp.where(too_big, f, s["f_lo"])
+        f_lo_known = jnp.where(too_big, kl_ok, s["f_lo_known"])
+        hi = jnp.where(too_big, s["hi"], log_eta)
+        has_hi = s["has_hi"] | ~too_big
+        f_hi = jnp.where(too_big, s["f_hi"], f)
+
+        # Next point: factor-10 steps until bracketed, then safeguarded interpolation.
+        width = hi - lo
+        up = jnp.minimum(lo + _LOG10, log_max)
+        up = jnp.where(log_max - up <= snap, log_max, up)
+        down = jnp.maximum(hi - _LOG10, log_min)
+        down = jnp.where(down - log_min <= snap, log_min, down)
+        denom = f_lo - f_hi
+        frac = jnp.where(denom > 0, f_lo / jnp.where(denom > 0, denom, 1.0), 0.5)
+        frac = jnp.where(f_lo_known, jnp.clip(frac, 0.1, 0.9), 0.5)
+        inside = lo + frac * width
+        nxt = jnp.where(has_lo & has_hi, inside, jnp.where(has_lo, up, down))
+        nxt = jnp.clip(nxt, log_min, log_max)
+
+        it = s["it"] + 1
+        collapsed = has_lo & has_hi & (width <= snap)
+        done = within | inactive | saturated | collapsed | (it >= max_iterations)
+        evaluated = (controller, log_eta, kl_safe, non_pd)
+        return dict(
+            it=it,
+            repairs=s["repairs"] + non_pd.astype(jnp.int32),
+            log_eta=nxt,
+            lo=lo, hi=hi, has_lo=has_lo, has_hi=has_hi,
+            f_lo=f_lo, f_lo_known=f_lo_known, f_hi=f_hi,
+            done=done, converged=within, inactive=inactive, saturated=saturated,
+            last=evaluated,
+            feasible=_tree_where(~too_big, evaluated, s["feasible"]),
+            has_feasible=s["has_feasible"] | ~too_big,
+        )
+
+    s = jax.lax.while_loop(cond_fn, body_fn, init)
+
+    settled = s["converged"] | s["inactive"] | s["saturated"]
+    use_feasible = ~settled & s["has_feasible"]
+    controller, log_eta, kl, non_pd = _tree_where(use_feasible, s["feasible"], s["last"])
+    finite = jnp.isfinite(kl) & jnp.isfinite(log_eta)
+    for leaf in jax.tree.leaves(controller):
+        finite = finite & jnp.all(jnp.isfinite(leaf))
+    controller = _tree_where(finite, controller, anchor)
+    eta = jnp.where(finite, jnp.exp(log_eta), jnp.asarray(eta_max, dtype))
+    kl = jnp.where(finite, kl, zero)
+    info = dict(
+        iterations=s["it"],
+        repairs=s["repairs"],
+        converged=s["converged"],
+        inactive=s["inactive"],
+        saturated=s["saturated"],
+        non_pd=non_pd & finite,
+        fallback=~finite,
+    )
+    return controller, eta, kl, info
+
+
+def adapt_step_multiplier(
+    step_mult: jax.Array,
+    predicted_improvement: jax.Array,
+    actual_improvement: jax.Array,
+    min_mult: float = 0.01,
+    max_mult: float = 10.0,
+) -> jax.Array:
+    """New KL step multiplier from predicted vs. actual cost improvement (cbfinn rule).
+
+    Models the improvement as a function of the KL step ``e`` as
+    ``I(e) = (pred / e0) e + ((act - pred) / e0^2) e^2`` (exact at the last step ``e0``)
+    and moves to its maximiser ``e* = pred / (2 (pred - act)) e0``:
+    ``factor = clip(pred / (2 max(1e-4, pred - act)), 0.1, 5)``,
+    ``new = clip(factor * step_mult, min_mult, max_mult)``. So prediction as good as or
+    better than reality grows the step 5x (for pred > 0), no actual improvement halves
+    it, and a predicted worsening shrinks it 10x. Improvements are
+    ``previous cost - new cost`` (positive = better). A non-finite input keeps
+    ``step_mult`` (clipped to the bounds).
+
+    Args:
+      step_mult, predicted_improvement, actual_improvement: [] (or broadcastable).
+
+    Returns:
+      The new multiplier, same shape.
+    """
+    step_mult = jnp.asarray(step_mult)
+    pred = jnp.asarray(predicted_improvement, step_mult.dtype)
+    act = jnp.asarray(actual_improvement, step_mult.dtype)
+    ok = jnp.isfinite(pred) & jnp.isfinite(act)
+    pred_s = jnp.where(ok, pred, 0.0)
+    act_s = jnp.where(ok, act, 0.0)
+    factor = pred_s / (2.0 * jnp.maximum(1e-4, pred_s - act_s))
+    factor = jnp.clip(factor, 0.1, 5.0)
+    factor = jnp.where(ok, factor, 1.0)
+    old = jnp.where(jnp.isfinite(step_mult), step_mult, 1.0)
+    return jnp.clip(factor * old, min_mult, max_mult)
