@@ -1,6 +1,7 @@
-"""Test-wide settings: CPU JAX in float32, as on the GPU, with a persistent compile cache
-so that repeated runs of the suite do not pay MJX's CPU compile time twice."""
+"""Test-wide settings: CPU JAX (as in CI), with tests/ importable for shared systems."""
 
 import os
+import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+sys.path.insert(0, os.path.dirname(__file__))

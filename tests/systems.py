@@ -8,48 +8,11 @@ invertible map of the state, so the global policy has something to learn.
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from gpsjax.env import Environment
 
-DT = 0.05
-DRAG = 0.5
-TARGET = np.array([0.5, -0.3])
-ACTION_WEIGHT = 0.01
-
-
-def point_mass_matrices():
-    """x' = A x + B u with x = [p (2), v (2)], u = force (2)."""
-    A = np.eye(4)
-    A[:2, 2:] = DT * np.eye(2)
-    A[2:, 2:] = (1 - DRAG * DT) * np.eye(2)
-    B = np.zeros((4, 2))
-    B[2:, :] = DT * np.eye(2)
-    return A, B
-
-
-def point_mass(torque_limit: float = 100.0) -> Environment:
-    A, B = (jnp.asarray(m, jnp.float32) for m in point_mass_matrices())
-
-    def reset(params, condition):
-        return jnp.concatenate([condition, jnp.zeros(2)])
-
-    def step(params, x, u):
-        return params["A"] @ x + params["B"] @ u
-
-    def observe(params, x):
-        # Nonlinear, invertible: the policy must undo the squashing to act linearly in x.
-        return jnp.concatenate([jnp.tanh(2.0 * x[:2]), x[:2] ** 3, x[2:]])
-
-    return Environment(params={"A": A, "B": B}, reset=reset, step=step, state=lambda params, x: x,
-                       observe=observe, clip_action=lambda u: jnp.clip(u, -torque_limit, torque_limit),
-                       dX=4, dU=2, dO=6)
-
-
-def point_mass_cost(x, u):
-    return jnp.sum((x[:2] - TARGET) ** 2) + ACTION_WEIGHT * jnp.sum(u ** 2)
+from tasks.pointmass import ACTION_WEIGHT, TARGET, cost as point_mass_cost, make_env as point_mass
+from tasks.pointmass import matrices as point_mass_matrices
 
 
 def lqr_optimum(x0: np.ndarray, T: int):

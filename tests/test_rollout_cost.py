@@ -21,7 +21,7 @@ def _controllers(key):
 
 
 def test_rollout_matches_numpy_loop_and_shapes():
-    env = point_mass(torque_limit=1.5)
+    env = point_mass(force_limit=1.5)
     conditions = jnp.array([[0.0, 0.0], [1.0, -1.0], [-0.5, 0.2]])
     controllers = _controllers(jax.random.PRNGKey(0))
     noise = exploration_noise(jax.random.PRNGKey(1), (N, M, T, 2))

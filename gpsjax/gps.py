@@ -1,0 +1,385 @@
+"""One GPS iteration as one compiled program (thesis Figure 2).
+
+    sample local controllers -> expand cost -> fit dynamics (GMM prior)
+    -> linearise global policy (GMM prior) -> adapt step size
+    -> C-step: KL-bounded LQR with eta dual search (BADMM: eqs. 11-14; MDGPS: KL to the
+       linearised policy) -> S-step: precision-weighted policy regression (3.5.1) and
+       closed-form covariance (3.5.2) -> dual updates (BADMM lambda, nu)
+
+``gps_iteration(problem, state, key)`` is ``jax.jit``-compiled once; the config inside
+``state`` has static shape fields and traced hyperparameters, so changing e.g.
+``kl_step`` between iterations does not recompile. Everything impure (progress, files,
+plots, evaluation on unseen conditions) lives in the caller.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from gpsjax import dynamics as dynamics_fit
+from gpsjax import gmm, lqr, policy as policy_lib, trajopt
+from gpsjax.config import GPSConfig
+from gpsjax.cost import CostFn, quadratic_expansion, trajectory_costs
+from gpsjax.env import Environment
+from gpsjax.rollout import exploration_noise, rollout_controllers, rollout_policy
+from gpsjax.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost, Samples
+
+
+@struct.dataclass
+class GPSProblem:
+    """What GPS is asked to solve: a system, a cost and the training conditions.
+
+    env: the system; cost_fn: l(x [dX], u [dU]) -> [] (static);
+    conditions: [N, dC] training condition parameters for ``env.reset``.
+    """
+
+    env: Environment
+    conditions: jax.Array
+    cost_fn: CostFn = struct.field(pytree_node=False)
+
+
+@struct.dataclass
+class PreviousIteration:
+    """What the step-size rule needs from the last iteration (leading axis N)."""
+
+    controllers: LinearGaussianController
+    dynamics: LinearGaussianDynamics
+    cost: QuadraticCost
+    available: jax.Array  # [] bool, False before the first iteration
+
+
+@struct.dataclass
+class GPSState:
+    """Everything GPS carries between iterations (a pytree; checkpointed whole)."""
+
+    config: GPSConfig
+    iteration: jax.Array  # []
+    controllers: LinearGaussianController  # [N, ...]: draws the next samples
+    eta: jax.Array  # [N] KL multipliers, warm-starting the dual search
+    step_mult: jax.Array  # [N] step-size multipliers: target KL = kl_step * step_mult * T
+    nu: jax.Array  # [N, T] BADMM policy weights nu_t
+    lagrange: jax.Array  # [N, T, dU] BADMM multipliers lambda_t
+    policy: policy_lib.PolicyState
+    dynamics_prior: gmm.MixturePrior  # [N] one GMM prior per condition
+    policy_prior: gmm.MixturePrior  # [N]
+    previous: PreviousIteration
+
+
+def policy_network(config: GPSConfig, env: Environment) -> policy_lib.PolicyNetwork:
+    return policy_lib.PolicyNetwork(hidden=tuple(config.policy_hidden), action_dim=env.dU)
+
+
+def init_controllers(config: GPSConfig, dX: int, dU: int, K: Optional[jax.Array] = None,
+                     k: Optional[jax.Array] = None) -> LinearGaussianController:
+    """Initial local controllers N(K x + k, init_var I) for every condition.
+
+    K: [N, T, dU, dX] and k: [N, T, dU] default to zero (the thesis' start: zero torque
+    with small exploration); a task may pass a PD- or LQR-style start instead.
+    """
+    N, T = config.conditions, config.T
+    K = jnp.zeros((N, T, dU, dX)) if K is None else jnp.broadcast_to(K, (N, T, dU, dX))
+    k = jnp.zeros((N, T, dU)) if k is None else jnp.broadcast_to(k, (N, T, dU))
+    cov = config.init_var * jnp.broadcast_to(jnp.eye(dU), (N, T, dU, dU))
+    return LinearGaussianController.from_cov(K, k, cov)
+
+
+def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
+                   controllers: Optional[LinearGaussianController] = None) -> GPSState:
+    """A fresh GPS state for ``problem``."""
+    env = problem.env
+    N, T, dX, dU = config.conditions, config.T, env.dX, env.dU
+    if problem.conditions.shape[0] != N:
+        raise ValueError(f"config.conditions={N} but the problem has "
+                         f"{problem.conditions.shape[0]} training conditions")
+    controllers = init_controllers(config, dX, dU) if controllers is None else controllers
+    policy_key, dynamics_key, policy_prior_key = jax.random.split(key, 3)
+    network = policy_network(config, env)
+    policy_state = network.init(policy_key, env.dO, config.policy_lr, config.policy_init_var)
+
+    transition_dim = dX + dU + dX
+    dynamics_prior = jax.vmap(lambda k: gmm.mixture_prior_init(
+        config.dynamics_buffer, T - 1, transition_dim, config.dynamics_clusters, k))(
+        jax.random.split(dynamics_key, N))
+    policy_prior = jax.vmap(lambda k: gmm.mixture_prior_init(
+        config.policy_buffer, T, dX + dU, config.policy_clusters, k))(
+        jax.random.split(policy_prior_key, N))
+
+    zero_dynamics = LinearGaussianDynamics(
+        Fm=jnp.zeros((N, T, dX, dX + dU)), fv=jnp.zeros((N, T, dX)),
+        cov=jnp.zeros((N, T, dX, dX)), x0_mean=jnp.zeros((N, dX)), x0_cov=jnp.zeros((N, dX, dX)))
+    zero_cost = QuadraticCost(Cm=jnp.zeros((N, T, dX + dU, dX + dU)), cv=jnp.zeros((N, T, dX + dU)),
+                              cc=jnp.zeros((N, T)))
+    # Traced hyperparameters become float32 arrays now, so the first call and every later
+    # one (whose config comes back from jit as arrays) share one compiled program.
+    config = jax.tree.map(lambda value: jnp.asarray(value, jnp.float32), config)
+    return GPSState(
+        config=config,
+        iteration=jnp.zeros((), jnp.int32),
+        controllers=controllers,
+        eta=jnp.full((N,), config.eta_init, jnp.float32),
+        step_mult=jnp.ones((N,), jnp.float32),
+        nu=jnp.full((N, T), config.nu_init, jnp.float32),
+        lagrange=jnp.zeros((N, T, dU), jnp.float32),
+        policy=policy_state,
+        dynamics_prior=dynamics_prior,
+        policy_prior=policy_prior,
+        previous=PreviousIteration(controllers=controllers, dynamics=zero_dynamics, cost=zero_cost,
+                                   available=jnp.zeros((), bool)),
+    )
+
+
+# --- phases ------------------------------------------------------------------------
+
+
+def _sample(problem: GPSProblem, state: GPSState, key) -> Samples:
+    """All N conditions x M samples of the current local controllers, one batched call."""
+    config = state.config
+    shape = (config.conditions, config.samples, config.T, problem.env.dU)
+    noise = exploration_noise(key, shape, config.smooth_noise, config.noise_smoothing_sigma)
+    return rollout_controllers(problem.env, problem.conditions, state.controllers, noise)
+
+
+def _fit_dynamics(state: GPSState, samples: Samples, key):
+    """GMM prior over (x_t, u_t, x_t+1) of current and buffered samples, then the per-step
+    linear-Gaussian fit under its NIW prior (thesis 3.4)."""
+    config = state.config
+    points = jax.vmap(dynamics_fit.dynamics_points)(samples.X, samples.U)
+    keys = jax.random.split(key, config.conditions)
+    prior, prior_info = jax.vmap(
+        lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations))(
+        state.dynamics_prior, points, samples.valid, keys)
+    dynamics, fit_info = jax.vmap(
+        lambda X, U, v, p: dynamics_fit.fit_dynamics(
+            X, U, v, p, config.dynamics_prior_strength, config.regularization))(
+        samples.X, samples.U, samples.valid, prior)
+    return prior, dynamics, prior_info, fit_info
+
+
+def _linearize_policy(problem: GPSProblem, state: GPSState, policy_state, prior, samples: Samples,
+                      key=None):
+    """pi(u|x) ~ N(K~ x + k~, S~) per step from (x_t, pi(o_t)) pairs of the samples (3.4).
+
+    With ``key`` the policy's GMM prior is first updated with these pairs (once per
+    iteration); without it the existing prior is reused, as after an S-step.
+    """
+    config = state.config
+    network = policy_network(config, problem.env)
+    U_policy = network.mean(policy_state, samples.O)  # [N, M, T, dU]
+    info = None
+    if key is not None:
+        points = jnp.concatenate([samples.X, U_policy], axis=-1)
+        prior, info = jax.vmap(
+            lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations))(
+            prior, points, samples.valid, jax.random.split(key, config.conditions))
+    K, k, residual_cov, fit_info = jax.vmap(
+        lambda X, Up, v, p: dynamics_fit.fit_policy_linearization(
+            X, Up, v, p, config.policy_prior_strength, config.regularization))(
+        samples.X, U_policy, samples.valid, prior)
+    # The linearisation's noise is the fit residual plus the policy's own covariance.
+    linearization = LinearGaussianController.from_cov(K, k, residual_cov + policy_state.cov)
+    return linearization, prior, fit_info
+
+
+def _adapt_step_size(state: GPSState, dynamics, cost) -> jax.Array:
+    """Step-size multiplier from predicted versus actual improvement of the last C-step,
+    both measured under the Laplace (linear-Gaussian) approximation."""
+    config, previous = state.config, state.previous
+
+    def per_condition(prev_ctrl, prev_dyn, prev_cost, ctrl, dyn, cst, mult):
+        previous_obj = trajopt.estimate_cost(prev_ctrl, prev_dyn, prev_cost)
+        predicted_obj = trajopt.estimate_cost(ctrl, prev_dyn, prev_cost)
+        actual_obj = trajopt.estimate_cost(ctrl, dyn, cst)
+        return trajopt.adapt_step_multiplier(mult, previous_obj - predicted_obj, previous_obj - actual_obj,
+                                             config.min_step_mult, config.max_step_mult)
+
+    adapted = jax.vmap(per_condition)(previous.controllers, previous.dynamics, previous.cost,
+                                      state.controllers, dynamics, cost, state.step_mult)
+    return jnp.where(previous.available, adapted, state.step_mult)
+
+
+def _c_step(state: GPSState, cost, dynamics, anchor, step_mult, nu=None, policy=None, lagrange=None):
+    """KL-bounded trajectory optimisation for every condition (eqs. 13-15)."""
+    config = state.config
+    kl_target = config.kl_step * step_mult * config.T
+
+    def per_condition(c, d, a, target, eta0, n, p, lam):
+        return trajopt.dual_search_eta(c, d, a, target, eta0, nu=n, policy=p, lagrange=lam,
+                                       eta_min=config.eta_min, eta_max=config.eta_max,
+                                       max_iterations=config.eta_iterations)
+
+    axes = (0, 0, 0, 0, 0, None if nu is None else 0, None if policy is None else 0,
+            None if lagrange is None else 0)
+    return jax.vmap(per_condition, in_axes=axes)(cost, dynamics, anchor, kl_target, state.eta, nu, policy,
+                                                 lagrange) + (kl_target,)
+
+
+def _s_step(problem: GPSProblem, state: GPSState, policy_state, controllers: LinearGaussianController,
+            samples: Samples, nu, lagrange, key):
+    """Supervised policy update: targets K x + k shifted by the lambda term, weighted by
+    nu_t C^-1 (3.5.1); covariance in closed form (3.5.2)."""
+    config = state.config
+    network = policy_network(config, problem.env)
+    targets, precision = jax.vmap(policy_lib.badmm_targets)(
+        controllers.K, controllers.k, controllers.cov, samples.X, lagrange, nu)
+    N, M, T, dU = targets.shape
+    precision = jnp.broadcast_to(precision[:, None], (N, M, T, dU, dU))
+    weights = jnp.broadcast_to(samples.valid[:, :, None], (N, M, T)).astype(jnp.float32)
+    S = N * M * T
+    policy_state, train_metrics = policy_lib.train(
+        network, policy_state, samples.O.reshape(S, -1), targets.reshape(S, dU),
+        precision.reshape(S, dU, dU), weights.reshape(S), key, config.policy_steps, config.policy_batch)
+    cov = policy_lib.policy_covariance(controllers.inv_cov, nu, diagonal=config.diagonal_policy_cov)
+    return policy_lib.set_covariance(policy_state, cov), train_metrics
+
+
+def _expected_actions(controller: LinearGaussianController, state_mean):
+    """E[u_t] under state marginals mean [T, dX]: [T, dU]."""
+    return jnp.einsum("tux,tx->tu", controller.K, state_mean) + controller.k
+
+
+def _policy_divergence(new_controllers, policy_linearization, dynamics):
+    """Per-step policy KL phi^theta_t = E[KL(pi || zeta)] under the new trajectory
+    distribution, and the expected-action gap E_pi[u] - E_zeta[u] the BADMM constraint
+    (first moments, 3.3) measures. -> ([N, T], [N, T, dU])."""
+    dX = dynamics.Fm.shape[-2]
+
+    def per_condition(ctrl, pol, dyn):
+        traj = lqr.forward_pass(ctrl, dyn)
+        state_mean = traj.mean[:, :dX]
+        gap = _expected_actions(pol, state_mean) - _expected_actions(ctrl, state_mean)
+        return lqr.trajectory_kl(pol, ctrl, traj), gap
+
+    return jax.vmap(per_condition)(new_controllers, policy_linearization, dynamics)
+
+
+def _dual_update(config: GPSConfig, policy_kl, gap, nu, lagrange):
+    """BADMM dual step (3.3): lambda += alpha nu (E_pi[u] - E_zeta[u]); nu_t grows where
+    the policy KL exceeds its target and shrinks elsewhere (thesis code's rule, facts §6)."""
+    lagrange = lagrange + config.lagrange_rate * nu[..., None] * gap
+    nu = jnp.where(policy_kl >= config.policy_kl_target, nu * config.nu_increase, nu * config.nu_decrease)
+    return jnp.clip(nu, config.nu_min, config.nu_max), lagrange
+
+
+def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
+    config = state.config
+    sample_key, dynamics_key, policy_prior_key, train_key = jax.random.split(key, 4)
+
+    # 1. Sample the local controllers on every condition.
+    samples = _sample(problem, state, sample_key)
+    sample_costs = trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)  # [N, M]
+
+    # 2. Quadratic cost expansion along the samples (autodiff).
+    cost = jax.vmap(functools.partial(quadratic_expansion, problem.cost_fn))(samples.X, samples.U,
+                                                                            samples.valid)
+
+    # 3. Dynamics with a GMM prior.
+    dynamics_prior, dynamics, dynamics_prior_info, dynamics_info = _fit_dynamics(state, samples, dynamics_key)
+
+    # 4. Linearise the global policy on the new samples.
+    policy_linearization, policy_prior, _ = _linearize_policy(
+        problem, state, state.policy, state.policy_prior, samples, key=policy_prior_key)
+
+    # 5. Step size from the last C-step's predicted vs actual improvement.
+    step_mult = _adapt_step_size(state, dynamics, cost)
+
+    policy_state, nu, lagrange = state.policy, state.nu, state.lagrange
+    if config.algorithm == "badmm":
+        # 6-8. BADMM: C-step anchored at the sampling controllers with the policy KL term,
+        # S-step, dual update; inner_iterations times without new samples.
+        for inner in range(config.inner_iterations):
+            controllers, eta, kl, search_info, kl_target = _c_step(
+                state, cost, dynamics, state.controllers, step_mult, nu=nu, policy=policy_linearization,
+                lagrange=lagrange)
+            policy_state, train_metrics = _s_step(problem, state, policy_state, controllers, samples, nu,
+                                                  lagrange, jax.random.fold_in(train_key, inner))
+            policy_linearization, _, _ = _linearize_policy(problem, state, policy_state, policy_prior, samples)
+            policy_kl, gap = _policy_divergence(controllers, policy_linearization, dynamics)
+            nu, lagrange = _dual_update(config, policy_kl, gap, nu, lagrange)
+    else:
+        # MDGPS: the C-step bounds the KL to the linearised global policy. Before the policy
+        # has been trained once, its linearisation is meaningless: anchor at the sampling
+        # controllers instead (cbfinn trains the policy on them first; this is equivalent
+        # for the C-step and costs no extra S-step).
+        anchor = jax.tree.map(lambda a, b: jnp.where(state.iteration == 0, a, b), state.controllers,
+                              policy_linearization)
+        controllers, eta, kl, search_info, kl_target = _c_step(state, cost, dynamics, anchor, step_mult)
+        unit_nu = jnp.ones_like(nu)
+        policy_state, train_metrics = _s_step(problem, state, policy_state, controllers, samples, unit_nu,
+                                              jnp.zeros_like(lagrange), train_key)
+        policy_linearization, _, _ = _linearize_policy(problem, state, policy_state, policy_prior, samples)
+        policy_kl, _ = _policy_divergence(controllers, policy_linearization, dynamics)
+
+    valid = samples.valid
+    mean_cost = jnp.sum(jnp.where(valid, sample_costs, 0.0), axis=1) / jnp.maximum(valid.sum(1), 1)
+    metrics = {
+        "iteration": state.iteration,
+        "sample_cost": mean_cost,  # [N] mean over valid samples
+        "invalid_samples": jnp.sum(~valid),
+        "eta": eta,
+        "kl": kl,
+        "kl_target": kl_target,
+        "step_mult": step_mult,
+        "eta_iterations": search_info["iterations"],
+        "eta_converged": search_info["converged"],
+        "pd_repairs": search_info["repairs"],  # eta raised because Q_uu was not PD
+        "trajopt_fallbacks": jnp.sum(search_info["fallback"]),  # non-finite solve: kept the anchor
+        "policy_kl": policy_kl.sum(-1),  # [N]
+        "nu_mean": nu.mean(-1),
+        "policy_loss_initial": train_metrics["initial_loss"],
+        "policy_loss": train_metrics["final_loss"],
+        "policy_skipped_steps": train_metrics["num_skipped_steps"],
+        "policy_dropped_samples": train_metrics["num_dropped"],
+        "dynamics_fit_failures": jnp.sum(dynamics_info["failed"]),
+        "dynamics_prior_failures": jnp.sum(dynamics_prior_info["failed"]),
+    }
+    new_state = state.replace(
+        iteration=state.iteration + 1,
+        controllers=controllers,
+        eta=eta,
+        step_mult=step_mult,
+        nu=nu,
+        lagrange=lagrange,
+        policy=policy_state,
+        dynamics_prior=dynamics_prior,
+        policy_prior=policy_prior,
+        previous=PreviousIteration(controllers=state.controllers, dynamics=dynamics, cost=cost,
+                                   available=jnp.ones((), bool)),
+    )
+    return new_state, metrics
+
+
+gps_iteration = jax.jit(_gps_iteration)
+gps_iteration.__doc__ = """One GPS iteration: (problem, state, key) -> (state, metrics).
+
+Compiled once per problem structure and config shape; metrics are arrays ([N] per
+condition where it applies) for the caller to log."""
+
+
+def _evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
+    """Noise-free rollouts with the mean action (thesis 5): local controllers and global
+    policy on the training conditions, global policy on ``test_conditions`` [P, dC].
+
+    Returns a dict of Samples (each with M = 1) and their total costs [N or P]."""
+    env = problem.env
+    network = policy_network(state.config, env)
+    N, T, dU = state.config.conditions, state.config.T, env.dU
+    zeros = lambda n: jnp.zeros((n, 1, T, dU))
+    policy_mean = lambda o: network.mean(state.policy, o)
+    local = rollout_controllers(env, problem.conditions, state.controllers, zeros(N))
+    policy_train = rollout_policy(env, problem.conditions, policy_mean, zeros(N))
+    policy_test = rollout_policy(env, test_conditions, policy_mean, zeros(test_conditions.shape[0]))
+    total_cost = lambda s: jnp.where(s.valid[:, 0], trajectory_costs(problem.cost_fn, s.X, s.U).sum(-1)[:, 0],
+                                     jnp.inf)
+    return {
+        "local": local, "policy_train": policy_train, "policy_test": policy_test,
+        "local_cost": total_cost(local), "policy_train_cost": total_cost(policy_train),
+        "policy_test_cost": total_cost(policy_test),
+    }
+
+
+evaluate = jax.jit(_evaluate)

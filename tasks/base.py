@@ -1,0 +1,48 @@
+"""The task protocol: what a user defines to run GPS on their own robot.
+
+A task bundles a system (``gpsjax.env.Environment``), a cost l(x, u), how initial
+conditions are drawn, and the metrics a person reads (e.g. final joint error in degrees).
+``scripts/train.py`` only talks to tasks through this class.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Optional
+
+import jax
+import numpy as np
+
+from gpsjax.cost import CostFn
+from gpsjax.env import Environment
+from gpsjax.types import LinearGaussianController
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """name: registry key; make_env(T) -> Environment (built once per process);
+    cost: l(x [dX], u [dU]) -> []; sample_conditions(rng, n) -> [n, dC] condition
+    parameters (training and unseen test conditions come from the same distribution with
+    different seeds); metrics(X [B, T, dX], U [B, T, dU]) -> {name: [B]} per-rollout
+    numbers; headline: the metric the progress bar and summary table lead with;
+    defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
+    initial_controllers(config, env, conditions) -> controllers [N, ...] or None for the
+    zero-gain start."""
+
+    name: str
+    description: str
+    make_env: Callable[[], Environment]
+    cost: CostFn
+    sample_conditions: Callable[[np.random.Generator, int], np.ndarray]
+    metrics: Callable[[np.ndarray, np.ndarray], dict]
+    headline: str
+    defaults: dict
+    initial_controllers: Optional[Callable] = None
+    render_scene: Optional[str] = None  # MJCF path for offscreen rendering, if any
+
+    def training_conditions(self, seed: int, n: int) -> np.ndarray:
+        return self.sample_conditions(np.random.default_rng([seed, 0]), n)
+
+    def test_conditions(self, seed: int, n: int) -> np.ndarray:
+        # A different stream from training: "unseen" conditions are never trained on.
+        return self.sample_conditions(np.random.default_rng([seed, 1]), n)
