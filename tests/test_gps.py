@@ -1,0 +1,100 @@
+"""End to end: gps_iteration on a point mass with a nonlinear observation.
+
+Truth: the point mass is linear with a quadratic cost, so the optimal cost from each
+initial state comes from a numpy Riccati recursion (tests/systems.py), independent of
+gpsjax. Both algorithms must get within a few percent of it in 10 iterations, and the
+global policy must do nearly as well on initial states it never trained on.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpsjax.config import GPSConfig
+from gpsjax.gps import GPSProblem, evaluate, gps_iteration, init_gps_state
+from systems import lqr_optimum, point_mass, point_mass_cost
+from tasks import pointmass
+
+ITERATIONS = 10
+
+
+def _config(algorithm):
+    values = dict(pointmass.TASK.defaults)
+    values.pop("iterations")
+    return GPSConfig(**values, algorithm=algorithm)
+
+
+def _optimum(conditions, T):
+    return np.array([lqr_optimum(np.concatenate([np.asarray(c), np.zeros(2)]), T)[0] for c in conditions])
+
+
+def _train(algorithm, conditions=None, iterations=ITERATIONS, on_iteration=None):
+    config = _config(algorithm)
+    if conditions is None:
+        conditions = pointmass.TASK.training_conditions(0, config.conditions)
+    problem = GPSProblem(env=point_mass(), conditions=jnp.asarray(conditions), cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    history = []
+    for i in range(iterations):
+        if on_iteration is not None:
+            state = on_iteration(i, state)
+        state, metrics = gps_iteration(problem, state, jax.random.PRNGKey(i))
+        history.append(jax.device_get(metrics))
+    return problem, state, history
+
+
+@pytest.fixture(scope="module")
+def badmm_run():
+    # Changing a traced hyperparameter mid-run must not recompile (checked below).
+    def change_kl_step(i, state):
+        return state.replace(config=state.config.replace(kl_step=jnp.float32(0.8 if i % 2 else 1.0)))
+
+    before = gps_iteration._cache_size()
+    run = _train("badmm", on_iteration=change_kl_step)
+    return run, gps_iteration._cache_size() - before
+
+
+@pytest.mark.parametrize("algorithm", ["badmm", "mdgps"])
+def test_reaches_the_optimal_cost_and_generalises(algorithm, badmm_run, request):
+    if algorithm == "badmm":
+        (problem, state, history), _ = badmm_run
+    else:
+        problem, state, history = _train("mdgps")
+    T = state.config.T
+    optimum = _optimum(problem.conditions, T)
+    unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 16))
+    result = evaluate(problem, state, unseen)
+    local = np.asarray(result["local_cost"])
+    # Within a few percent of the Riccati optimum on every training condition.
+    np.testing.assert_array_less(local, optimum * 1.05)
+    # The global policy reproduces the local controllers where it was trained ...
+    np.testing.assert_array_less(np.asarray(result["policy_train_cost"]), optimum * 1.08)
+    # ... and generalises: on unseen initial states it is close to optimal there too, far
+    # better than doing nothing (zero action).
+    unseen_optimum = _optimum(unseen, T)
+    policy_unseen = np.asarray(result["policy_test_cost"])
+    passive = np.array([float(point_mass_cost(jnp.zeros(4).at[:2].set(c), jnp.zeros(2))) * T for c in unseen])
+    assert policy_unseen.mean() < 1.2 * unseen_optimum.mean()
+    assert policy_unseen.mean() < 0.5 * passive.mean()
+    # Cost fell; nothing diverged or needed a fallback.
+    assert history[-1]["sample_cost"].mean() < 0.5 * history[0]["sample_cost"].mean()
+    assert all(h["invalid_samples"] == 0 and h["trajopt_fallbacks"] == 0 for h in history)
+
+
+def test_compiles_once_across_iterations_and_hyperparameters(badmm_run):
+    _, new_compilations = badmm_run
+    assert new_compilations == 1
+
+
+def test_diverged_condition_is_counted_not_propagated(badmm_run):
+    (problem, state, _), _ = badmm_run
+    conditions = problem.conditions.at[1].set(jnp.nan)
+    broken = problem.replace(conditions=conditions)
+    before = gps_iteration._cache_size()
+    new_state, metrics = gps_iteration(broken, state, jax.random.PRNGKey(99))
+    assert gps_iteration._cache_size() == before  # same shapes, same program
+    assert int(metrics["invalid_samples"]) == state.config.samples
+    for leaf in jax.tree.leaves(new_state):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf))), "a NaN sample leaked into the GPS state"
