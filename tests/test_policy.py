@@ -30,9 +30,9 @@ def test_training_recovers_linear_teacher_on_held_out_data():
     prec = np.broadcast_to(np.eye(dU, dtype=np.float32), (1024, dU, dU))
 
     net = P.PolicyNetwork(action_dim=dU, hidden=(32, 32))
-    state = net.init(jax.random.key(0), dO, learning_rate=3e-3)
+    state = net.init(jax.random.key(0), dO, learning_rate=1e-2)
     state, metrics = train(net, state, obs, u, prec, np.ones(1024, np.float32),
-                           jax.random.key(1), 3000, 100)
+                           jax.random.key(1), 1500, 100)
 
     assert int(metrics["num_skipped_steps"]) == 0
     assert float(metrics["final_loss"]) < 0.1 * float(metrics["initial_loss"])
@@ -80,7 +80,7 @@ def test_precision_weighting_matches_weighted_least_squares():
     state = net.init(jax.random.key(0), dO, learning_rate=1e-2)
     for i, lr in enumerate([1e-2, 1e-3, 1e-4]):
         state = P.set_learning_rate(state, lr)
-        state, metrics = train(net, state, obs, u, prec, w, jax.random.key(i), 2000, 200)
+        state, metrics = train(net, state, obs, u, prec, w, jax.random.key(i), 1000, 200)
     pred = np.asarray(net.mean(state, obs))
 
     # Without the cap the solution would move by ~0.02 on this scale.
@@ -129,7 +129,7 @@ def test_invalid_samples_change_nothing():
 
 def test_non_finite_steps_are_skipped_and_counted():
     rng = np.random.default_rng(3)
-    S, dO, dU = 64, 4, 2
+    S, dO, dU = 200, 4, 2  # the shapes of the reference run above: no new compile
     obs = rng.standard_normal((S, dO)).astype(np.float32)
     prec = np.broadcast_to(np.eye(dU, dtype=np.float32), (S, dU, dU))
     # Finite targets whose squared residual overflows float32: every step is non-finite.
@@ -137,14 +137,14 @@ def test_non_finite_steps_are_skipped_and_counted():
     net = P.PolicyNetwork(action_dim=dU, hidden=(32, 32))
     state = net.init(jax.random.key(0), dO)
     new, metrics = train(net, state, obs, u, prec, np.ones(S, np.float32),
-                         jax.random.key(1), 50, 16)
-    assert int(metrics["num_skipped_steps"]) == 50
+                         jax.random.key(1), 200, 32)
+    assert int(metrics["num_skipped_steps"]) == 200
     assert not np.isfinite(float(metrics["initial_loss"]))
     jax.tree.map(np.testing.assert_array_equal, (new.params, new.opt_state),
                  (state.params, state.opt_state))
 
     new, metrics = train(net, state, obs, np.zeros((S, dU), np.float32), prec,
-                         np.ones(S, np.float32), jax.random.key(1), 50, 16)
+                         np.ones(S, np.float32), jax.random.key(1), 200, 32)
     assert int(metrics["num_skipped_steps"]) == 0
 
 
