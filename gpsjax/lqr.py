@@ -142,23 +142,21 @@ def backward_pass(
         Q_ux, Q_uu = Qm[dX:, :dX], Qm[dX:, dX:]
         Q_x, Q_u = qv[:dX], qv[dX:]
 
-        chol_quu, Q_uu, failed = safe_cholesky(Q_uu)
-        solve = lambda b: jax.scipy.linalg.cho_solve((chol_quu, True), b)
-        K = -solve(Q_ux)
-        k = -solve(Q_u)
+        # Factor the index-reversed Q_uu: if flip(Q_uu) = L L^T, then
+        # Q_uu^-1 = C C^T with C = flip(L^-T) lower triangular, so one Cholesky gives
+        # the covariance and its Cholesky factor without a second factorisation.
+        chol_f, Q_uu_f, failed = safe_cholesky(Q_uu[::-1, ::-1])
+        Q_uu = Q_uu_f[::-1, ::-1]
         eye = jnp.eye(Q_uu.shape[-1], dtype=Q_uu.dtype)
-        pol_cov = symmetrize(solve(eye))
-        chol_cov, pol_cov, cov_failed = safe_cholesky(pol_cov)
-        # Keep the precision consistent with the covariance actually returned.
-        inv_cov = jnp.where(
-            cov_failed,
-            symmetrize(jax.scipy.linalg.cho_solve((chol_cov, True), eye)),
-            Q_uu,
-        )
+        inv_chol_f = jax.scipy.linalg.solve_triangular(chol_f, eye, lower=True)
+        chol_cov = inv_chol_f.T[::-1, ::-1]
+        pol_cov = chol_cov @ chol_cov.T
+        K = -pol_cov @ Q_ux
+        k = -pol_cov @ Q_u
 
         Vxx = symmetrize(Q_xx + Q_xu @ K)
         Vx = Q_x + Q_xu @ k
-        out = (K, k, pol_cov, chol_cov, inv_cov, failed | cov_failed, Vxx, Vx)
+        out = (K, k, pol_cov, chol_cov, Q_uu, failed, Vxx, Vx)
         return (Vxx, Vx), out
 
     zeros = (
@@ -186,17 +184,20 @@ def trajectory_kl(
     old_controller: LinearGaussianController,
     new_traj: TrajectoryDistribution,
 ) -> jax.Array:
-    """Per-step expected action KL, ``E_{x_t ~ new}[KL(new(u|x_t) || old(u|x_t))]``: [T].
+    """Per-step expected action KL, ``E_{x_t ~ new_traj}[KL(new(u|x_t) || old(u|x_t))]``: [T].
 
-    Under shared dynamics and initial state the trajectory KL factorises over time, so
-    ``sum(trajectory_kl(...)) = KL(new(tau) || old(tau))``. With ``D = K_new - K_old``,
+    When ``new_traj`` holds the marginals of ``new_controller`` (``forward_pass``) and both
+    controllers share the dynamics and initial state, the trajectory KL factorises over
+    time and ``sum(trajectory_kl(...)) = KL(new(tau) || old(tau))``; any other state
+    marginal (e.g. the policy KL ``phi^theta_t`` under the local controller's
+    trajectory, thesis 3.3) is also valid. With ``D = K_new - K_old``,
     ``d = k_new - k_old`` and the state marginal ``N(mu_x, Sigma_x)`` of ``new_traj``:
     ``1/2 [tr(S_o^-1 S_n) - dU + log|S_o| - log|S_n|
     + (D mu_x + d)^T S_o^-1 (D mu_x + d) + tr(D^T S_o^-1 D Sigma_x)]``.
 
     Args:
       new_controller, old_controller: K [T, dU, dX], k [T, dU], cov/chol/inv_cov [T, dU, dU].
-      new_traj: marginals of ``new_controller``: mean [T, dXU], cov [T, dXU, dXU].
+      new_traj: the state marginals to average over: mean [T, dXU], cov [T, dXU, dXU].
 
     Returns:
       [T], clipped at 0 against round-off.

@@ -152,7 +152,8 @@ def dual_search_eta(
       kl_target: [] total KL bound epsilon (cbfinn: ``base_kl_step * step_mult * T``).
       eta_init: [] warm start, clipped to ``[eta_min, eta_max]``.
       nu, policy, lagrange: augmentation terms, see ``augmented_cost``.
-      eta_min, eta_max, tolerance, max_iterations: search settings (static floats/int).
+      eta_min, eta_max, tolerance, max_iterations: search settings (Python numbers or
+        traced scalars, so changing them does not recompile under jit).
 
     Returns:
       ``(controller, eta, kl, info)``; eta [], kl [] the KL of the returned controller;
@@ -161,8 +162,9 @@ def dual_search_eta(
       controller came from a non-PD pass), ``fallback`` (bool).
     """
     dtype = cost.cc.dtype
-    log_min = jnp.asarray(math.log(eta_min), dtype)
-    log_max = jnp.asarray(math.log(eta_max), dtype)
+    log_min = jnp.log(jnp.asarray(eta_min, dtype))
+    log_max = jnp.log(jnp.asarray(eta_max, dtype))
+    tolerance = jnp.asarray(tolerance, dtype)
     kl_target = jnp.asarray(kl_target, dtype)
     log_target = jnp.log(jnp.maximum(kl_target, jnp.finfo(dtype).tiny))
     log_eta0 = jnp.clip(jnp.log(jnp.asarray(eta_init, dtype)), log_min, log_max)

@@ -19,6 +19,11 @@ from gpsjax.types import (
 T, DX, DU = 10, 3, 2
 DXU = DX + DU
 
+# Compiled once per module: eager scans would recompile their bodies on every call.
+backward = jax.jit(lqr.backward_pass, static_argnames="return_value")
+forward = jax.jit(lqr.forward_pass)
+kl_per_step = jax.jit(lqr.trajectory_kl)
+
 
 def _f32(a):
     """Rounds to float32 and back, so numpy references use exactly JAX's values."""
@@ -111,9 +116,7 @@ def np_rollouts(rng, ctrl, dyn, n):
 def test_backward_pass_matches_numpy_riccati():
     rng = np.random.default_rng(0)
     dyn, cost = make_dynamics(rng), make_cost(rng)
-    ctrl, non_pd, (Vxx, Vx) = jax.jit(
-        lambda c, d: lqr.backward_pass(c, d, return_value=True)
-    )(jcost(cost), jdyn(dyn))
+    ctrl, non_pd, (Vxx, Vx) = backward(jcost(cost), jdyn(dyn), return_value=True)
     ref = np_riccati(cost["Cm"], cost["cv"], dyn["Fm"], dyn["fv"])
     assert not bool(non_pd)
     np.testing.assert_allclose(ctrl.K, ref["K"], rtol=1e-4, atol=1e-5)
@@ -130,7 +133,7 @@ def test_backward_pass_mean_is_the_open_loop_optimum():
     """From a fixed x0 the mean actions equal the minimiser of the whole-trajectory QP."""
     rng = np.random.default_rng(1)
     dyn, cost = make_dynamics(rng), make_cost(rng)
-    ctrl, _ = lqr.backward_pass(jcost(cost), jdyn(dyn))
+    ctrl, _ = backward(jcost(cost), jdyn(dyn))
     K, k = np.asarray(ctrl.K, np.float64), np.asarray(ctrl.k, np.float64)
     x = dyn["x0_mean"]
     u_lqr = []
@@ -169,7 +172,7 @@ def test_backward_pass_with_kl_term_matches_blended_riccati():
         cv_b[t] -= G.T @ P @ anchor["k"][t]
     ref = np_riccati(Cm_b, cv_b, dyn["Fm"], dyn["fv"])
     surrogate = augmented_cost(jcost(cost), jnp.float32(eta), jctrl(anchor))
-    ctrl, non_pd = lqr.backward_pass(surrogate, jdyn(dyn))
+    ctrl, non_pd = backward(surrogate, jdyn(dyn))
     assert not bool(non_pd)
     np.testing.assert_allclose(ctrl.K, ref["K"], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(ctrl.k, ref["k"], rtol=1e-4, atol=1e-5)
@@ -179,7 +182,7 @@ def test_backward_pass_with_kl_term_matches_blended_riccati():
 def test_forward_pass_matches_monte_carlo():
     rng = np.random.default_rng(3)
     dyn, ctrl = make_dynamics(rng, noise=0.05), make_controller(rng)
-    traj = lqr.forward_pass(jctrl(ctrl), jdyn(dyn))
+    traj = forward(jctrl(ctrl), jdyn(dyn))
     n = 40000
     X, U = np_rollouts(rng, ctrl, dyn, n)
     XU = np.concatenate([X, U], -1)  # [n, T, dXU]
@@ -198,8 +201,8 @@ def test_trajectory_kl_matches_monte_carlo():
     rng = np.random.default_rng(4)
     dyn = make_dynamics(rng)
     new, old = make_controller(rng), make_controller(rng)
-    traj = lqr.forward_pass(jctrl(new), jdyn(dyn))
-    kl = np.asarray(lqr.trajectory_kl(jctrl(new), jctrl(old), traj), np.float64)
+    traj = forward(jctrl(new), jdyn(dyn))
+    kl = np.asarray(kl_per_step(jctrl(new), jctrl(old), traj), np.float64)
     n = 40000
     X, U = np_rollouts(rng, new, dyn, n)
     # The dynamics and initial-state densities cancel in log new(tau) - log old(tau).
@@ -212,7 +215,7 @@ def test_trajectory_kl_matches_monte_carlo():
     assert abs(log_ratio.mean() - kl.sum()) < 4 * se
     assert kl.sum() > 20 * se
     assert np.all(kl >= 0)
-    same = lqr.trajectory_kl(jctrl(new), jctrl(new), traj)
+    same = kl_per_step(jctrl(new), jctrl(new), traj)
     np.testing.assert_allclose(same, 0.0, atol=1e-5)
 
 
@@ -220,7 +223,7 @@ def test_expected_cost_matches_monte_carlo():
     rng = np.random.default_rng(5)
     dyn, ctrl, cost = make_dynamics(rng, noise=0.05), make_controller(rng), make_cost(rng)
     jc = jcost(cost)
-    traj = lqr.forward_pass(jctrl(ctrl), jdyn(dyn))
+    traj = forward(jctrl(ctrl), jdyn(dyn))
     exp = np.asarray(lqr.expected_cost(traj, jc), np.float64)
     n = 40000
     X, U = np_rollouts(rng, ctrl, dyn, n)
@@ -264,14 +267,14 @@ def test_backward_pass_flags_indefinite_quu_and_stays_finite():
     cost["Cm"][:, DX:, DX:] = -np.eye(DU)
     cost["Cm"][:, :DX, DX:] = 0.0
     cost["Cm"][:, DX:, :DX] = 0.0
-    ctrl, non_pd = lqr.backward_pass(jcost(cost), jdyn(dyn))
+    ctrl, non_pd = backward(jcost(cost), jdyn(dyn))
     assert bool(non_pd)
     for leaf in jax.tree.leaves(ctrl):
         assert np.all(np.isfinite(leaf))
     assert np.all(np.linalg.eigvalsh(np.asarray(ctrl.cov, np.float64)) > 0)
     np.testing.assert_allclose(ctrl.chol @ jnp.swapaxes(ctrl.chol, -1, -2), ctrl.cov, rtol=1e-4, atol=1e-6)
     # A PD problem is not flagged.
-    _, ok_non_pd = lqr.backward_pass(jcost(make_cost(rng)), jdyn(dyn))
+    _, ok_non_pd = backward(jcost(make_cost(rng)), jdyn(dyn))
     assert not bool(ok_non_pd)
 
 

@@ -1,0 +1,243 @@
+"""gpsjax.trajopt: the surrogate cost against log densities, the eta dual search on small
+linear-Gaussian problems (active, inactive, saturated, indefinite, non-finite), jit/vmap
+over conditions and the step-multiplier rule (CPU, float32)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from gpsjax import lqr, trajopt
+from gpsjax.types import (
+    LinearGaussianController,
+    LinearGaussianDynamics,
+    QuadraticCost,
+)
+
+T, DX, DU = 10, 3, 2
+DXU = DX + DU
+
+
+def _spd(rng, n, scale=1.0, floor=0.3):
+    m = rng.normal(size=(n, n))
+    return scale * (m @ m.T / n + floor * np.eye(n))
+
+
+def make_problem(seed, cost_drive=3.0):
+    """Random stable-ish dynamics, a PD cost pulling away from 0, and a zero anchor."""
+    rng = np.random.default_rng(seed)
+    A = np.eye(DX) + 0.15 * rng.normal(size=(DX, DX))
+    B = 0.5 * rng.normal(size=(DX, DU))
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    dyn = LinearGaussianDynamics(
+        Fm=f32(np.stack([np.concatenate([A, B], 1)] * T)),
+        fv=f32(0.1 * rng.normal(size=(T, DX))),
+        cov=f32(np.stack([_spd(rng, DX, 0.02) for _ in range(T)])),
+        x0_mean=f32(rng.normal(size=DX)),
+        x0_cov=f32(_spd(rng, DX, 0.05)),
+    )
+    cost = QuadraticCost(
+        Cm=f32(np.stack([_spd(rng, DXU) for _ in range(T)])),
+        cv=f32(cost_drive * rng.normal(size=(T, DXU))),
+        cc=f32(np.zeros(T)),
+    )
+    anchor = LinearGaussianController.from_cov(
+        jnp.zeros((T, DU, DX)), jnp.zeros((T, DU)), jnp.tile(0.1 * jnp.eye(DU), (T, 1, 1))
+    )
+    return cost, dyn, anchor
+
+
+def random_controller(rng):
+    return LinearGaussianController.from_cov(
+        jnp.asarray(0.3 * rng.normal(size=(T, DU, DX)), jnp.float32),
+        jnp.asarray(0.3 * rng.normal(size=(T, DU)), jnp.float32),
+        jnp.asarray(np.stack([_spd(rng, DU, 0.2) for _ in range(T)]), jnp.float32),
+    )
+
+
+@jax.jit
+def _search(cost, dyn, anchor, kl_target, eta_init, eta_max):
+    return trajopt.dual_search_eta(cost, dyn, anchor, kl_target, eta_init, eta_max=eta_max)
+
+
+def search(cost, dyn, anchor, kl_target, eta_init, eta_max=1e16):
+    """One compiled dual search for every test (settings are traced arguments)."""
+    f32 = jnp.float32
+    return _search(cost, dyn, anchor, f32(kl_target), f32(eta_init), f32(eta_max))
+
+
+backward = jax.jit(lqr.backward_pass)
+forward = jax.jit(lqr.forward_pass)
+kl_per_step = jax.jit(lqr.trajectory_kl)
+plain_augmented = jax.jit(trajopt.augmented_cost)
+expected_total = jax.jit(lqr.estimate_cost)
+
+
+def total_kl(controller, anchor, dyn):
+    return float(jnp.sum(kl_per_step(controller, anchor, forward(controller, dyn))))
+
+
+def _neg_log(ctrl, t, x, u):
+    c = jax.tree.map(np.asarray, ctrl)
+    return -multivariate_normal(c.K[t] @ x + c.k[t], c.cov[t]).logpdf(u)
+
+
+@pytest.mark.parametrize("badmm", [False, True])
+def test_augmented_cost_matches_log_densities(badmm):
+    """c~ of eqs. (13)-(14) evaluated as a quadratic equals the formula on densities
+    (differences of two points per step, since normalisers are dropped)."""
+    rng = np.random.default_rng(0)
+    cost, _, _ = make_problem(0)
+    anchor, policy = random_controller(rng), random_controller(rng)
+    eta = 0.37
+    nu = rng.uniform(0.01, 2.0, size=T) if badmm else np.zeros(T)
+    lam = rng.normal(size=(T, DU)) if badmm else np.zeros((T, DU))
+    kwargs = dict(nu=jnp.asarray(nu, jnp.float32), policy=policy, lagrange=jnp.asarray(lam, jnp.float32)) if badmm else {}
+    aug = trajopt.augmented_cost(cost, jnp.float32(eta), anchor, **kwargs)
+
+    def quad(q, t, xu):
+        Cm, cv, cc = (np.asarray(a, np.float64) for a in (q.Cm[t], q.cv[t], q.cc[t]))
+        return 0.5 * xu @ Cm @ xu + xu @ cv + cc
+
+    def direct(t, xu):
+        x, u = xu[:DX], xu[DX:]
+        c = quad(cost, t, xu) - lam[t] @ u + nu[t] * _neg_log(policy, t, x, u)
+        return c / (eta + nu[t]) + eta / (eta + nu[t]) * _neg_log(anchor, t, x, u)
+
+    for t in range(T):
+        a, b = rng.normal(size=DXU), rng.normal(size=DXU)
+        np.testing.assert_allclose(
+            quad(aug, t, a) - quad(aug, t, b), direct(t, a) - direct(t, b), rtol=1e-4, atol=1e-4
+        )
+    with pytest.raises(ValueError):
+        trajopt.augmented_cost(cost, 1.0, anchor, nu=jnp.ones(T))
+
+
+def test_dual_search_meets_kl_target_and_cost_falls_with_target():
+    cost, dyn, anchor = make_problem(1)
+    anchor_cost = float(expected_total(anchor, dyn, cost))
+    costs, etas = [], []
+    for target in (0.05, 0.5, 5.0):
+        ctrl, eta, kl, info = search(cost, dyn, anchor, target, 1.0)
+        assert bool(info["converged"]) and not bool(info["inactive"] | info["saturated"])
+        assert abs(float(kl) - target) <= 0.1 * target
+        # The reported KL is the KL of the returned controller, which is the LQR
+        # solution of the surrogate at the returned eta.
+        assert abs(total_kl(ctrl, anchor, dyn) - float(kl)) <= 1e-3 * target
+        ref, non_pd = backward(plain_augmented(cost, eta, anchor), dyn)
+        assert not bool(non_pd)
+        np.testing.assert_allclose(ctrl.K, ref.K, rtol=1e-3, atol=1e-5)
+        np.testing.assert_allclose(ctrl.k, ref.k, rtol=1e-3, atol=1e-5)
+        costs.append(float(expected_total(ctrl, dyn, cost)))
+        etas.append(float(eta))
+        # Warm-starting from the answer needs a single evaluation.
+        _, eta_w, _, info_w = search(cost, dyn, anchor, target, eta)
+        assert int(info_w["iterations"]) == 1 and float(eta_w) == pytest.approx(float(eta))
+    assert anchor_cost > costs[0] > costs[1] > costs[2]
+    assert etas[0] > etas[1] > etas[2]
+
+
+def test_dual_search_inactive_constraint_accepts_eta_min():
+    cost, dyn, anchor = make_problem(2)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e6, 1.0)
+    assert bool(info["inactive"]) and not bool(info["converged"])
+    assert float(eta) == pytest.approx(1e-8, rel=1e-3)
+    assert 0 < float(kl) < 1e6
+    ctrl5, _, _, info5 = search(cost, dyn, anchor, 5.0, 1.0)
+    assert bool(info5["converged"])
+    assert float(expected_total(ctrl, dyn, cost)) < float(expected_total(ctrl5, dyn, cost))
+
+
+def test_dual_search_saturates_at_eta_max():
+    cost, dyn, anchor = make_problem(3)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e-6, 1.0, eta_max=10.0)
+    assert bool(info["saturated"]) and not bool(info["converged"])
+    assert float(eta) == pytest.approx(10.0, rel=1e-3)
+    assert float(kl) > 1e-6
+    assert np.all(np.isfinite(ctrl.K))
+
+
+def test_dual_search_repairs_indefinite_cost():
+    cost, dyn, anchor = make_problem(4)
+    Cm = np.asarray(cost.Cm).copy()
+    Cm[:, DX:, DX:] = -np.eye(DU)  # concave in u: only the KL term can make Q_uu PD
+    Cm[:, :DX, DX:] = Cm[:, DX:, :DX] = 0.0
+    cost = cost.replace(Cm=jnp.asarray(Cm))
+    anchor = LinearGaussianController.from_cov(anchor.K, anchor.k, jnp.tile(jnp.eye(DU), (T, 1, 1)))
+    _, non_pd_low = backward(plain_augmented(cost, jnp.float32(1e-3), anchor), dyn)
+    assert bool(non_pd_low)
+
+    target = 0.5
+    ctrl, eta, kl, info = search(cost, dyn, anchor, target, 1e-6)
+    for leaf in jax.tree.leaves(ctrl):
+        assert np.all(np.isfinite(leaf))
+    assert np.all(np.linalg.eigvalsh(np.asarray(ctrl.cov)) > 0)
+    assert int(info["repairs"]) > 0
+    assert bool(info["converged"]) and not bool(info["non_pd"] | info["fallback"])
+    assert abs(float(kl) - target) <= 0.1 * target
+    _, non_pd = backward(plain_augmented(cost, eta, anchor), dyn)
+    assert not bool(non_pd)
+
+
+def test_dual_search_falls_back_to_anchor_on_nonfinite_dynamics():
+    cost, dyn, anchor = make_problem(5)
+    dyn = dyn.replace(Fm=dyn.Fm.at[3, 0, 0].set(jnp.nan))
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 0.5, 1.0)
+    assert bool(info["fallback"])
+    np.testing.assert_array_equal(ctrl.K, anchor.K)
+    np.testing.assert_array_equal(ctrl.cov, anchor.cov)
+    assert np.isfinite(float(eta)) and float(kl) == 0.0
+
+
+def test_vmap_over_conditions_matches_per_condition_calls():
+    problems = [make_problem(10 + i) for i in range(3)]
+    targets = jnp.array([0.1, 1.0, 3.0])
+    eta_inits = jnp.array([1.0, 1e-3, 1e3])
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *problems)
+    batched = jax.jit(jax.vmap(trajopt.dual_search_eta))(*stacked, targets, eta_inits)
+    fwd = jax.jit(jax.vmap(lqr.forward_pass))
+    bwd = jax.jit(jax.vmap(lqr.backward_pass))
+    cost_b, dyn_b, anchor_b = stacked
+    ctrl_b, non_pd_b = bwd(cost_b, dyn_b)
+    traj_b = fwd(anchor_b, dyn_b)
+    for i, (cost, dyn, anchor) in enumerate(problems):
+        single = search(cost, dyn, anchor, targets[i], eta_inits[i])
+        for got, want in zip(jax.tree.leaves(jax.tree.map(lambda a: a[i], batched)), jax.tree.leaves(single)):
+            np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+        assert bool(single[3]["converged"])
+        ctrl, non_pd = backward(cost, dyn)
+        np.testing.assert_allclose(ctrl_b.K[i], ctrl.K, rtol=1e-5, atol=1e-6)
+        assert bool(non_pd_b[i]) == bool(non_pd)
+        np.testing.assert_allclose(traj_b.cov[i], forward(anchor, dyn).cov, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "mult, pred, act, expected",
+    [
+        (1.0, 1.0, 1.0, 5.0),     # perfect prediction: pred / (2 * 1e-4), clipped to 5x
+        (1.0, 1.0, 2.0, 5.0),     # better than predicted: same floor, 5x
+        (1.0, 1.0, 0.0, 0.5),     # no actual improvement: halve
+        (1.0, 1.0, 0.5, 1.0),     # pred / (2 (pred - act)) = 1
+        (2.0, 1.0, 0.75, 4.0),    # factor 2 times the old multiplier
+        (1.0, -1.0, -3.0, 0.1),   # predicted worsening: factor clipped to 0.1
+        (1.0, 0.0, 0.0, 0.1),     # nothing predicted: 0 -> 0.1
+        (5.0, 1.0, 1.0, 10.0),    # 25 clipped to max_mult
+        (0.05, -1.0, 0.0, 0.01),  # 0.005 clipped to min_mult
+        (0.3, np.nan, 1.0, 0.3),  # non-finite improvement keeps the multiplier
+        (0.3, 1.0, np.inf, 0.3),
+        (np.nan, 1.0, 0.0, 0.5),  # non-finite multiplier restarts from 1
+    ],
+)
+def test_adapt_step_multiplier(mult, pred, act, expected):
+    got = jax.jit(trajopt.adapt_step_multiplier)(jnp.float32(mult), jnp.float32(pred), jnp.float32(act))
+    assert float(got) == pytest.approx(expected, rel=1e-5)
+
+
+def test_adapt_step_multiplier_vectorises_and_respects_bounds():
+    got = jax.vmap(functools.partial(trajopt.adapt_step_multiplier, min_mult=0.5, max_mult=2.0))(
+        jnp.ones(3), jnp.array([1.0, -1.0, 1.0]), jnp.array([1.0, 0.0, 0.5])
+    )
+    np.testing.assert_allclose(got, [2.0, 0.5, 1.0])
