@@ -1,0 +1,54 @@
+#!/usr/bin/env python
+"""Evaluate a trained run's global policy on fresh unseen conditions:
+python scripts/evaluate.py RUN_DIR --conditions 100 --seed S"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from scripts.cli import OneLineParser, non_negative_int, positive_int  # noqa: E402
+
+
+def main(argv=None) -> int:
+    parser = OneLineParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir")
+    parser.add_argument("--conditions", type=positive_int, default=100, help="unseen conditions to draw")
+    parser.add_argument("--seed", type=non_negative_int, default=1, help="seed of the fresh conditions")
+    args = parser.parse_args(argv)
+    if not os.path.isdir(args.run_dir):
+        parser.fail(f"{args.run_dir} is not a run directory")
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gpsjax import experiment
+    from gpsjax.checkpoint import CheckpointError
+    from gpsjax.gps import evaluate
+
+    try:
+        run = experiment.load_run(args.run_dir)
+    except (experiment.RunError, CheckpointError) as error:
+        parser.fail(str(error))
+    # A stream no training or per-iteration test draw uses: fresh conditions.
+    conditions = run.task.sample_conditions(np.random.default_rng([args.seed, 2]), args.conditions)
+    result = evaluate(run.problem, run.state, jnp.asarray(conditions))
+    summary = experiment.evaluation_summary(run.task, result)
+    iteration = int(run.state.iteration)
+    print(f"{run.task.name} run {args.run_dir} after {iteration} iterations; "
+          f"{args.conditions} fresh unseen conditions (seed {args.seed})")
+    metrics = sorted({k.split("_", 2)[-1] for k in summary if k.startswith("policy_test_")} - {"cost", "invalid"})
+    header = f"{'':24s} {'cost':>10s}" + "".join(f" {m:>24s}" for m in metrics) + f" {'diverged':>9s}"
+    print(header)
+    for key, label in experiment.CURVES:
+        line = f"{label:24s} {summary[f'{key}_cost']:10.4g}"
+        line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
+        print(line + f" {summary[f'{key}_invalid']:9d}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""The training workflow users touch: files, resume, and refusals of bad input.
+
+Runs scripts/train.py in-process on the point-mass task (so compiled programs are
+shared with the other tests); the finger task end to end lives in test_finger.py.
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from gpsjax import checkpoint, experiment
+from scripts import evaluate as evaluate_script
+from scripts import train
+
+
+def _train(*args):
+    return train.main(["--task", "pointmass", "--test-conditions", "8", "--no-progress", *args])
+
+
+def _rows(directory):
+    rows = experiment.read_metrics(directory)
+    for row in rows:
+        row.pop("seconds")
+    return rows
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    straight, resumed = str(root / "straight"), str(root / "resumed")
+    assert _train("--iterations", "4", "--output", straight) == 0
+    assert _train("--iterations", "2", "--output", resumed) == 0
+    assert _train("--iterations", "4", "--output", resumed, "--resume") == 0
+    return straight, resumed
+
+
+def test_run_directory_holds_metrics_plot_config_and_checkpoints(runs):
+    straight, _ = runs
+    assert sorted(os.listdir(straight)) == ["checkpoints", "learning_curve.png", "metrics.jsonl", "run.json"]
+    record = json.load(open(os.path.join(straight, "run.json")))
+    assert record["task"] == "pointmass" and record["iterations"] == 4 and record["config"]["T"] == 40
+    rows = _rows(straight)
+    assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
+    assert rows[-1]["local_cost"] < rows[0]["local_cost"]  # cost falls
+    assert checkpoint.latest_step(os.path.join(straight, "checkpoints")) == 4
+    with open(os.path.join(straight, "learning_curve.png"), "rb") as handle:
+        assert handle.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_reproduces_an_uninterrupted_run(runs):
+    straight, resumed = runs
+    a, b = _rows(straight), _rows(resumed)
+    assert len(a) == len(b) == 4
+    for row_a, row_b in zip(a, b):
+        for key in row_a:
+            np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
+
+
+def test_evaluate_script_prints_table(runs, capsys):
+    straight, _ = runs
+    assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "unseen" in out and "final_distance" in out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--task", "juggling"], "unknown task"),
+    (["--iterations", "0"], "positive"),
+    (["--samples", "-3"], "positive"),
+    (["--conditions", "two"], "not an integer"),
+    (["--kl-step", "nan"], "positive"),
+])
+def test_bad_arguments_get_one_line_and_exit_2(args, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        train.main([*args, "--output", str(tmp_path / "x")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_refuses_to_overwrite_or_mismatched_resume(runs, capsys):
+    straight, _ = runs
+    before = open(os.path.join(straight, "metrics.jsonl")).read()
+    with pytest.raises(SystemExit) as exit_info:
+        _train("--iterations", "4", "--output", straight)
+    assert exit_info.value.code == 2 and "already holds a run" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _train("--iterations", "5", "--output", straight, "--resume", "--seed", "7")
+    assert "different seed" in capsys.readouterr().err
+    assert open(os.path.join(straight, "metrics.jsonl")).read() == before
+
+
+def test_corrupt_or_missing_checkpoint_is_a_one_line_error(runs, tmp_path, capsys):
+    straight, _ = runs
+    broken = tmp_path / "broken"
+    os.makedirs(broken)
+    for name in ("run.json", "metrics.jsonl"):
+        (broken / name).write_text(open(os.path.join(straight, name)).read())
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([str(broken)])
+    assert exit_info.value.code == 2 and "checkpoint" in capsys.readouterr().err
+    (broken / "run.json").write_text("{not json")
+    with pytest.raises(SystemExit):
+        evaluate_script.main([str(broken)])
+    assert "unreadable" in capsys.readouterr().err
