@@ -59,6 +59,15 @@ def _eye_like(d: int, dtype) -> jax.Array:
     return jnp.eye(d, dtype=dtype)
 
 
+def _jitter(global_cov: jax.Array, regularization, relative_regularization) -> jax.Array:
+    """Diagonal [D, D] added to every covariance: ``regularization`` (absolute, as cbfinn)
+    plus ``relative_regularization`` times each dimension's data variance. The relative
+    part is what keeps float32 Cholesky factors finite when dimensions are constant or
+    exactly collinear at scales far from 1 (Cholesky's success depends on the
+    diagonally scaled condition number, which this bounds)."""
+    return jnp.diag(regularization + relative_regularization * jnp.diagonal(global_cov))
+
+
 def _tree_where(cond: jax.Array, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
 
@@ -140,6 +149,7 @@ def gmm_init(
     num_kmeans_iterations: int = 10,
     regularization: float = 1e-6,
     min_cluster_weight: float = 1e-4,
+    relative_regularization: float = 1e-5,
 ) -> GaussianMixture:
     """Seeds a K-component mixture: k-means++ among valid points, then Lloyd iterations.
 
@@ -153,7 +163,8 @@ def gmm_init(
       num_active: number of components actually used (may be traced, 1 <= . <= K);
         the rest get log-weight -inf. Default K.
       num_kmeans_iterations: static number of Lloyd iterations after seeding.
-      regularization: added to every covariance diagonal.
+      regularization, relative_regularization: every covariance gets
+        regularization + relative_regularization * (data variance) on its diagonal.
       min_cluster_weight: a component's weight is floored at this / K.
 
     Returns:
@@ -164,7 +175,6 @@ def gmm_init(
     points, weights, valid = _sanitize(points, weights)
     p, d = points.shape
     dtype = points.dtype
-    eye = _eye_like(d, dtype)
     n_act = k_max if num_active is None else num_active
     active = jnp.arange(k_max) < jnp.clip(n_act, 1, k_max)
     global_mean, global_cov, total = _weighted_moments(points, weights)
@@ -211,8 +221,9 @@ def gmm_init(
     # keeps clusters with fewer than D+1 points positive definite.
     unit = total / _safe(jnp.sum(valid).astype(dtype))
     covs = (scatter + unit * global_cov) / _safe(mass + unit)[:, None, None]
-    covs = symmetrize(covs) + regularization * eye
-    covs = jnp.where(active[:, None, None], covs, global_cov + regularization * eye)
+    jitter = _jitter(global_cov, regularization, relative_regularization)
+    covs = symmetrize(covs) + jitter
+    covs = jnp.where(active[:, None, None], covs, global_cov + jitter)
     means = jnp.where(active[:, None], means, global_mean)
     log_weights = _normalized_log_weights(mass / _safe(total), active, min_cluster_weight / k_max)
     return GaussianMixture(log_weights=log_weights, means=means, covs=covs)
@@ -225,6 +236,7 @@ def gmm_em(
     num_iterations: int,
     regularization: float = 1e-6,
     min_cluster_weight: float = 1e-4,
+    relative_regularization: float = 1e-5,
 ):
     """Weighted EM from (warm-started) ``gmm``; maximises sum_p w_p log p(x_p).
 
@@ -240,7 +252,9 @@ def gmm_em(
       gmm: initial mixture (K components, from ``gmm_init`` or a previous fit).
       points: [P, D]; weights: [P] (0 = invalid; invalid rows may hold NaN).
       num_iterations: static number of EM iterations.
-      regularization: added to every covariance diagonal after the M-step.
+      regularization, relative_regularization: after each M-step every covariance gets
+        regularization + relative_regularization * (data variance) on its diagonal
+        (cbfinn: 1e-6 absolute, in float64).
       min_cluster_weight: emptiness threshold and weight floor, relative to 1/K.
 
     Returns:
@@ -255,9 +269,9 @@ def gmm_em(
     points, weights, valid = _sanitize(points, weights)
     k_max, d = gmm.means.shape
     dtype = points.dtype
-    eye = _eye_like(d, dtype)
     min_weight = min_cluster_weight / k_max
     global_mean, global_cov, total = _weighted_moments(points, weights)
+    jitter = _jitter(global_cov, regularization, relative_regularization)
     k_top = min(k_max, points.shape[0])
 
     def m_step(gmm, log_p, resp):
@@ -270,7 +284,7 @@ def gmm_em(
         means = (a.T @ points) / safe_mass[:, None]
         diff = points[:, None, :] - means[None]
         covs = jnp.einsum("pk,pkd,pke->kde", a, diff, diff) / safe_mass[:, None, None]
-        covs = symmetrize(covs) + regularization * eye
+        covs = symmetrize(covs) + jitter
         # The j-th empty cluster goes to the j-th worst-explained valid point.
         _, worst = jax.lax.top_k(jnp.where(valid, -log_p, -jnp.inf), k_top)
         rank = jnp.clip(jnp.cumsum(empty) - 1, 0, k_top - 1)
@@ -282,7 +296,7 @@ def gmm_em(
         # back from a component that spread over two clusters.
         kept = jnp.where(active & ~empty, mass, 0.0)
         typical = jnp.einsum("k,kde->de", kept, covs) / _safe(jnp.sum(kept))
-        typical = jnp.where(jnp.sum(kept) > 0, typical, global_cov + regularization * eye)
+        typical = jnp.where(jnp.sum(kept) > 0, typical, global_cov + jitter)
         covs = jnp.where(empty[:, None, None], typical, covs)
         means = jnp.where(active[:, None], means, gmm.means)
         covs = jnp.where(active[:, None, None], covs, gmm.covs)
@@ -462,6 +476,7 @@ def mixture_prior_refit(
     min_points_per_cluster: float = 1000.0,
     regularization: float = 1e-6,
     num_kmeans_iterations: int = 10,
+    relative_regularization: float = 1e-5,
 ):
     """Refits the mixture on all valid buffered points (no push).
 
@@ -490,10 +505,15 @@ def mixture_prior_refit(
     reinit = ~prior.initialized | (k_eff != prior.num_active)
     start = jax.lax.cond(
         reinit,
-        lambda: gmm_init(points, weights, k_max, key, k_eff, num_kmeans_iterations, regularization),
+        lambda: gmm_init(
+            points, weights, k_max, key, k_eff, num_kmeans_iterations, regularization,
+            relative_regularization=relative_regularization,
+        ),
         lambda: prior.gmm,
     )
-    gmm, info = gmm_em(start, points, weights, em_iterations, regularization)
+    gmm, info = gmm_em(
+        start, points, weights, em_iterations, regularization, relative_regularization=relative_regularization
+    )
     ok = ~info["failed"]
     new = prior.replace(
         gmm=_tree_where(ok, gmm, prior.gmm),
@@ -514,6 +534,7 @@ def mixture_prior_update(
     min_points_per_cluster: float = 1000.0,
     regularization: float = 1e-6,
     num_kmeans_iterations: int = 10,
+    relative_regularization: float = 1e-5,
 ):
     """Pushes S trajectories [S, T, D] (``valid`` [S]) and refits the mixture.
 
@@ -521,7 +542,10 @@ def mixture_prior_update(
     num_kmeans_iterations are static. Returns (prior, info).
     """
     prior = mixture_prior_push(prior, trajectories, valid)
-    return mixture_prior_refit(prior, key, em_iterations, min_points_per_cluster, regularization, num_kmeans_iterations)
+    return mixture_prior_refit(
+        prior, key, em_iterations, min_points_per_cluster, regularization, num_kmeans_iterations,
+        relative_regularization,
+    )
 
 
 def mixture_prior_eval(
