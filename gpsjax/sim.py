@@ -1,0 +1,354 @@
+"""The Allegro hand in MuJoCo MJX behind the ``gpsjax.env.Environment`` interface.
+
+Scenes live in ``models/`` (see docs/model.md). Order conventions, shared by every scene:
+
+* actuators / ctrl = the thesis's action order: fingers (thumb, index, middle, small) x
+  roles (twist, proximal, middle, distal); ``HAND_JOINTS`` names them (actuator i drives
+  joint ``HAND_JOINTS[i]``). For the thumb, "proximal" is its first (base, -x axis) joint
+  and "twist" its second, so in qpos (kinematic-tree order) the thumb's first two joints
+  are swapped with respect to the actuator order; use ``hand_qpos_index``.
+* taxels: per fingertip in ``TIP_GEOMS`` order (thumb, index, middle, small), 23 each.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Any, Callable, Optional, Sequence, Union
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from gpsjax import tactile
+from gpsjax.env import Environment
+
+MODELS_DIR = pathlib.Path(__file__).resolve().parent.parent / "models"
+SCENES = {
+    "hand": "allegro_right.xml",
+    "finger": "finger.xml",
+    "cylinder": "cylinder.xml",
+    "cuboid": "cuboid.xml",
+}
+FINGERS = ("thumb", "index", "middle", "small")
+ROLES = ("twist", "proximal", "middle", "distal")
+HAND_JOINTS = tuple(f"{f}_{r}" for f in FINGERS for r in ROLES)
+TIP_GEOMS = tuple(f"{f}_tip" for f in FINGERS)
+N_TAXELS = len(TIP_GEOMS) * tactile.TAXELS_PER_TIP
+
+HARDWARE_TORQUE_LIMIT = 0.7  # N m, SimLab spec
+THESIS_TORQUE_LIMIT = 0.1  # N m, what the thesis code allowed (upper side only, a bug)
+DEFAULT_ARMATURE = 0.001  # kg m^2, see docs/model.md
+DEFAULT_DAMPING = 0.015  # N m s / rad (Drake)
+
+_SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
+_CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+_INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
+                "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
+
+
+def scene_path(name: str) -> pathlib.Path:
+    """Path of a scene by short name: 'hand', 'finger', 'cylinder' or 'cuboid'."""
+    if name not in SCENES:
+        raise ValueError(f"unknown scene {name!r}; choose from {sorted(SCENES)}")
+    return MODELS_DIR / SCENES[name]
+
+
+def load_model(
+    xml_path: Union[str, pathlib.Path],
+    *,
+    torque_limit: float = HARDWARE_TORQUE_LIMIT,
+    armature: Union[float, Sequence[float]] = DEFAULT_ARMATURE,
+    damping: Union[float, Sequence[float]] = DEFAULT_DAMPING,
+    timestep: Optional[float] = None,
+    iterations: Optional[int] = None,
+    ls_iterations: Optional[int] = None,
+    solver: Optional[str] = None,
+    cone: Optional[str] = None,
+    eulerdamp: Optional[bool] = None,
+    integrator: Optional[str] = None,
+    max_contact_points: Optional[int] = None,
+) -> tuple[mujoco.MjModel, mjx.Model]:
+    """Compiles an MJCF file with the hand parameters applied; returns (MjModel, mjx.Model).
+
+    torque_limit: every actuator's ctrlrange becomes [-limit, limit] (N m).
+    armature, damping: scalar or one value per ``HAND_JOINTS`` entry (actuator order),
+        applied to the hand joints only (object joints keep the file's values).
+    timestep, iterations, ls_iterations, solver ('newton'|'cg'), cone ('pyramidal'|
+        'elliptic'), eulerdamp, integrator ('euler'|'implicitfast'): MjOption overrides;
+        None keeps the file's value (docs/model.md explains the defaults).
+    max_contact_points: MJX-only cap on contact slots per condim group (keeps the
+        closest ones); None keeps the file's (no cap).
+    Raises ValueError (one line) for a missing or malformed file or a bad parameter.
+    """
+    path = pathlib.Path(xml_path)
+    if not path.is_file():
+        raise ValueError(f"model file not found: {path}")
+    if not (np.isfinite(torque_limit) and torque_limit > 0):
+        raise ValueError(f"torque_limit must be a positive number, got {torque_limit}")
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except Exception as err:  # mujoco raises ValueError with a multi-line message
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"malformed model file {path}: {first}") from None
+
+    arm = np.broadcast_to(np.asarray(armature, float), (len(HAND_JOINTS),))
+    damp = np.broadcast_to(np.asarray(damping, float), (len(HAND_JOINTS),))
+    if (arm < 0).any() or (damp < 0).any():
+        raise ValueError("armature and damping must be non-negative")
+    for joint in spec.joints:
+        if joint.name in HAND_JOINTS:
+            k = HAND_JOINTS.index(joint.name)
+            joint.armature = float(arm[k])
+            joint.damping = np.array([float(damp[k]), 0.0, 0.0])  # (linear, higher-order terms)
+    for act in spec.actuators:
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.ctrlrange = np.array([-torque_limit, torque_limit])
+    if max_contact_points is not None:
+        for num in list(spec.numerics):
+            if num.name == "max_contact_points":
+                spec.delete(num)
+        spec.add_numeric(name="max_contact_points", data=[float(max_contact_points)])
+    try:
+        mj_model = spec.compile()
+    except Exception as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"model file {path} does not compile: {first}") from None
+
+    opt = mj_model.opt
+    if timestep is not None:
+        opt.timestep = timestep
+    if iterations is not None:
+        opt.iterations = iterations
+    if ls_iterations is not None:
+        opt.ls_iterations = ls_iterations
+    if solver is not None:
+        opt.solver = _SOLVERS[solver]
+    if cone is not None:
+        opt.cone = _CONES[cone]
+    if integrator is not None:
+        opt.integrator = _INTEGRATORS[integrator]
+    if eulerdamp is not None:
+        bit = int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+        opt.disableflags = (opt.disableflags & ~bit) if eulerdamp else (opt.disableflags | bit)
+    return mj_model, mjx.put_model(mj_model)
+
+
+# --------------------------------------------------------------------------- indices
+def _joint_ids(model: mujoco.MjModel) -> np.ndarray:
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in HAND_JOINTS]
+    if min(ids) < 0:
+        raise ValueError("model lacks some Allegro joints")
+    return np.asarray(ids)
+
+
+def hand_qpos_index(model: mujoco.MjModel) -> np.ndarray:
+    """qpos addresses [16] of the hand joints in actuator (thesis) order."""
+    return np.asarray(model.jnt_qposadr[_joint_ids(model)])
+
+
+def hand_dof_index(model: mujoco.MjModel) -> np.ndarray:
+    """qvel addresses [16] of the hand joints in actuator (thesis) order."""
+    return np.asarray(model.jnt_dofadr[_joint_ids(model)])
+
+
+def torque_limit(model: mujoco.MjModel) -> float:
+    """The symmetric torque limit the model was loaded with."""
+    return float(np.max(model.actuator_ctrlrange[:, 1]))
+
+
+def object_frame(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """(position [3], rotation matrix [3, 3]) of the thesis's object frame in the world."""
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "object_frame")
+    if sid < 0:
+        raise ValueError("model has no object_frame site")
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, model.site_quat[sid])
+    return np.array(model.site_pos[sid]), mat.reshape(3, 3)
+
+
+def object_to_world(model: mujoco.MjModel, pos_obj, quat_obj=None):
+    """Object-frame pose -> world: (pos [3], quat wxyz [4] or None)."""
+    origin, mat = object_frame(model)
+    pos = origin + mat @ np.asarray(pos_obj, float)
+    if quat_obj is None:
+        return pos, None
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "object_frame")
+    quat = np.zeros(4)
+    mujoco.mju_mulQuat(quat, model.site_quat[sid], np.asarray(quat_obj, float))
+    return pos, quat
+
+
+# --------------------------------------------------------------------------- state
+@struct.dataclass
+class SimState:
+    """MJX data plus the taxel readings [n_tips * 23] of the last control step."""
+
+    data: mjx.Data
+    taxels: jax.Array
+
+
+def _tips(mjx_model: mjx.Model) -> tuple[int, ...]:
+    names = [n for n in TIP_GEOMS if mjx.name2id(mjx_model, mujoco.mjtObj.mjOBJ_GEOM, n) >= 0]
+    return tactile.tip_geom_ids(mjx_model, names)
+
+
+def read_taxels(mjx_model: mjx.Model, data: mjx.Data) -> jax.Array:
+    """Taxel readings [n_tips * 23] for the model's fingertip geoms."""
+    return tactile.taxel_readings(mjx_model, data, _tips(mjx_model))
+
+
+def set_joint_state(
+    mjx_model: mjx.Model,
+    qpos: jax.Array,
+    qvel: Optional[jax.Array] = None,
+    *,
+    mocap_pos: Optional[jax.Array] = None,
+    mocap_quat: Optional[jax.Array] = None,
+    ctrl: Optional[jax.Array] = None,
+) -> SimState:
+    """A fresh state at qpos [nq], qvel [nv] (default 0), optional mocap pose; runs
+    ``mjx.forward`` so positions, contacts and taxels are current."""
+    data = mjx.make_data(mjx_model)
+    dtype = data.qpos.dtype
+    data = data.replace(qpos=jnp.asarray(qpos, dtype))
+    if qvel is not None:
+        data = data.replace(qvel=jnp.asarray(qvel, dtype))
+    if mocap_pos is not None:
+        data = data.replace(mocap_pos=jnp.asarray(mocap_pos, dtype).reshape(data.mocap_pos.shape))
+    if mocap_quat is not None:
+        data = data.replace(mocap_quat=jnp.asarray(mocap_quat, dtype).reshape(data.mocap_quat.shape))
+    if ctrl is not None:
+        data = data.replace(ctrl=jnp.asarray(ctrl, dtype))
+    data = mjx.forward(mjx_model, data)
+    return SimState(data=data, taxels=read_taxels(mjx_model, data))
+
+
+def control_step(
+    mjx_model: mjx.Model,
+    sim_state: SimState,
+    ctrl: jax.Array,
+    substeps: int,
+    *,
+    pre_substep: Optional[Callable[[mjx.Model, mjx.Data], mjx.Data]] = None,
+) -> SimState:
+    """One control step: ctrl [nu] clipped to the actuator ranges and held for
+    ``substeps`` ``mjx.step`` calls, then the taxels once. ``pre_substep(model, data) ->
+    data`` runs before every physics step (e.g. ``hold_servo``)."""
+    lo, hi = mjx_model.actuator_ctrlrange[:, 0], mjx_model.actuator_ctrlrange[:, 1]
+    data = sim_state.data.replace(ctrl=jnp.clip(ctrl, lo, hi))
+
+    def body(_, d):
+        if pre_substep is not None:
+            d = pre_substep(mjx_model, d)
+        return mjx.step(mjx_model, d)
+
+    data = jax.lax.fori_loop(0, substeps, body, data)
+    return SimState(data=data, taxels=read_taxels(mjx_model, data))
+
+
+def hold_servo(
+    mj_model: mujoco.MjModel,
+    held: Sequence[bool],
+    target: Sequence[float],
+    *,
+    kp: float = 5.0,
+    kd: float = 0.05,
+    max_torque: float = 0.05,
+) -> Callable[[mjx.Model, mjx.Data], mjx.Data]:
+    """A ``pre_substep`` that overrides the held actuators (bool [16], actuator order) with
+    tau = clip(kp (target - q) - kd qdot, +-max_torque) every physics step: the thesis held
+    its unused joints with a 0.05 N m position servo (its velocity motor, approximated)."""
+    qidx, vidx = hand_qpos_index(mj_model), hand_dof_index(mj_model)
+    held = np.asarray(held, bool)
+    target = np.asarray(target, float)
+
+    def pre(mjx_model, data):
+        q, qd = data.qpos[qidx], data.qvel[vidx]
+        tau = jnp.clip(kp * (target - q) - kd * qd, -max_torque, max_torque)
+        return data.replace(ctrl=jnp.where(held, tau.astype(data.ctrl.dtype), data.ctrl))
+
+    return pre
+
+
+# --------------------------------------------------------------------------- defaults
+def hand_state_fn(mj_model: mujoco.MjModel) -> Callable[[Any, SimState], jax.Array]:
+    """state(params, s) -> [q(16), qdot(16)] of the hand joints in actuator order."""
+    qidx, vidx = hand_qpos_index(mj_model), hand_dof_index(mj_model)
+
+    def state(params, s):
+        return jnp.concatenate([s.data.qpos[qidx], s.data.qvel[vidx]])
+
+    return state
+
+
+def hand_observe_fn(mj_model: mujoco.MjModel) -> Callable[[Any, SimState], jax.Array]:
+    """observe(params, s) -> [q(16), qdot(16), taxels(92)] (the thesis's 124-D input)."""
+    state = hand_state_fn(mj_model)
+
+    def observe(params, s):
+        return jnp.concatenate([state(params, s), s.taxels])
+
+    return observe
+
+
+def hand_reset_fn(mj_model: mujoco.MjModel) -> Callable[[mjx.Model, jax.Array], SimState]:
+    """reset(params, condition) with condition = hand joint angles [16] (actuator order):
+    the model's qpos0 elsewhere, zero velocity (the finger-positioning task's reset)."""
+    qidx = hand_qpos_index(mj_model)
+    qpos0 = np.array(mj_model.qpos0)
+
+    def reset(params, condition):
+        qpos = jnp.asarray(qpos0, condition.dtype).at[qidx].set(condition)
+        return set_joint_state(params, qpos)
+
+    return reset
+
+
+def make_environment(
+    mj_model: mujoco.MjModel,
+    mjx_model: mjx.Model,
+    *,
+    reset: Callable[[Any, jax.Array], SimState],
+    state: Optional[Callable[[Any, SimState], jax.Array]] = None,
+    observe: Optional[Callable[[Any, SimState], jax.Array]] = None,
+    substeps: int = 10,
+    action_to_ctrl: Optional[Callable[[Any, SimState, jax.Array], jax.Array]] = None,
+    dU: Optional[int] = None,
+    pre_substep: Optional[Callable[[mjx.Model, mjx.Data], mjx.Data]] = None,
+) -> Environment:
+    """An Environment whose params are ``mjx_model``.
+
+    reset(params, condition) -> SimState (tasks; ``hand_reset_fn`` for joint angles);
+    state / observe default to ``hand_state_fn`` / ``hand_observe_fn``.
+    action_to_ctrl(params, s, u [dU]) -> ctrl [nu] maps a task's action to all motors
+    (default: u is ctrl, dU = nu); give dU with it. clip_action clips every action entry
+    to +-the model's torque limit; step applies ``control_step`` with ``substeps``.
+    """
+    state = state or hand_state_fn(mj_model)
+    observe = observe or hand_observe_fn(mj_model)
+    if action_to_ctrl is None:
+        dU = mj_model.nu
+        limit = np.asarray(mj_model.actuator_ctrlrange[:, 1], np.float32)
+    else:
+        if dU is None:
+            raise ValueError("make_environment: give dU with action_to_ctrl")
+        limit = np.float32(torque_limit(mj_model))
+
+    def clip_action(u):
+        return jnp.clip(u, -limit, limit)
+
+    def step(params, s, u):
+        ctrl = u if action_to_ctrl is None else action_to_ctrl(params, s, u)
+        return control_step(params, s, ctrl, substeps, pre_substep=pre_substep)
+
+    example = jax.eval_shape(
+        lambda m: SimState(data=mjx.make_data(m), taxels=jnp.zeros((len(_tips(m)) * tactile.TAXELS_PER_TIP,))),
+        mjx_model,
+    )
+    dX = int(jax.eval_shape(state, mjx_model, example).shape[0])
+    dO = int(jax.eval_shape(observe, mjx_model, example).shape[0])
+    return Environment(params=mjx_model, reset=reset, step=step, state=state, observe=observe,
+                       clip_action=clip_action, dX=dX, dU=int(dU), dO=dO)
