@@ -23,7 +23,7 @@ import numpy as np
 
 from gpsjax import checkpoint
 from gpsjax.config import GPSConfig
-from gpsjax.gps import GPSProblem, GPSState, evaluate, gps_iteration, init_gps_state
+from gpsjax.gps import GPSProblem, GPSState, evaluate, gps_iteration, init_gps_state, place_state
 
 TASK_NAMES = ("finger", "cylinder", "cuboid", "pointmass")
 RUN_RECORD = "run.json"
@@ -118,7 +118,8 @@ def prepare_directory(run: Run, resume: bool) -> int:
             raise RunError(f"{directory} has no checkpoint to resume from")
         if step > run.iterations:
             raise RunError(f"{directory} already ran {step} iterations, more than --iterations {run.iterations}")
-        _, run.state = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, step)
+        _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, step)
+        run.state = place_state(restored)
         _truncate_metrics(os.path.join(directory, METRICS), step)
         checkpoint.write_sidecar(os.path.join(directory, RUN_RECORD), {**saved, "iterations": run.iterations})
         return step
@@ -249,5 +250,6 @@ def load_run(directory: str) -> Run:
     overrides = config.to_dict()
     overrides["iterations"] = record.get("iterations", 1)
     run = build_run(directory, task.name, seed, overrides, int(record.get("test_conditions", 1)))
-    _, run.state = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state)
+    _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state)
+    run.state = place_state(restored)
     return run

@@ -117,7 +117,7 @@ def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
     # Traced hyperparameters become float32 arrays now, so the first call and every later
     # one (whose config comes back from jit as arrays) share one compiled program.
     config = jax.tree.map(lambda value: jnp.asarray(value, jnp.float32), config)
-    return GPSState(
+    return place_state(GPSState(
         config=config,
         iteration=jnp.zeros((), jnp.int32),
         controllers=controllers,
@@ -130,7 +130,16 @@ def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
         policy_prior=policy_prior,
         previous=PreviousIteration(controllers=controllers, dynamics=zero_dynamics, cost=zero_cost,
                                    available=jnp.zeros((), bool)),
-    )
+    ))
+
+
+def place_state(state: GPSState) -> GPSState:
+    """Commits every array of the state to the default device.
+
+    jit outputs are committed arrays; a freshly built or restored state is not. jit keys
+    its cache on that difference, so without this the second iteration would compile the
+    whole program again."""
+    return jax.device_put(state, jax.devices()[0])
 
 
 # --- phases ------------------------------------------------------------------------

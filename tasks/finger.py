@@ -1,0 +1,83 @@
+"""Finger positioning (thesis 4.2): reach and hold a hand configuration under gravity.
+
+Allegro hand, torque control on all 16 joints, no object, tactile off. State and policy
+input are the 16 joint angles and 16 velocities (32). Cost per step, as the thesis code
+(which halves both terms of the thesis' ||u||^2 + ||q - q*||^2; same optimum):
+    l(x, u) = 1/2 ||u||^2 + 1/2 ||q - q*||^2.
+Target and initial-state distribution from the thesis code (facts sheet §4): q* = (0,
+0.25, 0.25, 0.25) for every finger in (twist, proximal, middle, distal) order; initial
+angles ~ N(q*, 0.05 I) (the code's "sigma" is a variance). Two departures, both because
+our simulator enforces joint limits: the thumb's proximal target 0.25 lies 0.013 rad below
+its 0.263 limit and is clipped to the limit, and initial angles are clipped 0.01 rad inside
+the ranges (a start beyond a limit would begin with a large constraint impulse).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax.numpy as jnp
+import numpy as np
+
+from gpsjax import sim
+from tasks.base import Task
+
+TORQUE_LIMIT = sim.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
+INITIAL_VARIANCE = 0.05
+LIMIT_MARGIN = 0.01
+
+
+@functools.lru_cache(maxsize=None)
+def _model():
+    return sim.load_model(sim.scene_path("finger"), torque_limit=TORQUE_LIMIT)
+
+
+def joint_ranges() -> np.ndarray:
+    """[16, 2] hand joint ranges in actuator order."""
+    mj_model, _ = _model()
+    return np.array([mj_model.joint(name).range for name in sim.HAND_JOINTS])
+
+
+def target() -> np.ndarray:
+    ranges = joint_ranges()
+    return np.clip(np.tile([0.0, 0.25, 0.25, 0.25], 4), ranges[:, 0], ranges[:, 1]).astype(np.float32)
+
+
+
+def make_env():
+    mj_model, mjx_model = _model()
+    state = sim.hand_state_fn(mj_model)
+    return sim.make_environment(mj_model, mjx_model, reset=sim.hand_reset_fn(mj_model), state=state,
+                                observe=state, substeps=10)
+
+
+def cost(x, u):
+    q_target = jnp.asarray(target())
+    return 0.5 * jnp.sum(u ** 2) + 0.5 * jnp.sum((x[:16] - q_target) ** 2)
+
+
+def sample_conditions(rng: np.random.Generator, n: int) -> np.ndarray:
+    ranges = joint_ranges()
+    angles = target() + np.sqrt(INITIAL_VARIANCE) * rng.standard_normal((n, 16))
+    return np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN).astype(np.float32)
+
+
+def metrics(X: np.ndarray, U: np.ndarray) -> dict:
+    """Mean absolute joint error at the final step, in degrees (thesis Fig. 11)."""
+    error = np.abs(X[:, -1, :16] - target())
+    return {"final_joint_error_deg": np.degrees(error.mean(axis=-1)),
+            "final_max_joint_error_deg": np.degrees(error.max(axis=-1))}
+
+
+TASK = Task(
+    name="finger",
+    description="finger positioning under gravity (thesis 4.2)",
+    make_env=make_env,
+    cost=cost,
+    sample_conditions=sample_conditions,
+    metrics=metrics,
+    headline="final_joint_error_deg",
+    defaults=dict(iterations=30, T=100, conditions=4, samples=30, algorithm="badmm",
+                  dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150),
+    render_scene="finger",
+)
