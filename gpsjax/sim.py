@@ -42,6 +42,10 @@ HARDWARE_TORQUE_LIMIT = 0.7  # N m, SimLab spec
 THESIS_TORQUE_LIMIT = 0.1  # N m, what the thesis code allowed (upper side only, a bug)
 DEFAULT_ARMATURE = 0.001  # kg m^2, see docs/model.md
 DEFAULT_DAMPING = 0.015  # N m s / rad (Drake)
+# Per-joint armature (actuator order) equal to the rotational inertia the thesis URDF put on
+# the links each joint moves (0.001 kg m^2 per link, tip included): its joint-space
+# diagonal without the coupling terms. For reproducing the thesis's sluggish dynamics.
+THESIS_ARMATURE = np.array([0.004, 0.005, 0.003, 0.002] + [0.005, 0.004, 0.003, 0.002] * 3)
 
 _SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
 _CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
@@ -79,8 +83,8 @@ def load_model(
     timestep, iterations, ls_iterations, solver ('newton'|'cg'), cone ('pyramidal'|
         'elliptic'), eulerdamp, integrator ('euler'|'implicitfast'): MjOption overrides;
         None keeps the file's value (docs/model.md explains the defaults).
-    max_contact_points: MJX-only cap on contact slots per condim group (keeps the
-        closest ones); None keeps the file's (no cap).
+    max_contact_points: MJX-only cap on contact slots (keeps the closest; MuJoCo C
+        ignores it); None keeps the file's (the scenes use 16, 16, 24).
     Raises ValueError (one line) for a missing or malformed file or a bad parameter.
     """
     path = pathlib.Path(xml_path)

@@ -6,6 +6,11 @@
           gravity="0 0 -9.81">
     <flag eulerdamp="disable"/>
   </option>
+  <custom>
+    <!-- MJX only: constraint rows for the 24 closest of all candidate contacts
+         (MuJoCo C ignores it; identical physics while at most that many touch at once). -->
+    <numeric name="max_contact_points" data="24"/>
+  </custom>
   <default>
     <default class="allegro">
       <joint type="hinge" damping="0.015" armature="0.001"/>

@@ -6,6 +6,11 @@
           gravity="0 0 0.0">
     <flag eulerdamp="disable"/>
   </option>
+  <custom>
+    <!-- MJX only: constraint rows for the 16 closest of all candidate contacts
+         (MuJoCo C ignores it; identical physics while at most that many touch at once). -->
+    <numeric name="max_contact_points" data="16"/>
+  </custom>
   <default>
     <default class="allegro">
       <joint type="hinge" damping="0.015" armature="0.001"/>

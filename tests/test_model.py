@@ -59,6 +59,19 @@ def test_masses_and_inertia():
     assert m.body_inertia[links].max() < 5e-5
     np.testing.assert_allclose(m.dof_armature, sim.DEFAULT_ARMATURE)
     np.testing.assert_allclose(m.dof_damping, sim.DEFAULT_DAMPING)
+    # THESIS_ARMATURE = 0.001 kg m^2 per (URDF) link a joint moves
+    for i, name in enumerate(sim.HAND_JOINTS):
+        body = m.jnt_bodyid[m.joint(name).id]
+        moved = sum(1 for b in range(m.nbody) if _is_descendant(m, b, body))
+        assert sim.THESIS_ARMATURE[i] == pytest.approx(0.001 * moved), name
+
+
+def _is_descendant(m, b, root):
+    while b > 0:
+        if b == root:
+            return True
+        b = m.body_parentid[b]
+    return False
 
 
 def test_fingertips_at_zero_match_thesis_fk():
@@ -191,7 +204,11 @@ def test_hand_rests_stably_in_mujoco_c():
     assert ((d.qpos >= lo - 0.02) & (d.qpos <= hi + 0.02)).all()
 
 
-def test_all_scenes_put_model():
-    for name in SCENE_NAMES:
-        mj_model, mjx_model = sf.scene(name) if name != "hand" else sim.load_model(sim.scene_path(name))
+def test_all_scenes_put_model_with_contact_cap():
+    from mujoco import mjx
+
+    for name, cap in zip(SCENE_NAMES, (16, 16, 16, 24)):
+        mj_model, mjx_model = sim.load_model(sim.scene_path(name))
         assert mjx_model.nq == mj_model.nq
+        assert mj_model.numeric("max_contact_points").data[0] == cap
+        assert mjx.make_data(mjx_model)._impl.ncon == cap < mj_model.npair
