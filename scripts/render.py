@@ -1,0 +1,411 @@
+#!/usr/bin/env python
+"""Render a trained run's global policy to a video: python scripts/render.py RUN_DIR
+
+Rolls the saved global policy out (mean action, no noise) on --conditions fresh unseen
+conditions, records the MJX state at every control step, and renders it offscreen with
+MuJoCo on the task's scene: one clip per condition, concatenated, T + 1 frames each (the
+initial state, then the state after every action). Writes RUN_DIR/policy.mp4 when
+imageio-ffmpeg is installed, else RUN_DIR/policy.gif (imageio + pillow); an existing file
+is never replaced unless --overwrite. Playback defaults to real time, capped at 50 frames
+per second (the finger task's 10 ms control steps then play at half speed).
+
+Offscreen OpenGL: MUJOCO_GL from the environment if set, else EGL, then OSMesa.
+Bad input exits 2 with one line; a missing library or OpenGL backend exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from scripts.cli import OneLineParser, non_negative_int, positive_float, positive_int  # noqa: E402
+
+GL_CANDIDATES = ("egl", "osmesa")
+GL_HINT = ("install an offscreen OpenGL library: EGL (apt-get install libegl1, with a GPU driver or Mesa) "
+           "or OSMesa (apt-get install libosmesa6), or set MUJOCO_GL to a backend that works here")
+MAX_DEFAULT_FPS = 50.0  # GIF delays are in 10 ms units and viewers clamp very short ones
+VIDEO_SUFFIXES = (".mp4", ".gif")
+_PROBE = ("import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+          "r = mujoco.Renderer(m, 16, 16); r.render(); r.close()")
+
+
+class EnvironmentProblem(RuntimeError):
+    """Something missing from this machine (a library, an OpenGL backend): exit status 1."""
+
+
+# --------------------------------------------------------------------------- OpenGL
+def _backend_env(backend: str) -> dict:
+    env = dict(os.environ, MUJOCO_GL=backend)
+    if backend in ("egl", "osmesa"):
+        env["PYOPENGL_PLATFORM"] = backend  # what mujoco.egl / mujoco.osmesa would set
+    return env
+
+
+def _probe(backend: str) -> str | None:
+    """None if MuJoCo can render offscreen with ``backend`` (tried in a child process, so a
+    failing backend cannot leave this one half initialised), else the last error line."""
+    try:
+        result = subprocess.run([sys.executable, "-c", _PROBE], env=_backend_env(backend),
+                                capture_output=True, text=True, timeout=120)
+    except (OSError, subprocess.TimeoutExpired) as error:
+        return str(error)
+    if result.returncode == 0:
+        return None
+    lines = [line.strip() for line in (result.stderr or "").splitlines() if line.strip()]
+    return lines[-1] if lines else f"exit status {result.returncode}"
+
+
+_selected: str | None = None
+
+
+def select_gl_backend() -> str:
+    """Picks the offscreen backend (MUJOCO_GL if set, else the first of egl, osmesa that
+    works), exports MUJOCO_GL / PYOPENGL_PLATFORM for it and, if MuJoCo is already
+    imported with another one, switches its GL context class. Raises EnvironmentProblem.
+
+    Call it before ``import mujoco`` where MUJOCO_GL is set: MuJoCo's import itself fails
+    on an unknown or broken MUJOCO_GL."""
+    global _selected
+    if _selected is not None:
+        return _selected
+    requested = os.environ.get("MUJOCO_GL", "").strip().lower()
+    candidates = (requested,) if requested else GL_CANDIDATES
+    failures = []
+    for backend in candidates:
+        reason = _probe(backend)
+        if reason is None:
+            break
+        failures.append(f"{backend}: {reason[:160]}")
+    else:
+        if requested:
+            raise EnvironmentProblem(f"MUJOCO_GL={requested} does not work here ({failures[0].split(': ', 1)[1]}); "
+                                     f"{GL_HINT}")
+        raise EnvironmentProblem(f"no offscreen OpenGL backend works ({'; '.join(failures)}); {GL_HINT}")
+    if not requested:
+        os.environ.update({k: v for k, v in _backend_env(backend).items() if k in ("MUJOCO_GL", "PYOPENGL_PLATFORM")})
+    if "mujoco" in sys.modules:  # imported earlier (e.g. by a test): it chose its context then
+        from mujoco.rendering.classic import gl_context
+
+        if getattr(gl_context, "_MUJOCO_GL", backend) != backend and backend in GL_CANDIDATES:
+            import importlib
+
+            os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+            gl_context.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
+            gl_context._MUJOCO_GL = backend
+    _selected = backend
+    return backend
+
+
+# --------------------------------------------------------------------------- writers
+def mp4_available() -> bool:
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class VideoWriter:
+    """Appends uint8 frames [H, W, 3] to an .mp4 (imageio-ffmpeg) or .gif (pillow) file.
+
+    Writes to a temporary file beside ``path`` and moves it into place on ``close``, so an
+    interrupted render never leaves a truncated video under the final name."""
+
+    def __init__(self, path: str, fps: float, overwrite: bool = False):
+        self.path, self.fps, self.overwrite = path, float(fps), overwrite
+        self.suffix = os.path.splitext(path)[1].lower()
+        directory, name = os.path.split(os.path.abspath(path))
+        self.temporary = os.path.join(directory, f".{name}.{os.getpid()}.partial{self.suffix}")
+        self.frames = 0
+        if self.suffix == ".mp4":
+            if not mp4_available():
+                raise EnvironmentProblem("writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
+                                         "or write a .gif")
+            import imageio.v2 as imageio
+
+            self._writer = imageio.get_writer(self.temporary, format="FFMPEG", mode="I", fps=self.fps,
+                                              codec="libx264", quality=7, pixelformat="yuv420p")
+        elif self.suffix == ".gif":
+            try:
+                import imageio.v3 as iio
+                import PIL  # noqa: F401
+            except ImportError as error:
+                raise EnvironmentProblem(f"writing .gif needs imageio and pillow (pip install imageio pillow): "
+                                         f"{error}") from None
+            self._writer = iio.imopen(self.temporary, "w", plugin="pillow", extension=".gif")
+        else:
+            raise ValueError(f"unsupported video type {self.suffix!r}; use .mp4 or .gif")
+
+    def append(self, frame) -> None:
+        if self.suffix == ".mp4":
+            self._writer.append_data(frame)
+        else:
+            # GIF delays are whole 10 ms units; loop=0 repeats forever.
+            self._writer.write(frame, is_batch=False, duration=1000.0 / self.fps, loop=0)
+        self.frames += 1
+
+    def close(self) -> str:
+        self._writer.close()
+        if not self.overwrite and os.path.exists(self.path):
+            os.remove(self.temporary)
+            raise FileExistsError(f"{self.path} appeared while rendering; not overwritten (pass --overwrite)")
+        os.replace(self.temporary, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        try:
+            self._writer.close()
+        except Exception:  # noqa: BLE001 - best effort cleanup of a failed write
+            pass
+        if os.path.exists(self.temporary):
+            os.remove(self.temporary)
+
+
+# --------------------------------------------------------------------------- host render
+def camera_id(mj_model, name: str | None) -> int:
+    """-1 (MuJoCo's default free camera) for None, else the id of the named camera."""
+    if name is None:
+        return -1
+    import mujoco
+
+    cid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+    if cid < 0:
+        names = [mj_model.camera(i).name for i in range(mj_model.ncam)]
+        choice = f"choose one of {', '.join(names)}" if names else "the scene has none; leave --camera out"
+        raise ValueError(f"no camera named {name!r} in the scene; {choice}")
+    return cid
+
+
+def render_frames(mj_model, qpos, mocap_pos=None, mocap_quat=None, *, width: int = 640, height: int = 480,
+                  camera: str | None = None, progress: bool = True, description: str = "rendering"):
+    """Yields uint8 frames [height, width, 3], one per row of qpos [F, nq] (with mocap_pos
+    [F, nmocap, 3] and mocap_quat [F, nmocap, 4] for models with mocap bodies): sets MjData,
+    runs mj_forward and renders. The offscreen GL backend must be chosen (select_gl_backend)."""
+    import mujoco
+    import numpy as np
+    from tqdm import tqdm
+
+    qpos = np.asarray(qpos, np.float64)
+    if qpos.ndim != 2 or qpos.shape[1] != mj_model.nq:
+        raise ValueError(f"qpos must be [frames, {mj_model.nq}], got {list(qpos.shape)}")
+    cid = camera_id(mj_model, camera)
+    # The offscreen framebuffer is sized from the model's visual settings at context creation.
+    mj_model.vis.global_.offwidth = max(int(mj_model.vis.global_.offwidth), width)
+    mj_model.vis.global_.offheight = max(int(mj_model.vis.global_.offheight), height)
+    # The scenes' dark grey links on the black background are hard to see: a brighter headlight.
+    mj_model.vis.headlight.ambient[:] = np.maximum(mj_model.vis.headlight.ambient, 0.35)
+    mj_model.vis.headlight.diffuse[:] = np.maximum(mj_model.vis.headlight.diffuse, 0.7)
+    data = mujoco.MjData(mj_model)
+    try:
+        renderer = mujoco.Renderer(mj_model, height, width)
+    except Exception as error:  # the GL backend's own exception types vary
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise EnvironmentProblem(f"cannot open an offscreen OpenGL context "
+                                 f"(MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}): {first}; {GL_HINT}") from None
+    try:
+        for f in tqdm(range(qpos.shape[0]), desc=description, unit="frame", disable=not progress,
+                      dynamic_ncols=True, file=sys.stderr):
+            data.qpos[:] = qpos[f]
+            if mj_model.nmocap and mocap_pos is not None:
+                data.mocap_pos[:] = np.asarray(mocap_pos[f]).reshape(mj_model.nmocap, 3)
+            if mj_model.nmocap and mocap_quat is not None:
+                data.mocap_quat[:] = np.asarray(mocap_quat[f]).reshape(mj_model.nmocap, 4)
+            mujoco.mj_forward(mj_model, data)
+            renderer.update_scene(data, camera=cid)
+            yield renderer.render()
+    finally:
+        renderer.close()
+
+
+def write_video(path: str, frames, fps: float, overwrite: bool = False) -> int:
+    """Writes an iterable of frames to path (.mp4 or .gif); returns the frame count."""
+    writer = VideoWriter(path, fps, overwrite)
+    try:
+        for frame in frames:
+            writer.append(frame)
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close()
+    return writer.frames
+
+
+# --------------------------------------------------------------------------- rollout
+def record_policy(env, network, policy, conditions, T: int):
+    """Mean-action rollouts of the global policy on conditions [K, dC], as gpsjax.rollout
+    does them, keeping the simulator state: a dict of arrays with leading axes [K, T + 1]
+    (qpos, mocap_pos, mocap_quat, time: the initial state, then after each action) and
+    [K, T] (X, U: state and applied action before each step, for the task's metrics)."""
+    import jax
+    import jax.numpy as jnp
+
+    def snapshot(sim_state):
+        data = sim_state.data
+        return {"qpos": data.qpos, "mocap_pos": data.mocap_pos, "mocap_quat": data.mocap_quat,
+                "time": data.time}
+
+    def one(env, policy, condition):
+        def control_step(sim_state, _):
+            x = env.state(env.params, sim_state)
+            o = env.observe(env.params, sim_state)
+            u = env.clip_action(network.mean(policy, o))
+            nxt = env.step(env.params, sim_state, u)
+            return nxt, (snapshot(nxt), x, u)
+
+        initial = env.reset(env.params, condition)
+        _, (states, X, U) = jax.lax.scan(control_step, initial, None, length=T)
+        first = snapshot(initial)
+        states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, states)
+        return {**states, "X": X, "U": U}
+
+    recorder = jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
+    return jax.device_get(recorder(env, policy, jnp.asarray(conditions)))
+
+
+def _hold_non_finite(qpos, mocap_pos, mocap_quat):
+    """Repeats the last finite frame of each clip over its non-finite ones; returns the
+    first bad step per clip (None if it stayed finite)."""
+    import numpy as np
+
+    diverged = []
+    for k in range(qpos.shape[0]):
+        finite = (np.isfinite(qpos[k]).all(-1) & np.isfinite(mocap_pos[k]).all((-2, -1))
+                  & np.isfinite(mocap_quat[k]).all((-2, -1)))
+        bad = np.flatnonzero(~finite)
+        diverged.append(int(bad[0]) if bad.size else None)
+        if bad.size:
+            last = max(int(bad[0]) - 1, 0)
+            for array in (qpos, mocap_pos, mocap_quat):
+                array[k, bad[0]:] = array[k, last]
+    return diverged
+
+
+# --------------------------------------------------------------------------- main
+def _environment_fail(parser: OneLineParser, message: str):
+    print(f"{parser.prog}: error: {message}", file=sys.stderr)
+    sys.exit(1)
+
+
+def main(argv=None) -> int:
+    parser = OneLineParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir")
+    parser.add_argument("--conditions", type=positive_int, default=4, help="fresh unseen conditions (clips)")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the fresh conditions")
+    parser.add_argument("--output", help="video path, .mp4 or .gif (default RUN_DIR/policy.mp4, or .gif "
+                                         "without imageio-ffmpeg)")
+    parser.add_argument("--fps", type=positive_float, help="frames per second (default: real time, at most 50)")
+    parser.add_argument("--width", type=positive_int, default=640)
+    parser.add_argument("--height", type=positive_int, default=480)
+    parser.add_argument("--camera", help="a named camera of the scene (default: MuJoCo's free camera)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+
+    if not os.path.isdir(args.run_dir):
+        parser.fail(f"{args.run_dir} is not a run directory")
+    if args.width > 4096 or args.height > 4096:
+        parser.fail(f"--width and --height must be at most 4096, got {args.width}x{args.height}")
+    if args.output is None:
+        output = os.path.join(args.run_dir, "policy.mp4" if mp4_available() else "policy.gif")
+    else:
+        output = args.output
+        if os.path.splitext(output)[1].lower() not in VIDEO_SUFFIXES:
+            parser.fail(f"--output {output!r} must end in .mp4 or .gif")
+        if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
+            parser.fail(f"the directory of --output {output!r} does not exist")
+    if os.path.isdir(output):
+        parser.fail(f"{output} is a directory")
+    if os.path.exists(output) and not args.overwrite:
+        parser.fail(f"{output} already exists; pass --overwrite to replace it or choose another --output")
+    if os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
+        _environment_fail(parser, "writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
+                                  "or pass --output with a .gif name")
+
+    # MuJoCo's import fails outright on a bad MUJOCO_GL: check a requested backend first.
+    # Otherwise the probe waits until the task is known to have a scene.
+    if os.environ.get("MUJOCO_GL", "").strip() and "mujoco" not in sys.modules:
+        try:
+            select_gl_backend()
+        except EnvironmentProblem as error:
+            _environment_fail(parser, str(error))
+
+    from gpsjax import checkpoint, experiment  # heavy imports after the cheap checks
+
+    # The task first, from the record alone: a task without a scene fails before the
+    # (possibly slow) rebuild of its run.
+    try:
+        record = checkpoint.read_sidecar(os.path.join(args.run_dir, experiment.RUN_RECORD))
+        if not isinstance(record, dict):
+            raise experiment.RunError(f"run record in {args.run_dir} is malformed")
+        task = experiment.load_task(record.get("task"))
+    except (experiment.RunError, checkpoint.CheckpointError) as error:
+        parser.fail(str(error))
+    if task.render_scene is None:
+        parser.fail(f"task {task.name!r} has no MuJoCo scene to render (Task.render_scene is None)")
+
+    try:
+        backend = select_gl_backend()
+    except EnvironmentProblem as error:
+        _environment_fail(parser, str(error))
+
+    import numpy as np
+
+    from gpsjax import sim
+    from gpsjax.gps import policy_network
+
+    try:
+        mj_model, _ = sim.load_model(sim.scene_path(task.render_scene))
+        camera_id(mj_model, args.camera)
+    except ValueError as error:
+        parser.fail(str(error))
+    try:
+        run = experiment.load_run(args.run_dir)
+    except (experiment.RunError, checkpoint.CheckpointError, ValueError) as error:
+        parser.fail(str(error))
+
+    env, T = run.problem.env, int(run.config.T)
+    conditions = run.task.sample_conditions(np.random.default_rng([args.seed, 3]), args.conditions)
+    iteration = int(run.state.iteration)
+    print(f"{task.name} run {args.run_dir} after {iteration} iterations: rolling out the global policy "
+          f"(mean action) on {args.conditions} fresh unseen conditions (seed {args.seed}), T={T}", flush=True)
+    recorded = record_policy(env, policy_network(run.state.config, env), run.state.policy, conditions, T)
+    qpos = np.array(recorded["qpos"], np.float64)
+    mocap_pos = np.array(recorded["mocap_pos"], np.float64)
+    mocap_quat = np.array(recorded["mocap_quat"], np.float64)
+    if qpos.shape[-1] != mj_model.nq or mocap_pos.shape[-2] != mj_model.nmocap:
+        parser.fail(f"scene {task.render_scene!r} (nq={mj_model.nq}, nmocap={mj_model.nmocap}) does not match "
+                    f"the task's simulator (nq={qpos.shape[-1]}, nmocap={mocap_pos.shape[-2]})")
+    diverged = _hold_non_finite(qpos, mocap_pos, mocap_quat)
+
+    times = np.asarray(recorded["time"], np.float64)
+    dt = float(times[0, 1] - times[0, 0]) if T >= 1 else 0.0
+    real_fps = 1.0 / dt if dt > 0 else MAX_DEFAULT_FPS
+    fps = args.fps or min(real_fps, MAX_DEFAULT_FPS)
+    metrics = run.task.metrics(np.asarray(recorded["X"]), np.asarray(recorded["U"]))
+    for k in range(args.conditions):
+        numbers = " ".join(f"{name}={float(values[k]):.4g}" for name, values in metrics.items())
+        note = f" (non-finite from step {diverged[k]}: last finite frame held)" if diverged[k] is not None else ""
+        print(f"clip {k + 1}: {numbers}{note}", flush=True)
+
+    count = qpos.shape[0] * qpos.shape[1]
+    frames = render_frames(mj_model, qpos.reshape(count, mj_model.nq), mocap_pos.reshape(count, mj_model.nmocap, 3),
+                           mocap_quat.reshape(count, mj_model.nmocap, 4),
+                           width=args.width, height=args.height, camera=args.camera,
+                           progress=not args.no_progress)
+    try:
+        count = write_video(output, frames, fps, args.overwrite)
+    except EnvironmentProblem as error:
+        _environment_fail(parser, str(error))
+    except FileExistsError as error:
+        parser.fail(str(error))
+    print(f"wrote {output}: {args.conditions} clips x {T + 1} frames = {count} frames, {args.width}x{args.height}, "
+          f"{fps:g} fps ({fps / real_fps:.2g}x real time), OpenGL {backend}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
