@@ -46,7 +46,6 @@ class GPSConfig:
     min_step_mult: float = 0.01
     max_step_mult: float = 10.0
     init_var: float = 1e-4  # initial controller covariance (facts §5: 1e-4 I)
-    init_gain: float = 0.0  # PD-style initial gain on position error (0 = thesis start)
     dynamics_prior_strength: float = 100.0  # facts §5 (thesis code); cbfinn: 1
     policy_prior_strength: float = 1.0
     regularization: float = 1e-6

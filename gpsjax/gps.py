@@ -26,7 +26,7 @@ from gpsjax import gmm, lqr, policy as policy_lib, trajopt
 from gpsjax.config import GPSConfig
 from gpsjax.cost import CostFn, quadratic_expansion, trajectory_costs
 from gpsjax.env import Environment
-from gpsjax.rollout import exploration_noise, rollout_controllers, rollout_policy
+from gpsjax.rollout import exploration_noise, rollout, rollout_controllers
 from gpsjax.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost, Samples
 
 
@@ -373,22 +373,34 @@ def _evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     """Noise-free rollouts with the mean action (thesis 5): local controllers and global
     policy on the training conditions, global policy on ``test_conditions`` [P, dC].
 
+    All N + N + P rollouts run as one batch (a rollout's wall time on a GPU hardly
+    depends on the batch size, so three separate calls would cost three times as much).
     Returns a dict of Samples (each with M = 1) and their total costs [N or P]."""
     env = problem.env
     network = policy_network(state.config, env)
     N, T, dU = state.config.conditions, state.config.T, env.dU
-    zeros = lambda n: jnp.zeros((n, 1, T, dU))
-    policy_mean = lambda o: network.mean(state.policy, o)
-    local = rollout_controllers(env, problem.conditions, state.controllers, zeros(N))
-    policy_train = rollout_policy(env, problem.conditions, policy_mean, zeros(N))
-    policy_test = rollout_policy(env, test_conditions, policy_mean, zeros(test_conditions.shape[0]))
-    total_cost = lambda s: jnp.where(s.valid[:, 0], trajectory_costs(problem.cost_fn, s.X, s.U).sum(-1)[:, 0],
-                                     jnp.inf)
-    return {
-        "local": local, "policy_train": policy_train, "policy_test": policy_test,
-        "local_cost": total_cost(local), "policy_train_cost": total_cost(policy_train),
-        "policy_test_cost": total_cost(policy_test),
-    }
+    P = test_conditions.shape[0]
+    conditions = jnp.concatenate([problem.conditions, problem.conditions, test_conditions.astype(problem.conditions.dtype)])
+    # Per-rollout arguments: the condition's local controller for the first N rows; the
+    # policy rows carry a zero controller that is never used.
+    zero_controller = jax.tree.map(lambda a: jnp.zeros((N + P,) + a.shape[1:], a.dtype), state.controllers)
+    controllers = jax.tree.map(lambda a, z: jnp.concatenate([a, z]), state.controllers, zero_controller)
+    use_policy = jnp.arange(2 * N + P) >= N
+
+    def act(args, t, x, o, eps):
+        controller, policy_row = args
+        del eps
+        return jnp.where(policy_row, network.mean(state.policy, o), controller.K[t] @ x + controller.k[t])
+
+    samples = rollout(env, conditions, act, jnp.zeros((2 * N + P, 1, T, dU)), (controllers, use_policy))
+    costs = jnp.where(samples.valid[:, 0], trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)[:, 0],
+                      jnp.inf)
+    parts = {"local": slice(0, N), "policy_train": slice(N, 2 * N), "policy_test": slice(2 * N, 2 * N + P)}
+    result = {}
+    for name, rows in parts.items():
+        result[name] = jax.tree.map(lambda a: a[rows], samples)
+        result[f"{name}_cost"] = costs[rows]
+    return result
 
 
 evaluate = jax.jit(_evaluate)

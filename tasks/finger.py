@@ -24,6 +24,12 @@ from tasks.base import Task
 
 TORQUE_LIMIT = sim.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 INITIAL_VARIANCE = 0.05
+# PD start for the local controllers (u = KP (q* - q) - KD qdot): keeps the first samples
+# near the target instead of letting gravity throw every finger into its joint limits,
+# where a linear-Gaussian dynamics fit is poor. GPS then learns the gravity compensation.
+# The thesis started from zero torque; see docs/results.md for both.
+KP = 1.0  # N m / rad: 0.2 rad error -> 0.2 N m, inside the 0.7 N m limit
+KD = 0.05  # N m s / rad: damping ratio ~0.6 with ~0.002 kg m^2 reflected inertia
 LIMIT_MARGIN = 0.01
 
 
@@ -49,6 +55,15 @@ def make_env():
     state = sim.hand_state_fn(mj_model)
     return sim.make_environment(mj_model, mjx_model, reset=sim.hand_reset_fn(mj_model), state=state,
                                 observe=state, substeps=10)
+
+
+def pd_controllers(config, env, conditions):
+    """PD local controllers toward the target for every condition (K: [N, T, 16, 32])."""
+    from gpsjax.gps import init_controllers
+
+    K = np.concatenate([-KP * np.eye(16), -KD * np.eye(16)], axis=1)
+    k = KP * target()
+    return init_controllers(config, env.dX, env.dU, jnp.asarray(K, jnp.float32), jnp.asarray(k, jnp.float32))
 
 
 def cost(x, u):
@@ -79,5 +94,6 @@ TASK = Task(
     headline="final_joint_error_deg",
     defaults=dict(iterations=30, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150),
+    initial_controllers=pd_controllers,
     render_scene="finger",
 )
