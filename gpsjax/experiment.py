@@ -42,6 +42,32 @@ def load_task(name: str):
     return importlib.import_module(f"tasks.{name}").TASK
 
 
+def parse_overrides(assignments: list[str]) -> dict:
+    """["init_var=1e-3", "policy_hidden=64,64"] -> {field: value}, typed by GPSConfig's
+    defaults; an unknown field or a value of the wrong kind is a RunError."""
+    defaults = {f.name: f.default for f in dataclasses.fields(GPSConfig)}
+    defaults["iterations"] = 1
+    values = {}
+    for assignment in assignments:
+        name, sep, text = assignment.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in defaults:
+            raise RunError(f"--set expects FIELD=VALUE with a GPSConfig field, got {assignment!r}")
+        kind = type(defaults[name])
+        try:
+            if kind is tuple:
+                values[name] = tuple(int(v) for v in text.split(",") if v.strip())
+            elif kind is bool:
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                values[name] = text.lower() in ("true", "1")
+            else:
+                values[name] = kind(text)
+        except ValueError:
+            raise RunError(f"--set {name}: {text!r} is not a valid {kind.__name__}") from None
+    return values
+
+
 def make_config(task, overrides: dict) -> tuple[GPSConfig, int]:
     """The task's thesis defaults with ``overrides`` (None values ignored) -> (config, iterations)."""
     values = dict(task.defaults)

@@ -30,6 +30,8 @@ def main(argv=None) -> int:
                         help="unseen conditions the policy is evaluated on every iteration")
     parser.add_argument("--policy-steps", type=positive_int, help="Adam steps per policy update")
     parser.add_argument("--kl-step", type=positive_float, help="KL step epsilon per time step")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override any GPSConfig field, e.g. --set init_var=1e-3 (repeatable)")
     parser.add_argument("--output", help="run directory (default runs/<task>-seed<seed>)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --output")
     parser.add_argument("--no-progress", action="store_true", help="print one line per iteration instead")
@@ -43,6 +45,7 @@ def main(argv=None) -> int:
                      algorithm=args.algorithm, T=args.horizon, policy_steps=args.policy_steps,
                      kl_step=args.kl_step)
     try:
+        overrides.update(experiment.parse_overrides(args.set))
         run = experiment.build_run(output, args.task, args.seed, overrides, args.test_conditions)
         start = experiment.prepare_directory(run, args.resume)
     except (experiment.RunError, CheckpointError, ValueError) as error:
