@@ -68,6 +68,17 @@ def parse_overrides(assignments: list[str]) -> dict:
     return values
 
 
+_ENVIRONMENTS: dict = {}
+
+
+def environment(task):
+    """The task's Environment, built once per process: its functions are static parts of
+    the compiled program, so a rebuilt (equal but new) closure would compile it again."""
+    if task.name not in _ENVIRONMENTS:
+        _ENVIRONMENTS[task.name] = task.make_env()
+    return _ENVIRONMENTS[task.name]
+
+
 def make_config(task, overrides: dict) -> tuple[GPSConfig, int]:
     """The task's thesis defaults with ``overrides`` (None values ignored) -> (config, iterations)."""
     values = dict(task.defaults)
@@ -105,7 +116,7 @@ def build_run(directory: str, task_name: str, seed: int, overrides: dict, test_c
     config, iterations = make_config(task, overrides)
     if test_conditions < 1:
         raise RunError(f"test conditions must be positive, got {test_conditions}")
-    env = task.make_env()
+    env = environment(task)
     conditions = jnp.asarray(task.training_conditions(seed, config.conditions))
     tests = task.test_conditions(seed, test_conditions)
     problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost)

@@ -38,7 +38,7 @@ class Task:
     headline: str
     defaults: dict
     initial_controllers: Optional[Callable] = None
-    render_scene: Optional[str] = None  # MJCF path for offscreen rendering, if any
+    render_scene: Optional[str] = None  # scene name for sim.scene_path (rendering), if any
 
     def training_conditions(self, seed: int, n: int) -> np.ndarray:
         return self.sample_conditions(np.random.default_rng([seed, 0]), n)

@@ -1,0 +1,63 @@
+"""The finger-positioning task end to end on CPU with a tiny horizon: the files a run
+writes, resume equal to an uninterrupted run, cost falling, one compile for the lot."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from gpsjax import checkpoint, experiment
+from gpsjax.gps import evaluate, gps_iteration
+from scripts import train
+
+TINY = ["--horizon", "8", "--samples", "4", "--conditions", "2", "--test-conditions", "2",
+        "--set", "policy_hidden=16", "--set", "policy_steps=20", "--set", "policy_batch=16",
+        "--set", "dynamics_buffer=8", "--set", "policy_buffer=8", "--set", "dynamics_clusters=2",
+        "--set", "policy_clusters=2", "--set", "em_iterations=2", "--no-progress"]
+
+
+def _rows(directory):
+    rows = experiment.read_metrics(directory)
+    for row in rows:
+        row.pop("seconds")
+    return rows
+
+
+@pytest.fixture(scope="module")
+def finger_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("finger")
+    straight, resumed = str(root / "straight"), str(root / "resumed")
+    compiled = gps_iteration._cache_size(), evaluate._cache_size()
+    assert train.main(["--task", "finger", "--iterations", "4", "--output", straight, *TINY]) == 0
+    assert train.main(["--task", "finger", "--iterations", "2", "--output", resumed, *TINY]) == 0
+    assert train.main(["--task", "finger", "--iterations", "4", "--output", resumed, "--resume", *TINY]) == 0
+    new_programs = gps_iteration._cache_size() - compiled[0], evaluate._cache_size() - compiled[1]
+    return straight, resumed, new_programs
+
+
+def test_finger_run_writes_its_files_and_cost_falls(finger_runs):
+    straight, _, _ = finger_runs
+    assert sorted(os.listdir(straight)) == ["checkpoints", "learning_curve.png", "metrics.jsonl", "run.json"]
+    record = json.load(open(os.path.join(straight, "run.json")))
+    assert record["task"] == "finger" and record["config"]["T"] == 8
+    rows = _rows(straight)
+    assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
+    assert rows[-1]["local_cost"] < rows[0]["local_cost"]
+    assert all(r["invalid_samples"] == 0 and r["trajopt_fallbacks"] == 0 for r in rows)
+    assert all(np.isfinite(r["policy_test_final_joint_error_deg"]) for r in rows)
+    assert checkpoint.latest_step(os.path.join(straight, "checkpoints")) == 4
+
+
+def test_finger_resume_matches_uninterrupted_run(finger_runs):
+    straight, resumed, _ = finger_runs
+    a, b = _rows(straight), _rows(resumed)
+    assert len(a) == len(b) == 4
+    for row_a, row_b in zip(a, b):
+        for key in row_a:
+            np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-6, err_msg=key)
+
+
+def test_three_runs_and_a_resume_compile_each_program_once(finger_runs):
+    _, _, new_programs = finger_runs
+    assert new_programs == (1, 1)
