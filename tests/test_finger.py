@@ -7,21 +7,15 @@ import os
 import numpy as np
 import pytest
 
-from gpsjax import checkpoint, experiment
+from gpsjax import checkpoint
 from gpsjax.gps import evaluate, gps_iteration
+from runs import metric_rows
 from scripts import train
 
 TINY = ["--horizon", "8", "--samples", "4", "--conditions", "2", "--test-conditions", "2",
         "--set", "policy_hidden=16", "--set", "policy_steps=20", "--set", "policy_batch=16",
         "--set", "dynamics_buffer=8", "--set", "policy_buffer=8", "--set", "dynamics_clusters=2",
         "--set", "policy_clusters=2", "--set", "em_iterations=2", "--no-progress"]
-
-
-def _rows(directory):
-    rows = experiment.read_metrics(directory)
-    for row in rows:
-        row.pop("seconds")
-    return rows
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +35,7 @@ def test_finger_run_writes_its_files_and_cost_falls(finger_runs):
     assert sorted(os.listdir(straight)) == ["checkpoints", "learning_curve.png", "metrics.jsonl", "run.json"]
     record = json.load(open(os.path.join(straight, "run.json")))
     assert record["task"] == "finger" and record["config"]["T"] == 8
-    rows = _rows(straight)
+    rows = metric_rows(straight)
     assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
     assert rows[-1]["local_cost"] < rows[0]["local_cost"]
     assert all(r["invalid_samples"] == 0 and r["trajopt_fallbacks"] == 0 for r in rows)
@@ -51,7 +45,7 @@ def test_finger_run_writes_its_files_and_cost_falls(finger_runs):
 
 def test_finger_resume_matches_uninterrupted_run(finger_runs):
     straight, resumed, _ = finger_runs
-    a, b = _rows(straight), _rows(resumed)
+    a, b = metric_rows(straight), metric_rows(resumed)
     assert len(a) == len(b) == 4
     for row_a, row_b in zip(a, b):
         for key in row_a:

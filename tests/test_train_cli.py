@@ -10,20 +10,14 @@ import os
 import numpy as np
 import pytest
 
-from gpsjax import checkpoint, experiment
+from gpsjax import checkpoint
+from runs import metric_rows
 from scripts import evaluate as evaluate_script
 from scripts import train
 
 
 def _train(*args):
     return train.main(["--task", "pointmass", "--test-conditions", "8", "--no-progress", *args])
-
-
-def _rows(directory):
-    rows = experiment.read_metrics(directory)
-    for row in rows:
-        row.pop("seconds")
-    return rows
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +35,7 @@ def test_run_directory_holds_metrics_plot_config_and_checkpoints(runs):
     assert sorted(os.listdir(straight)) == ["checkpoints", "learning_curve.png", "metrics.jsonl", "run.json"]
     record = json.load(open(os.path.join(straight, "run.json")))
     assert record["task"] == "pointmass" and record["iterations"] == 4 and record["config"]["T"] == 40
-    rows = _rows(straight)
+    rows = metric_rows(straight)
     assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
     assert rows[-1]["local_cost"] < rows[0]["local_cost"]  # cost falls
     assert checkpoint.latest_step(os.path.join(straight, "checkpoints")) == 4
@@ -51,7 +45,7 @@ def test_run_directory_holds_metrics_plot_config_and_checkpoints(runs):
 
 def test_resume_reproduces_an_uninterrupted_run(runs):
     straight, resumed = runs
-    a, b = _rows(straight), _rows(resumed)
+    a, b = metric_rows(straight), metric_rows(resumed)
     assert len(a) == len(b) == 4
     for row_a, row_b in zip(a, b):
         for key in row_a:
