@@ -8,6 +8,7 @@ import os as _os
 # (seen here: gps_iteration hung on its 2nd-5th call, both XLAEigen workers parked in
 # lapack_strsm's ParallelBatchMap). The legacy CPU runtime runs thunks one after another
 # and does not wedge. The flag only concerns the CPU backend; a user's own setting wins.
+# XLA reads its flags when jax is first imported: import gpsjax before jax for this to apply.
 if "xla_cpu_use_thunk_runtime" not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_thunk_runtime=false").strip()
 
