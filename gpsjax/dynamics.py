@@ -17,6 +17,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from gpsjax import linalg
+
 from gpsjax.gmm import MixturePrior, mixture_prior_eval
 from gpsjax.types import LinearGaussianDynamics, NormalInverseWishart, symmetrize
 
@@ -100,8 +102,8 @@ def conditional_gaussian_fit(
     sig_zy = sigma[:dim_in, dim_in:]
     sig_yy = sigma[dim_in:, dim_in:]
     chol = jnp.linalg.cholesky(sig_zz)
-    half = jax.scipy.linalg.solve_triangular(chol, sig_zy, lower=True)  # L^-1 sigma_zy
-    F = jax.scipy.linalg.solve_triangular(chol.T, half, lower=False).T
+    half = linalg.solve_triangular(chol, sig_zy, lower=True)  # L^-1 sigma_zy
+    F = linalg.solve_triangular(chol.T, half, lower=False).T
     f = mu[dim_in:] - F @ mu[:dim_in]
     cov = symmetrize(sig_yy - half.T @ half)
 

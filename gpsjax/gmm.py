@@ -22,6 +22,8 @@ import math
 
 import jax
 import jax.numpy as jnp
+
+from gpsjax import linalg
 from flax import struct
 
 from gpsjax.types import GaussianMixture, NormalInverseWishart, symmetrize
@@ -86,7 +88,7 @@ def _component_log_densities(gmm: GaussianMixture, points: jax.Array) -> jax.Arr
     chol = jnp.where(ok[:, None, None], chol, _eye_like(d, points.dtype))
 
     def one(mean, lower):
-        sol = jax.scipy.linalg.solve_triangular(lower, (points - mean).T, lower=True)
+        sol = linalg.solve_triangular(lower, (points - mean).T, lower=True)
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(lower)))
         return -0.5 * (jnp.sum(sol**2, axis=0) + d * math.log(2 * math.pi)) - half_logdet
 

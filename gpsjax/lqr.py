@@ -15,6 +15,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from gpsjax import linalg
+
 from gpsjax.types import (
     LinearGaussianController,
     LinearGaussianDynamics,
@@ -148,7 +150,7 @@ def backward_pass(
         chol_f, Q_uu_f, failed = safe_cholesky(Q_uu[::-1, ::-1])
         Q_uu = Q_uu_f[::-1, ::-1]
         eye = jnp.eye(Q_uu.shape[-1], dtype=Q_uu.dtype)
-        inv_chol_f = jax.scipy.linalg.solve_triangular(chol_f, eye, lower=True)
+        inv_chol_f = linalg.solve_triangular(chol_f, eye, lower=True)
         chol_cov = inv_chol_f.T[::-1, ::-1]
         pol_cov = chol_cov @ chol_cov.T
         K = -pol_cov @ Q_ux

@@ -16,6 +16,8 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from gpsjax import linalg
 import optax
 from flax import struct
 
@@ -121,7 +123,7 @@ def set_covariance(state: PolicyState, cov: jax.Array) -> PolicyState:
     cov = symmetrize(cov)
     chol = jnp.linalg.cholesky(cov)
     eye = jnp.eye(cov.shape[-1], dtype=cov.dtype)
-    inv_cov = symmetrize(jax.scipy.linalg.cho_solve((chol, True), eye))
+    inv_cov = symmetrize(linalg.cho_solve(chol, eye))
     return state.replace(cov=cov, chol=chol, inv_cov=inv_cov)
 
 
@@ -366,7 +368,7 @@ def badmm_targets(
     if inv_cov is None:
         chol = jnp.linalg.cholesky(symmetrize(cov))
         eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
-        inv_cov = symmetrize(jax.scipy.linalg.cho_solve((chol, True), eye))
+        inv_cov = symmetrize(linalg.cho_solve(chol, eye))
     inv_nu = jnp.where(nu > 0, 1.0 / jnp.where(nu > 0, nu, 1.0), 0.0)
     offset = inv_nu[:, None] * jnp.einsum("tuv,tv->tu", cov, lagrange)
     targets = jnp.einsum("tux,mtx->mtu", K, X) + (k - offset)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+from gpsjax import linalg
 from flax import struct
 
 
@@ -38,7 +40,7 @@ class LinearGaussianController:
         cov = symmetrize(cov)
         chol = jnp.linalg.cholesky(cov)
         eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
-        inv_cov = symmetrize(jax.scipy.linalg.cho_solve((chol, True), eye))
+        inv_cov = symmetrize(linalg.cho_solve(chol, eye))
         return cls(K=K, k=k, cov=cov, chol=chol, inv_cov=inv_cov)
 
     @classmethod
@@ -47,7 +49,7 @@ class LinearGaussianController:
         inv_cov = symmetrize(inv_cov)
         chol_inv = jnp.linalg.cholesky(inv_cov)
         eye = jnp.broadcast_to(jnp.eye(inv_cov.shape[-1], dtype=inv_cov.dtype), inv_cov.shape)
-        cov = symmetrize(jax.scipy.linalg.cho_solve((chol_inv, True), eye))
+        cov = symmetrize(linalg.cho_solve(chol_inv, eye))
         return cls(K=K, k=k, cov=cov, chol=jnp.linalg.cholesky(cov), inv_cov=inv_cov)
 
     def mean_action(self, t: jax.Array, x: jax.Array) -> jax.Array:

@@ -46,7 +46,7 @@ SCRIPT = textwrap.dedent("""
 
 def test_sharded_iteration_equals_unsharded():
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT,
-               XLA_FLAGS="--xla_force_host_platform_device_count=4 --xla_cpu_use_thunk_runtime=false")
+               XLA_FLAGS="--xla_force_host_platform_device_count=4")
     result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, cwd=ROOT,
                             timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
