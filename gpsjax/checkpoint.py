@@ -20,15 +20,16 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, unreadable or from a different run."""
 
 
-def _manager(directory: str) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=None, create=True, enable_async_checkpointing=False)
+def _manager(directory: str, keep: int | None = None) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
     return ocp.CheckpointManager(os.path.abspath(directory), options=options)
 
 
-def save(directory: str, step: int, state: Any) -> None:
+def save(directory: str, step: int, state: Any, keep: int | None = None) -> None:
     """Writes ``state`` as checkpoint ``step`` (atomically: orbax finalises a temporary
-    directory, so an interrupted save leaves the previous checkpoints intact)."""
-    with _manager(directory) as manager:
+    directory, so an interrupted save leaves the previous checkpoints intact); ``keep``
+    bounds how many of the newest checkpoints stay (None: all)."""
+    with _manager(directory, keep) as manager:
         manager.save(step, args=ocp.args.StandardSave(state))
         manager.wait_until_finished()
 

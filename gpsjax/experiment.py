@@ -5,6 +5,8 @@ A run directory holds
   metrics.jsonl   one JSON object per finished iteration
   learning_curve.png  cost and the task's headline metric per iteration (thesis Fig. 11)
   checkpoints/    orbax checkpoints of the full GPS state, one per iteration
+  best/           the checkpoint of the iteration whose policy did best on the validation
+                  conditions (held out from training and from the unseen test set)
 The scripts in scripts/ are thin command lines over these functions.
 """
 
@@ -25,11 +27,28 @@ from gpsjax import checkpoint
 from gpsjax.config import GPSConfig
 from gpsjax.gps import GPSProblem, GPSState, evaluate, gps_iteration, init_gps_state, place_state
 
-TASK_NAMES = ("finger", "cylinder", "cuboid", "pointmass")
+TASK_NAMES = ("finger", "pointmass")
+PLANNED_TASKS = ("cylinder", "cuboid")  # thesis 4.3 and 4.4: scenes in models/, no task yet
 RUN_RECORD = "run.json"
 METRICS = "metrics.jsonl"
 PLOT = "learning_curve.png"
 CHECKPOINTS = "checkpoints"
+BEST = "best"
+
+
+DEFAULT_COMPILE_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "gpsjax", "xla")
+
+
+def enable_compile_cache(directory: Optional[str] = None) -> Optional[str]:
+    """Turns on JAX's persistent compilation cache in ``directory`` (None: the
+    GPSJAX_COMPILE_CACHE variable, else ~/.cache/gpsjax/xla; "" leaves it off). The first
+    iteration's compile dominates a short run; a rerun with the same shapes reads it back."""
+    if directory is None:
+        directory = os.environ.get("GPSJAX_COMPILE_CACHE", DEFAULT_COMPILE_CACHE)
+    if not directory:
+        return None
+    jax.config.update("jax_compilation_cache_dir", directory)
+    return directory
 
 
 class RunError(RuntimeError):
@@ -37,6 +56,9 @@ class RunError(RuntimeError):
 
 
 def load_task(name: str):
+    if name in PLANNED_TASKS:
+        raise RunError(f"task {name!r} is not implemented yet (its scene is in models/); "
+                       f"choose one of {', '.join(TASK_NAMES)}")
     if name not in TASK_NAMES:
         raise RunError(f"unknown task {name!r}; choose one of {', '.join(TASK_NAMES)}")
     return importlib.import_module(f"tasks.{name}").TASK
@@ -104,27 +126,34 @@ class Run:
     test_conditions: np.ndarray
     problem: GPSProblem
     state: GPSState
+    validation_conditions: np.ndarray  # [V, dC], V may be 0
 
     @property
     def record(self) -> dict:
         return {"task": self.task.name, "seed": self.seed, "iterations": self.iterations,
-                "test_conditions": int(self.test_conditions.shape[0]), "config": self.config.to_dict()}
+                "test_conditions": int(self.test_conditions.shape[0]),
+                "validation_conditions": int(self.validation_conditions.shape[0]),
+                "config": self.config.to_dict()}
 
 
-def build_run(directory: str, task_name: str, seed: int, overrides: dict, test_conditions: int) -> Run:
+def build_run(directory: str, task_name: str, seed: int, overrides: dict, test_conditions: int,
+              validation_conditions: int = 0) -> Run:
     task = load_task(task_name)
     config, iterations = make_config(task, overrides)
     if test_conditions < 1:
         raise RunError(f"test conditions must be positive, got {test_conditions}")
+    if validation_conditions < 0:
+        raise RunError(f"validation conditions must be non-negative, got {validation_conditions}")
     env = environment(task)
     conditions = jnp.asarray(task.training_conditions(seed, config.conditions))
     tests = task.test_conditions(seed, test_conditions)
+    validation = task.validation_conditions(seed, validation_conditions)
     problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost)
     controllers = None
     if task.initial_controllers is not None:
         controllers = task.initial_controllers(config, env, conditions)
     state = init_gps_state(problem, config, jax.random.PRNGKey(seed), controllers)
-    return Run(directory, task, config, iterations, seed, tests, problem, state)
+    return Run(directory, task, config, iterations, seed, tests, problem, state, validation)
 
 
 def _is_run_directory(directory: str) -> bool:
@@ -146,8 +175,8 @@ def prepare_directory(run: Run, resume: bool) -> int:
                            f"another --output")
         saved = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
         mine = run.record
-        for key in ("task", "seed", "config", "test_conditions"):
-            if saved.get(key) != json.loads(json.dumps(mine[key])):
+        for key in ("task", "seed", "config", "test_conditions", "validation_conditions"):
+            if saved.get(key, 0) != json.loads(json.dumps(mine[key])):
                 raise RunError(f"{directory} holds a run with a different {key}; resume it with the same "
                                f"settings or choose another --output")
         step = checkpoint.latest_step(os.path.join(directory, CHECKPOINTS))
@@ -193,11 +222,23 @@ def _plain(value):
     return array.item() if array.ndim == 0 else array.tolist()
 
 
-def evaluation_summary(task, evaluation: dict) -> dict:
+def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     """Per-iteration numbers of section 5: cost and the task metrics of the local
-    controllers and of the global policy on seen (training) and unseen conditions."""
+    controllers and of the global policy on seen (training) and unseen conditions.
+
+    With ``num_validation`` > 0 the last that many rows of ``evaluation['policy_test']``
+    are validation conditions, summarised apart as ``policy_validation_*``."""
+    evaluation = dict(evaluation)
+    if num_validation:
+        tests, costs = evaluation["policy_test"], evaluation["policy_test_cost"]
+        split = costs.shape[0] - num_validation
+        evaluation["policy_test"] = jax.tree.map(lambda a: a[:split], tests)
+        evaluation["policy_test_cost"] = costs[:split]
+        evaluation["policy_validation"] = jax.tree.map(lambda a: a[split:], tests)
+        evaluation["policy_validation_cost"] = costs[split:]
+    names = ("local", "policy_train", "policy_test") + (("policy_validation",) if num_validation else ())
     summary = {}
-    for name in ("local", "policy_train", "policy_test"):
+    for name in names:
         samples = jax.device_get(evaluation[name])
         costs = np.asarray(evaluation[f"{name}_cost"])
         summary[f"{name}_cost"] = float(np.mean(costs))
@@ -207,21 +248,44 @@ def evaluation_summary(task, evaluation: dict) -> dict:
     return summary
 
 
-def iterate(run: Run, start: int, on_iteration=None) -> Iterable[dict]:
-    """Runs iterations start..iterations-1, saving after each; yields each metrics row."""
+def iterate(run: Run, start: int) -> Iterable[dict]:
+    """Runs iterations start..iterations-1, saving after each; yields each metrics row.
+
+    The next iteration is dispatched (JAX runs it asynchronously) before this one's
+    checkpoint, metrics line and plot are written, so the file work overlaps the device's.
+    ``seconds`` in a row is the wall-clock time between consecutive rows."""
     base_key = jax.random.PRNGKey(run.seed)
-    tests = jnp.asarray(run.test_conditions)
-    for iteration in range(start, run.iterations):
-        began = time.perf_counter()
+    num_validation = int(run.validation_conditions.shape[0])
+    # Validation rows ride in the unseen-test batch: one rollout call either way.
+    tests = jnp.asarray(np.concatenate([run.test_conditions, run.validation_conditions])
+                        if num_validation else run.test_conditions)
+    selection = f"policy_validation_{run.task.headline}"
+    best = min((r[selection] for r in read_metrics(run.directory)[:start] if selection in r), default=np.inf)
+
+    def dispatch(state, iteration):
         # The key depends only on (seed, iteration), so a resumed run draws what an
         # uninterrupted one would have drawn.
-        run.state, metrics = gps_iteration(run.problem, run.state, jax.random.fold_in(base_key, iteration))
-        evaluation = evaluate(run.problem, run.state, tests)
+        state, metrics = gps_iteration(run.problem, state, jax.random.fold_in(base_key, iteration))
+        return state, metrics, evaluate(run.problem, state, tests)
+
+    began = time.perf_counter()
+    pending = dispatch(run.state, start) if start < run.iterations else None
+    for iteration in range(start, run.iterations):
+        state, metrics, evaluation = pending
         row = {"iteration": iteration}
         row.update({k: _plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
-        row.update(evaluation_summary(run.task, evaluation))
-        row["seconds"] = time.perf_counter() - began
-        checkpoint.save(os.path.join(run.directory, CHECKPOINTS), iteration + 1, run.state)
+        row.update(evaluation_summary(run.task, evaluation, num_validation))
+        if iteration + 1 < run.iterations:
+            pending = dispatch(state, iteration + 1)
+        checkpoint.save(os.path.join(run.directory, CHECKPOINTS), iteration + 1, state)
+        # Lower is better for every task headline (errors); NaN never counts as best.
+        if num_validation and row[selection] < best:
+            best = row[selection]
+            checkpoint.save(os.path.join(run.directory, BEST), iteration + 1, state, keep=1)
+        run.state = state
+        now = time.perf_counter()
+        row["seconds"] = now - began
+        began = now
         with open(os.path.join(run.directory, METRICS), "a") as handle:
             handle.write(json.dumps(row) + "\n")
         plot_learning_curve(run.directory, run.task)
@@ -248,6 +312,12 @@ def plot_learning_curve(directory: str, task) -> str:
     for key, label in CURVES:
         axes[0].plot(iterations, [r[f"{key}_cost"] for r in rows], marker=".", label=label)
         axes[1].plot(iterations, [r[f"{key}_{task.headline}"] for r in rows], marker=".", label=label)
+    best = best_row(task, rows)
+    if best is not None:
+        axes[1].plot(iterations, [r.get(f"policy_validation_{task.headline}", np.nan) for r in rows],
+                     linestyle=":", color="gray", label="global policy, validation")
+        for axis in axes:
+            axis.axvline(best["iteration"] + 1, color="gray", alpha=0.4, linewidth=1)
     axes[0].set_ylabel("cost (mean action rollouts)")
     axes[0].set_yscale("log" if all(r[f"{k}_cost"] > 0 for r in rows for k, _ in CURVES) else "linear")
     axes[1].set_ylabel(task.headline.replace("_", " "))
@@ -272,11 +342,25 @@ def summary_table(task, rows: list[dict]) -> str:
              f"{'':24s} {'cost':>12s} {task.headline:>22s}"]
     for key, label in CURVES:
         lines.append(f"{label:24s} {last[f'{key}_cost']:12.4g} {last[f'{key}_{task.headline}']:22.4g}")
+    best = best_row(task, rows)
+    if best is not None:
+        lines.append(f"best validation iteration {best['iteration'] + 1} (saved in {BEST}/): "
+                     f"validation {best[f'policy_validation_{task.headline}']:.4g}, "
+                     f"unseen {best[f'policy_test_{task.headline}']:.4g}, "
+                     f"seen {best[f'policy_train_{task.headline}']:.4g}")
     return "\n".join(lines)
 
 
-def load_run(directory: str) -> Run:
-    """Rebuilds a saved run from its record and restores its latest checkpoint."""
+def best_row(task, rows: list[dict]) -> Optional[dict]:
+    """The row with the lowest finite validation headline (the one saved in best/), if any."""
+    key = f"policy_validation_{task.headline}"
+    scored = [r for r in rows if key in r and np.isfinite(r[key])]
+    return min(scored, key=lambda r: r[key]) if scored else None
+
+
+def load_run(directory: str, best: bool = False) -> Run:
+    """Rebuilds a saved run from its record and restores its latest checkpoint (with
+    ``best``, the checkpoint of its best validation iteration)."""
     record = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
     try:
         config = GPSConfig.from_dict(record["config"])
@@ -286,7 +370,8 @@ def load_run(directory: str) -> Run:
         raise RunError(f"run record in {directory} is malformed: {error}") from None
     overrides = config.to_dict()
     overrides["iterations"] = record.get("iterations", 1)
-    run = build_run(directory, task.name, seed, overrides, int(record.get("test_conditions", 1)))
-    _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state)
+    run = build_run(directory, task.name, seed, overrides, int(record.get("test_conditions", 1)),
+                    int(record.get("validation_conditions", 0)))
+    _, restored = checkpoint.restore(os.path.join(directory, BEST if best else CHECKPOINTS), run.state)
     run.state = place_state(restored)
     return run

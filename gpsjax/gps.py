@@ -74,6 +74,7 @@ def policy_network(config: GPSConfig, env: Environment) -> policy_lib.PolicyNetw
     return policy_lib.PolicyNetwork(hidden=tuple(config.policy_hidden), action_dim=env.dU)
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def init_controllers(config: GPSConfig, dX: int, dU: int, K: Optional[jax.Array] = None,
                      k: Optional[jax.Array] = None) -> LinearGaussianController:
     """Initial local controllers N(K x + k, init_var I) for every condition.
@@ -91,11 +92,19 @@ def init_controllers(config: GPSConfig, dX: int, dU: int, K: Optional[jax.Array]
 def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
                    controllers: Optional[LinearGaussianController] = None) -> GPSState:
     """A fresh GPS state for ``problem``."""
+    if problem.conditions.shape[0] != config.conditions:
+        raise ValueError(f"config.conditions={config.conditions} but the problem has "
+                         f"{problem.conditions.shape[0]} training conditions")
+    # One compiled program: built op by op, the state cost about a hundred small
+    # compilations, several seconds of start-up on a GPU.
+    return place_state(_init_gps_state(problem, config, key, controllers))
+
+
+@jax.jit
+def _init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
+                    controllers: Optional[LinearGaussianController]) -> GPSState:
     env = problem.env
     N, T, dX, dU = config.conditions, config.T, env.dX, env.dU
-    if problem.conditions.shape[0] != N:
-        raise ValueError(f"config.conditions={N} but the problem has "
-                         f"{problem.conditions.shape[0]} training conditions")
     controllers = init_controllers(config, dX, dU) if controllers is None else controllers
     policy_key, dynamics_key, policy_prior_key = jax.random.split(key, 3)
     network = policy_network(config, env)
@@ -117,7 +126,7 @@ def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
     # Traced hyperparameters become float32 arrays now, so the first call and every later
     # one (whose config comes back from jit as arrays) share one compiled program.
     config = jax.tree.map(lambda value: jnp.asarray(value, jnp.float32), config)
-    return place_state(GPSState(
+    return GPSState(
         config=config,
         iteration=jnp.zeros((), jnp.int32),
         controllers=controllers,
@@ -130,7 +139,7 @@ def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
         policy_prior=policy_prior,
         previous=PreviousIteration(controllers=controllers, dynamics=zero_dynamics, cost=zero_cost,
                                    available=jnp.zeros((), bool)),
-    ))
+    )
 
 
 def place_state(state: GPSState) -> GPSState:
@@ -269,8 +278,12 @@ def _policy_divergence(new_controllers, policy_linearization, dynamics):
 def _dual_update(config: GPSConfig, policy_kl, gap, nu, lagrange):
     """BADMM dual step (3.3): lambda += alpha nu (E_pi[u] - E_zeta[u]); nu_t grows where
     the policy KL exceeds its target and shrinks elsewhere (thesis code's rule, facts §6)."""
-    lagrange = lagrange + config.lagrange_rate * nu[..., None] * gap
-    nu = jnp.where(policy_kl >= config.policy_kl_target, nu * config.nu_increase, nu * config.nu_decrease)
+    # A non-finite KL or gap (a broken policy linearisation) leaves that step's duals as
+    # they were instead of spreading NaN into the next C-step; it is counted in the metrics.
+    finite = jnp.isfinite(policy_kl) & jnp.all(jnp.isfinite(gap), axis=-1)
+    lagrange = jnp.where(finite[..., None], lagrange + config.lagrange_rate * nu[..., None] * gap, lagrange)
+    stepped = jnp.where(policy_kl >= config.policy_kl_target, nu * config.nu_increase, nu * config.nu_decrease)
+    nu = jnp.where(finite, stepped, nu)
     return jnp.clip(nu, config.nu_min, config.nu_max), lagrange
 
 
@@ -338,6 +351,7 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
         "pd_repairs": search_info["repairs"],  # eta raised because Q_uu was not PD
         "trajopt_fallbacks": jnp.sum(search_info["fallback"]),  # non-finite solve: kept the anchor
         "policy_kl": policy_kl.sum(-1),  # [N]
+        "policy_kl_nonfinite": jnp.sum(~jnp.isfinite(policy_kl)),  # steps whose policy KL is NaN/inf
         "nu_mean": nu.mean(-1),
         "policy_loss_initial": train_metrics["initial_loss"],
         "policy_loss": train_metrics["final_loss"],

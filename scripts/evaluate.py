@@ -18,6 +18,8 @@ def main(argv=None) -> int:
     parser.add_argument("run_dir")
     parser.add_argument("--conditions", type=positive_int, default=100, help="unseen conditions to draw")
     parser.add_argument("--seed", type=non_negative_int, default=1, help="seed of the fresh conditions")
+    parser.add_argument("--best", action="store_true",
+                        help="the best validation iteration's policy (best/) instead of the last")
     args = parser.parse_args(argv)
     if not os.path.isdir(args.run_dir):
         parser.fail(f"{args.run_dir} is not a run directory")
@@ -30,7 +32,7 @@ def main(argv=None) -> int:
     from gpsjax.gps import evaluate
 
     try:
-        run = experiment.load_run(args.run_dir)
+        run = experiment.load_run(args.run_dir, best=args.best)
     except (experiment.RunError, CheckpointError) as error:
         parser.fail(str(error))
     # A stream no training or per-iteration test draw uses: fresh conditions.

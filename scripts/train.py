@@ -19,7 +19,7 @@ from scripts.cli import OneLineParser, non_negative_int, positive_float, positiv
 
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="finger", help="finger | cylinder | cuboid | pointmass")
+    parser.add_argument("--task", default="finger", help="finger | pointmass (cylinder and cuboid: not yet)")
     parser.add_argument("--iterations", type=positive_int, help="GPS iterations (task default: thesis)")
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--conditions", type=positive_int, help="training initial conditions N")
@@ -28,6 +28,9 @@ def main(argv=None) -> int:
     parser.add_argument("--horizon", type=positive_int, help="control steps T (thesis: 100)")
     parser.add_argument("--test-conditions", type=positive_int, default=100,
                         help="unseen conditions the policy is evaluated on every iteration")
+    parser.add_argument("--validation-conditions", type=non_negative_int, default=20,
+                        help="held-out conditions that choose the best iteration's policy (saved in "
+                             "best/); never trained on, disjoint from the unseen test set; 0: none")
     parser.add_argument("--policy-steps", type=positive_int, help="Adam steps per policy update")
     parser.add_argument("--kl-step", type=positive_float, help="KL step epsilon per time step")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -35,10 +38,15 @@ def main(argv=None) -> int:
     parser.add_argument("--output", help="run directory (default runs/<task>-seed<seed>)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --output")
     parser.add_argument("--no-progress", action="store_true", help="print one line per iteration instead")
+    parser.add_argument("--compile-cache", metavar="DIR",
+                        help="persistent XLA compilation cache, so a rerun with the same shapes skips "
+                             "compiling (default $GPSJAX_COMPILE_CACHE or ~/.cache/gpsjax/xla; '' disables)")
     args = parser.parse_args(argv)
 
     from gpsjax import experiment  # heavy imports after argument checks
     from gpsjax.checkpoint import CheckpointError
+
+    experiment.enable_compile_cache(args.compile_cache)
 
     output = args.output or os.path.join("runs", f"{args.task}-seed{args.seed}")
     overrides = dict(iterations=args.iterations, conditions=args.conditions, samples=args.samples,
@@ -46,7 +54,8 @@ def main(argv=None) -> int:
                      kl_step=args.kl_step)
     try:
         overrides.update(experiment.parse_overrides(args.set))
-        run = experiment.build_run(output, args.task, args.seed, overrides, args.test_conditions)
+        run = experiment.build_run(output, args.task, args.seed, overrides, args.test_conditions,
+                                   args.validation_conditions)
         start = experiment.prepare_directory(run, args.resume)
     except (experiment.RunError, CheckpointError, ValueError) as error:
         parser.fail(str(error))

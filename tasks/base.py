@@ -46,3 +46,7 @@ class Task:
     def test_conditions(self, seed: int, n: int) -> np.ndarray:
         # A different stream from training: "unseen" conditions are never trained on.
         return self.sample_conditions(np.random.default_rng([seed, 1]), n)
+
+    def validation_conditions(self, seed: int, n: int) -> np.ndarray:
+        # A third stream: for choosing the best iteration without looking at the test set.
+        return self.sample_conditions(np.random.default_rng([seed, 3]), n)

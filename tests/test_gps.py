@@ -97,3 +97,20 @@ def test_diverged_condition_is_counted_not_propagated(badmm_run):
     for leaf in jax.tree.leaves(new_state):
         if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
             assert bool(jnp.all(jnp.isfinite(leaf))), "a NaN sample leaked into the GPS state"
+
+
+def test_dual_update_keeps_duals_where_the_policy_kl_is_not_finite():
+    from gpsjax.gps import _dual_update
+
+    config = _config("badmm").replace(lagrange_rate=0.5)
+    nu = jnp.full((2, 3), 0.01)
+    lagrange = jnp.zeros((2, 3, 1))
+    policy_kl = jnp.array([[1.0, jnp.nan, 0.0], [jnp.inf, 1.0, 0.0]])
+    gap = jnp.ones((2, 3, 1))
+    new_nu, new_lagrange = _dual_update(config, policy_kl, gap, nu, lagrange)
+    finite = np.isfinite(np.asarray(policy_kl))
+    # Finite steps follow the rule (x1.05 above the 0.2 target, x0.75 below, lambda += alpha nu gap);
+    # the others keep their previous values, and nothing becomes NaN.
+    expected_nu = np.where(~finite, 0.01, np.where(np.asarray(policy_kl) >= 0.2, 0.0105, 0.0075))
+    np.testing.assert_allclose(np.asarray(new_nu), expected_nu, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(new_lagrange)[..., 0], np.where(finite, 0.5 * 0.01, 0.0), rtol=1e-6)

@@ -32,7 +32,8 @@ def runs(tmp_path_factory):
 
 def test_run_directory_holds_metrics_plot_config_and_checkpoints(runs):
     straight, _ = runs
-    assert sorted(os.listdir(straight)) == ["checkpoints", "learning_curve.png", "metrics.jsonl", "run.json"]
+    assert sorted(os.listdir(straight)) == ["best", "checkpoints", "learning_curve.png", "metrics.jsonl",
+                                            "run.json"]
     record = json.load(open(os.path.join(straight, "run.json")))
     assert record["task"] == "pointmass" and record["iterations"] == 4 and record["config"]["T"] == 40
     rows = metric_rows(straight)
@@ -52,6 +53,19 @@ def test_resume_reproduces_an_uninterrupted_run(runs):
             np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
 
 
+def test_best_holds_the_lowest_validation_iteration(runs, capsys):
+    straight, resumed = runs
+    for directory in (straight, resumed):
+        rows = metric_rows(directory)
+        validation = [r["policy_validation_final_distance"] for r in rows]
+        assert json.load(open(os.path.join(directory, "run.json")))["validation_conditions"] == 20
+        best_step = int(np.argmin(validation)) + 1
+        assert os.listdir(os.path.join(directory, "best")) == [str(best_step)]
+    # evaluate --best loads the state of that iteration, not the last one.
+    assert evaluate_script.main([straight, "--best", "--conditions", "5"]) == 0
+    assert f"after {best_step} iterations" in capsys.readouterr().out
+
+
 def test_evaluate_script_prints_table(runs, capsys):
     straight, _ = runs
     assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3"]) == 0
@@ -61,6 +75,7 @@ def test_evaluate_script_prints_table(runs, capsys):
 
 @pytest.mark.parametrize("args, message", [
     (["--task", "juggling"], "unknown task"),
+    (["--task", "cuboid"], "not implemented yet"),
     (["--iterations", "0"], "positive"),
     (["--samples", "-3"], "positive"),
     (["--conditions", "two"], "not an integer"),
