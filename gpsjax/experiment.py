@@ -321,6 +321,9 @@ def plot_learning_curve(directory: str, task) -> str:
     axes[0].set_ylabel("cost (mean action rollouts)")
     axes[0].set_yscale("log" if all(r[f"{k}_cost"] > 0 for r in rows for k, _ in CURVES) else "linear")
     axes[1].set_ylabel(task.headline.replace("_", " "))
+    # Errors span sub-degree to tens of degrees: a log axis keeps both readable.
+    headline_values = [r[f"{k}_{task.headline}"] for r in rows for k, _ in CURVES]
+    axes[1].set_yscale("log" if all(v > 0 for v in headline_values) else "linear")
     for axis in axes:
         axis.set_xlabel("iteration")
         axis.grid(alpha=0.3)

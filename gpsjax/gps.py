@@ -351,6 +351,10 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
         "pd_repairs": search_info["repairs"],  # eta raised because Q_uu was not PD
         "trajopt_fallbacks": jnp.sum(search_info["fallback"]),  # non-finite solve: kept the anchor
         "policy_kl": policy_kl.sum(-1),  # [N]
+        # [N] RMS exploration std of the new controllers (action units): shows when the
+        # max-entropy temperature eta + nu has shrunk the sampling noise.
+        "controller_noise_std": jnp.sqrt(jnp.mean(jnp.diagonal(controllers.cov, axis1=-2, axis2=-1),
+                                                  axis=(-2, -1))),
         "policy_kl_nonfinite": jnp.sum(~jnp.isfinite(policy_kl)),  # steps whose policy KL is NaN/inf
         "nu_mean": nu.mean(-1),
         "policy_loss_initial": train_metrics["initial_loss"],
