@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 from flax import struct
 
 
@@ -48,6 +49,9 @@ class GPSConfig:
     init_var: float = 1e-4  # initial controller covariance (facts §5: 1e-4 I)
     dynamics_prior_strength: float = 100.0  # facts §5 (thesis code); cbfinn: 1
     policy_prior_strength: float = 1.0
+    # GMM size K = clip(floor(points / min points per cluster), 2, clusters) (facts §5).
+    dynamics_min_points_per_cluster: float = 1000.0
+    policy_min_points_per_cluster: float = 500.0
     regularization: float = 1e-6
     eta_init: float = 1.0
     eta_min: float = 1e-8
@@ -74,7 +78,8 @@ class GPSConfig:
             problems.append(f"T must be at least 2, got {self.T}")
         if self.algorithm not in ALGORITHMS:
             problems.append(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
-        for name in ("kl_step", "init_var", "policy_lr", "policy_init_var", "nu_init"):
+        for name in ("kl_step", "init_var", "policy_lr", "policy_init_var", "nu_init",
+                     "dynamics_min_points_per_cluster", "policy_min_points_per_cluster"):
             value = getattr(self, name)
             if isinstance(value, (int, float)) and not value > 0:
                 problems.append(f"{name} must be positive, got {value!r}")
@@ -85,7 +90,7 @@ class GPSConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        return {f.name: to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     @classmethod
     def from_dict(cls, values: dict) -> "GPSConfig":
@@ -99,10 +104,11 @@ class GPSConfig:
         return cls(**values)
 
 
-def _plain(value):
+def to_plain(value):
+    """A JSON-ready copy: tuples become lists, 0-d arrays Python scalars, arrays lists."""
     if isinstance(value, tuple):
         return list(value)
-    try:
-        return value.item()  # a traced leaf that became a 0-d array
-    except AttributeError:
+    if value is None or isinstance(value, (str, bool, int, float)):
         return value
+    array = np.asarray(value)
+    return array.item() if array.ndim == 0 else array.tolist()

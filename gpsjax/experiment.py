@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpsjax import checkpoint
-from gpsjax.config import GPSConfig
+from gpsjax.config import GPSConfig, to_plain
 from gpsjax.gps import GPSProblem, GPSState, evaluate, gps_iteration, init_gps_state, place_state
 
 TASK_NAMES = ("finger", "pointmass")
@@ -217,11 +217,6 @@ def read_metrics(directory: str) -> list[dict]:
         return [json.loads(line) for line in handle if line.strip()]
 
 
-def _plain(value):
-    array = np.asarray(value)
-    return array.item() if array.ndim == 0 else array.tolist()
-
-
 def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     """Per-iteration numbers of section 5: cost and the task metrics of the local
     controllers and of the global policy on seen (training) and unseen conditions.
@@ -273,7 +268,7 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
     for iteration in range(start, run.iterations):
         state, metrics, evaluation = pending
         row = {"iteration": iteration}
-        row.update({k: _plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
+        row.update({k: to_plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
         row.update(evaluation_summary(run.task, evaluation, num_validation))
         if iteration + 1 < run.iterations:
             pending = dispatch(state, iteration + 1)

@@ -169,7 +169,8 @@ def _fit_dynamics(state: GPSState, samples: Samples, key):
     points = jax.vmap(dynamics_fit.dynamics_points)(samples.X, samples.U)
     keys = jax.random.split(key, config.conditions)
     prior, prior_info = jax.vmap(
-        lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations))(
+        lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations,
+                                                      config.dynamics_min_points_per_cluster))(
         state.dynamics_prior, points, samples.valid, keys)
     dynamics, fit_info = jax.vmap(
         lambda X, U, v, p: dynamics_fit.fit_dynamics(
@@ -192,7 +193,8 @@ def _linearize_policy(problem: GPSProblem, state: GPSState, policy_state, prior,
     if key is not None:
         points = jnp.concatenate([samples.X, U_policy], axis=-1)
         prior, info = jax.vmap(
-            lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations))(
+            lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations,
+                                                          config.policy_min_points_per_cluster))(
             prior, points, samples.valid, jax.random.split(key, config.conditions))
     K, k, residual_cov, fit_info = jax.vmap(
         lambda X, Up, v, p: dynamics_fit.fit_policy_linearization(
