@@ -10,6 +10,16 @@ angles ~ N(q*, 0.05 I) (the code's "sigma" is a variance). Two departures, both 
 our simulator enforces joint limits: the thumb's proximal target 0.25 lies 0.013 rad below
 its 0.263 limit and is clipped to the limit, and initial angles are clipped 0.01 rad inside
 the ranges (a start beyond a limit would begin with a large constraint impulse).
+
+Two GPS settings differ from the thesis code (docs/results.md has runs with both):
+  * init_var = 1e-3 (thesis 1e-4): exploration std 0.03 N m against our symmetric 0.7 N m
+    torque range; the thesis' 0.01 N m was against a 0.1 N m clip.
+  * nu_min = 5e-3 (thesis: no floor): BADMM's nu_t otherwise decays by x0.75 per
+    iteration to ~5e-4 and the policy-KL term stops tying the local controllers to the
+    policy; in our run without the floor the unseen error grew from 0.15 to 18 deg after
+    iteration ~11. With it the policy stayed globally stable (0.15 deg unseen after 30
+    iterations, seed 0, H100). One seed each: evidence, not proof.
+``--set init_var=1e-4 --set nu_min=1e-6`` restores the thesis values.
 """
 
 from __future__ import annotations
@@ -93,7 +103,8 @@ TASK = Task(
     metrics=metrics,
     headline="final_joint_error_deg",
     defaults=dict(iterations=30, T=100, conditions=4, samples=30, algorithm="badmm",
-                  dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150),
+                  dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
+                  init_var=1e-3, nu_min=5e-3),
     initial_controllers=pd_controllers,
     render_scene="finger",
 )

@@ -12,7 +12,11 @@ from gpsjax.gps import evaluate, gps_iteration
 from runs import metric_rows
 from scripts import train
 
-TINY = ["--horizon", "8", "--samples", "4", "--conditions", "2", "--test-conditions", "2",
+# The thesis' exploration noise (init_var 1e-4, no nu floor), not the finger defaults: at
+# these sizes (T = 8, M = 4) the defaults' 10x noise makes the 4-iteration cost drift up
+# (seen at T = 8 to 100), while with the thesis noise it falls.
+TINY = ["--set", "init_var=1e-4", "--set", "nu_min=1e-6",
+        "--horizon", "8", "--samples", "4", "--conditions", "2", "--test-conditions", "2",
         "--set", "policy_hidden=16", "--set", "policy_steps=20", "--set", "policy_batch=16",
         "--set", "dynamics_buffer=8", "--set", "policy_buffer=8", "--set", "dynamics_clusters=2",
         "--set", "policy_clusters=2", "--set", "em_iterations=2", "--no-progress"]
