@@ -7,6 +7,7 @@ A run directory holds
   checkpoints/    orbax checkpoints of the full GPS state, one per iteration
   best/           the checkpoint of the iteration whose policy did best on the validation
                   conditions (held out from training and from the unseen test set)
+  best.json       which iteration best/ holds and its validation score, written after it
 The scripts in scripts/ are thin command lines over these functions.
 """
 
@@ -34,6 +35,7 @@ METRICS = "metrics.jsonl"
 PLOT = "learning_curve.png"
 CHECKPOINTS = "checkpoints"
 BEST = "best"
+BEST_RECORD = "best.json"
 
 
 DEFAULT_COMPILE_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "gpsjax", "xla")
@@ -254,8 +256,10 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
     # Validation rows ride in the unseen-test batch: one rollout call either way.
     tests = jnp.asarray(np.concatenate([run.test_conditions, run.validation_conditions])
                         if num_validation else run.test_conditions)
-    selection = f"policy_validation_{run.task.headline}"
-    best = min((r[selection] for r in read_metrics(run.directory)[:start] if selection in r), default=np.inf)
+    # The score of what best/ holds, from its own record: rebuilding it from the metrics
+    # could disagree with best/ after a crash between the two writes.
+    record = read_best(run.directory) if start > 0 else None
+    best = record["score"] if record is not None else np.inf
 
     def dispatch(state, iteration):
         # The key depends only on (seed, iteration), so a resumed run draws what an
@@ -272,19 +276,39 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
         row.update(evaluation_summary(run.task, evaluation, num_validation))
         if iteration + 1 < run.iterations:
             pending = dispatch(state, iteration + 1)
-        checkpoint.save(os.path.join(run.directory, CHECKPOINTS), iteration + 1, state)
-        # Lower is better for every task headline (errors); NaN never counts as best.
-        if num_validation and row[selection] < best:
-            best = row[selection]
-            checkpoint.save(os.path.join(run.directory, BEST), iteration + 1, state, keep=1)
-        run.state = state
         now = time.perf_counter()
         row["seconds"] = now - began
         began = now
+        # Metrics line first, checkpoint second: a crash between them resumes from the
+        # previous checkpoint and drops this line, so every kept line has its checkpoint.
         with open(os.path.join(run.directory, METRICS), "a") as handle:
             handle.write(json.dumps(row) + "\n")
+        checkpoint.save(os.path.join(run.directory, CHECKPOINTS), iteration + 1, state)
+        score = validation_score(run.task, row)
+        if score < best:
+            best = score
+            checkpoint.save(os.path.join(run.directory, BEST), iteration + 1, state, keep=1)
+            checkpoint.write_sidecar(os.path.join(run.directory, BEST_RECORD),
+                                     {"iteration": iteration, "score": score})
+        run.state = state
         plot_learning_curve(run.directory, run.task)
         yield row
+
+
+def validation_score(task, row: dict) -> float:
+    """Lower is better (every task headline is an error). A row without validation, with a
+    non-finite value, or where any validation rollout diverged scores inf: a diverged
+    rollout's states are zeroed, so its metric alone would look finite."""
+    value = row.get(f"policy_validation_{task.headline}")
+    if value is None or row.get("policy_validation_invalid", 0) > 0 or not np.isfinite(value):
+        return np.inf
+    return float(value)
+
+
+def read_best(directory: str) -> Optional[dict]:
+    """best.json of a run ({"iteration", "score"}), or None if it has none."""
+    path = os.path.join(directory, BEST_RECORD)
+    return checkpoint.read_sidecar(path) if os.path.exists(path) else None
 
 
 CURVES = (("local", "local controllers"), ("policy_train", "global policy, seen"),
@@ -307,7 +331,7 @@ def plot_learning_curve(directory: str, task) -> str:
     for key, label in CURVES:
         axes[0].plot(iterations, [r[f"{key}_cost"] for r in rows], marker=".", label=label)
         axes[1].plot(iterations, [r[f"{key}_{task.headline}"] for r in rows], marker=".", label=label)
-    best = best_row(task, rows)
+    best = best_row(task, rows, directory)
     if best is not None:
         axes[1].plot(iterations, [r.get(f"policy_validation_{task.headline}", np.nan) for r in rows],
                      linestyle=":", color="gray", label="global policy, validation")
@@ -331,7 +355,7 @@ def plot_learning_curve(directory: str, task) -> str:
     return path
 
 
-def summary_table(task, rows: list[dict]) -> str:
+def summary_table(task, rows: list[dict], directory: Optional[str] = None) -> str:
     """A plain-text table of the last iteration's results."""
     if not rows:
         return "(no iterations)"
@@ -340,7 +364,7 @@ def summary_table(task, rows: list[dict]) -> str:
              f"{'':24s} {'cost':>12s} {task.headline:>22s}"]
     for key, label in CURVES:
         lines.append(f"{label:24s} {last[f'{key}_cost']:12.4g} {last[f'{key}_{task.headline}']:22.4g}")
-    best = best_row(task, rows)
+    best = best_row(task, rows, directory)
     if best is not None:
         lines.append(f"best validation iteration {best['iteration'] + 1} (saved in {BEST}/): "
                      f"validation {best[f'policy_validation_{task.headline}']:.4g}, "
@@ -349,11 +373,15 @@ def summary_table(task, rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def best_row(task, rows: list[dict]) -> Optional[dict]:
-    """The row with the lowest finite validation headline (the one saved in best/), if any."""
-    key = f"policy_validation_{task.headline}"
-    scored = [r for r in rows if key in r and np.isfinite(r[key])]
-    return min(scored, key=lambda r: r[key]) if scored else None
+def best_row(task, rows: list[dict], directory: Optional[str] = None) -> Optional[dict]:
+    """The metrics row of the iteration in best/: named by ``directory``'s best.json when
+    given, else the lowest finite validation score among ``rows``; None if there is none."""
+    if directory is not None:
+        record = read_best(directory)
+        matching = [r for r in rows if record is not None and r["iteration"] == record["iteration"]]
+        return matching[0] if matching else None
+    scored = [r for r in rows if np.isfinite(validation_score(task, r))]
+    return min(scored, key=lambda r: validation_score(task, r)) if scored else None
 
 
 def load_run(directory: str, best: bool = False) -> Run:

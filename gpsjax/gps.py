@@ -280,12 +280,13 @@ def _policy_divergence(new_controllers, policy_linearization, dynamics):
 def _dual_update(config: GPSConfig, policy_kl, gap, nu, lagrange):
     """BADMM dual step (3.3): lambda += alpha nu (E_pi[u] - E_zeta[u]); nu_t grows where
     the policy KL exceeds its target and shrinks elsewhere (thesis code's rule, facts §6)."""
-    # A non-finite KL or gap (a broken policy linearisation) leaves that step's duals as
-    # they were instead of spreading NaN into the next C-step; it is counted in the metrics.
-    finite = jnp.isfinite(policy_kl) & jnp.all(jnp.isfinite(gap), axis=-1)
-    lagrange = jnp.where(finite[..., None], lagrange + config.lagrange_rate * nu[..., None] * gap, lagrange)
+    # A NaN KL or a non-finite gap (a broken policy linearisation) leaves that step's dual
+    # as it was instead of spreading NaN into the next C-step; it is counted in the
+    # metrics. An infinite KL is still "above target": nu grows, as it should.
+    gap_finite = jnp.all(jnp.isfinite(gap), axis=-1)
+    lagrange = jnp.where(gap_finite[..., None], lagrange + config.lagrange_rate * nu[..., None] * gap, lagrange)
     stepped = jnp.where(policy_kl >= config.policy_kl_target, nu * config.nu_increase, nu * config.nu_decrease)
-    nu = jnp.where(finite, stepped, nu)
+    nu = jnp.where(jnp.isnan(policy_kl), nu, stepped)
     return jnp.clip(nu, config.nu_min, config.nu_max), lagrange
 
 

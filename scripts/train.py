@@ -80,7 +80,7 @@ def main(argv=None) -> int:
             bar.set_postfix(status)
             bar.update(1)
     bar.close()
-    print(experiment.summary_table(run.task, rows))
+    print(experiment.summary_table(run.task, rows, output))
     print(f"plot: {os.path.join(output, experiment.PLOT)}")
     return 0
 

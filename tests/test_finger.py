@@ -36,7 +36,8 @@ def finger_runs(tmp_path_factory):
 
 def test_finger_run_writes_its_files_and_cost_falls(finger_runs):
     straight, _, _ = finger_runs
-    assert sorted(os.listdir(straight)) == ["best", "checkpoints", "learning_curve.png", "metrics.jsonl", "run.json"]
+    assert sorted(os.listdir(straight)) == ["best", "best.json", "checkpoints", "learning_curve.png", "metrics.jsonl",
+                                            "run.json"]
     record = json.load(open(os.path.join(straight, "run.json")))
     assert record["task"] == "finger" and record["config"]["T"] == 8
     rows = metric_rows(straight)

@@ -99,18 +99,19 @@ def test_diverged_condition_is_counted_not_propagated(badmm_run):
             assert bool(jnp.all(jnp.isfinite(leaf))), "a NaN sample leaked into the GPS state"
 
 
-def test_dual_update_keeps_duals_where_the_policy_kl_is_not_finite():
+def test_dual_update_keeps_duals_where_the_policy_kl_or_gap_is_nan():
     from gpsjax.gps import _dual_update
 
     config = _config("badmm").replace(lagrange_rate=0.5)
     nu = jnp.full((2, 3), 0.01)
     lagrange = jnp.zeros((2, 3, 1))
     policy_kl = jnp.array([[1.0, jnp.nan, 0.0], [jnp.inf, 1.0, 0.0]])
-    gap = jnp.ones((2, 3, 1))
+    gap = jnp.ones((2, 3, 1)).at[1, 2, 0].set(jnp.nan)
     new_nu, new_lagrange = _dual_update(config, policy_kl, gap, nu, lagrange)
-    finite = np.isfinite(np.asarray(policy_kl))
-    # Finite steps follow the rule (x1.05 above the 0.2 target, x0.75 below, lambda += alpha nu gap);
-    # the others keep their previous values, and nothing becomes NaN.
-    expected_nu = np.where(~finite, 0.01, np.where(np.asarray(policy_kl) >= 0.2, 0.0105, 0.0075))
-    np.testing.assert_allclose(np.asarray(new_nu), expected_nu, rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(new_lagrange)[..., 0], np.where(finite, 0.5 * 0.01, 0.0), rtol=1e-6)
+    # nu_t: x1.05 at or above the 0.2 target (inf included), x0.75 below, unchanged where
+    # the KL is NaN. lambda_t += alpha nu_t gap_t, unchanged where the gap is NaN.
+    np.testing.assert_allclose(np.asarray(new_nu), [[0.0105, 0.01, 0.0075], [0.0105, 0.0105, 0.0075]],
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(new_lagrange)[..., 0], [[0.005, 0.005, 0.005], [0.005, 0.005, 0.0]],
+                               rtol=1e-6)
+    assert np.all(np.isfinite(np.asarray(new_nu))) and np.all(np.isfinite(np.asarray(new_lagrange)))

@@ -32,8 +32,8 @@ def runs(tmp_path_factory):
 
 def test_run_directory_holds_metrics_plot_config_and_checkpoints(runs):
     straight, _ = runs
-    assert sorted(os.listdir(straight)) == ["best", "checkpoints", "learning_curve.png", "metrics.jsonl",
-                                            "run.json"]
+    assert sorted(os.listdir(straight)) == ["best", "best.json", "checkpoints", "learning_curve.png",
+                                            "metrics.jsonl", "run.json"]
     record = json.load(open(os.path.join(straight, "run.json")))
     assert record["task"] == "pointmass" and record["iterations"] == 4 and record["config"]["T"] == 40
     rows = metric_rows(straight)
@@ -64,6 +64,38 @@ def test_best_holds_the_lowest_validation_iteration(runs, capsys):
     # evaluate --best loads the state of that iteration, not the last one.
     assert evaluate_script.main([straight, "--best", "--conditions", "5"]) == 0
     assert f"after {best_step} iterations" in capsys.readouterr().out
+
+
+def test_best_is_chosen_by_valid_validation_rollouts_and_survives_resume(tmp_path, monkeypatch, capsys):
+    from gpsjax import experiment
+
+    # Scripted validation (score, diverged rollouts) per iteration: iteration 1 has the lowest
+    # score but a diverged rollout, iterations 2-3 (after the resume) are worse than 0.
+    scripted = [(1.0, 0), (0.5, 1), (2.0, 0), (3.0, 0)]
+    real = experiment.evaluation_summary
+    calls = []
+
+    def summary(task, evaluation, num_validation=0):
+        out = real(task, evaluation, num_validation)
+        if not num_validation:  # evaluate.py's call: no validation rows
+            return out
+        score, invalid = scripted[len(calls)]
+        calls.append(score)
+        out.update(policy_validation_final_distance=score, policy_validation_invalid=invalid)
+        return out
+
+    monkeypatch.setattr(experiment, "evaluation_summary", summary)
+    straight, resumed = str(tmp_path / "straight"), str(tmp_path / "resumed")
+    assert _train("--iterations", "4", "--output", straight) == 0
+    calls.clear()
+    assert _train("--iterations", "2", "--output", resumed) == 0
+    assert _train("--iterations", "4", "--output", resumed, "--resume") == 0
+    for directory in (straight, resumed):
+        assert os.listdir(os.path.join(directory, "best")) == ["1"]
+        assert json.load(open(os.path.join(directory, "best.json")))["iteration"] == 0
+    assert "best validation iteration 1 " in capsys.readouterr().out
+    assert evaluate_script.main([resumed, "--best", "--conditions", "5"]) == 0
+    assert "after 1 iterations" in capsys.readouterr().out
 
 
 def test_evaluate_script_prints_table(runs, capsys):
