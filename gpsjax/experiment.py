@@ -331,7 +331,7 @@ def plot_learning_curve(directory: str, task) -> str:
     for key, label in CURVES:
         axes[0].plot(iterations, [r[f"{key}_cost"] for r in rows], marker=".", label=label)
         axes[1].plot(iterations, [r[f"{key}_{task.headline}"] for r in rows], marker=".", label=label)
-    best = best_row(task, rows, directory)
+    best = best_row(rows, directory)
     if best is not None:
         axes[1].plot(iterations, [r.get(f"policy_validation_{task.headline}", np.nan) for r in rows],
                      linestyle=":", color="gray", label="global policy, validation")
@@ -356,7 +356,8 @@ def plot_learning_curve(directory: str, task) -> str:
 
 
 def summary_table(task, rows: list[dict], directory: Optional[str] = None) -> str:
-    """A plain-text table of the last iteration's results."""
+    """A plain-text table of the last iteration's results, and of the best validation
+    iteration when ``directory`` (the run's) has one."""
     if not rows:
         return "(no iterations)"
     last = rows[-1]
@@ -364,7 +365,7 @@ def summary_table(task, rows: list[dict], directory: Optional[str] = None) -> st
              f"{'':24s} {'cost':>12s} {task.headline:>22s}"]
     for key, label in CURVES:
         lines.append(f"{label:24s} {last[f'{key}_cost']:12.4g} {last[f'{key}_{task.headline}']:22.4g}")
-    best = best_row(task, rows, directory)
+    best = best_row(rows, directory)
     if best is not None:
         lines.append(f"best validation iteration {best['iteration'] + 1} (saved in {BEST}/): "
                      f"validation {best[f'policy_validation_{task.headline}']:.4g}, "
@@ -373,15 +374,15 @@ def summary_table(task, rows: list[dict], directory: Optional[str] = None) -> st
     return "\n".join(lines)
 
 
-def best_row(task, rows: list[dict], directory: Optional[str] = None) -> Optional[dict]:
-    """The metrics row of the iteration in best/: named by ``directory``'s best.json when
-    given, else the lowest finite validation score among ``rows``; None if there is none."""
-    if directory is not None:
-        record = read_best(directory)
-        matching = [r for r in rows if record is not None and r["iteration"] == record["iteration"]]
-        return matching[0] if matching else None
-    scored = [r for r in rows if np.isfinite(validation_score(task, r))]
-    return min(scored, key=lambda r: validation_score(task, r)) if scored else None
+def best_row(rows: list[dict], directory: Optional[str]) -> Optional[dict]:
+    """The metrics row of the iteration best/ holds, as ``directory``'s best.json names it
+    (the one record of the choice, so table, plot and best/ cannot disagree); None if
+    there is no directory, no best.json or no such row."""
+    record = read_best(directory) if directory is not None else None
+    if record is None:
+        return None
+    matching = [r for r in rows if r["iteration"] == record["iteration"]]
+    return matching[0] if matching else None
 
 
 def load_run(directory: str, best: bool = False) -> Run:
