@@ -74,6 +74,7 @@ def load_model(
     eulerdamp: Optional[bool] = None,
     integrator: Optional[str] = None,
     max_contact_points: Optional[int] = None,
+    max_geom_pairs: Optional[int] = None,
 ) -> tuple[mujoco.MjModel, mjx.Model]:
     """Compiles an MJCF file with the hand parameters applied; returns (MjModel, mjx.Model).
 
@@ -85,6 +86,8 @@ def load_model(
         None keeps the file's value (docs/model.md explains the defaults).
     max_contact_points: MJX-only cap on contact slots (keeps the closest; MuJoCo C
         ignores it); None keeps the file's (the scenes use 16, 16, 24).
+    max_geom_pairs: MJX-only broad phase: per collision-function group, only this
+        many pairs whose bounding spheres are closest are tested; None keeps the file's.
     Raises ValueError (one line) for a missing or malformed file or a bad parameter.
     """
     path = pathlib.Path(xml_path)
@@ -110,11 +113,14 @@ def load_model(
     for act in spec.actuators:
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.ctrlrange = np.array([-torque_limit, torque_limit])
-    if max_contact_points is not None:
+    for name, value in (("max_contact_points", max_contact_points),
+                        ("max_geom_pairs", max_geom_pairs)):
+        if value is None:
+            continue
         for num in list(spec.numerics):
-            if num.name == "max_contact_points":
+            if num.name == name:
                 spec.delete(num)
-        spec.add_numeric(name="max_contact_points", data=[float(max_contact_points)])
+        spec.add_numeric(name=name, data=[float(value)])
     try:
         mj_model = spec.compile()
     except Exception as err:

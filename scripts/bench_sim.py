@@ -193,6 +193,8 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=None, help="solver iterations override")
     p.add_argument("--ls-iterations", type=int, default=None)
     p.add_argument("--max-contact-points", type=int, default=None)
+    p.add_argument("--max-geom-pairs", type=int, default=None)
+    p.add_argument("--solver", choices=["newton", "cg"], default=None)
     p.add_argument("--c-threads", type=int, default=os.cpu_count())
     p.add_argument("--skip-c", action="store_true")
     p.add_argument("--skip-c-threads", action="store_true", help="skip the ThreadPoolExecutor baseline")
@@ -213,7 +215,8 @@ def main(argv=None) -> int:
     rows = []
     for scene in a.scenes:
         overrides = dict(iterations=a.iterations, ls_iterations=a.ls_iterations,
-                         max_contact_points=a.max_contact_points)
+                         max_contact_points=a.max_contact_points,
+                         max_geom_pairs=a.max_geom_pairs, solver=a.solver)
         mj_model, mjx_model = sim.load_model(sim.scene_path(scene), **overrides)
         for N, M in sizes:
             B = N * M
@@ -224,7 +227,9 @@ def main(argv=None) -> int:
             steps = B * T * a.substeps
             row = dict(scene=scene, N=N, M=M, T=T, substeps=a.substeps, physics_steps=steps,
                        solver_iterations=int(mj_model.opt.iterations),
-                       ls_iterations=int(mj_model.opt.ls_iterations), device=str(device.device_kind))
+                       ls_iterations=int(mj_model.opt.ls_iterations),
+                       solver=mujoco.mjtSolver(mj_model.opt.solver).name,
+                       xla_flags=os.environ.get("XLA_FLAGS", ""), device=str(device.device_kind))
             s, c, finite, X_mjx = bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, a.substeps, reps, opts)
             row.update(mjx_s=s, mjx_compile_s=c, mjx_steps_per_s=steps / s, mjx_finite=finite)
             if not a.skip_c:
