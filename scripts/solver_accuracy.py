@@ -9,6 +9,7 @@ largest joint-angle difference from the reference after 0.1 s and over the whole
 and the deepest penetration seen.
 
   python scripts/solver_accuracy.py --scenes cylinder cuboid --settings 2x4 1x4 3x2
+  python scripts/solver_accuracy.py --solver cg --settings 2x4 4x4
 """
 
 from __future__ import annotations
@@ -27,10 +28,11 @@ from scripts import bench_sim  # noqa: E402
 REFERENCE = (100, 50)
 
 
-def rollout(scene: str, iterations: int, ls_iterations: int, n: int, T: int, substeps: int):
+def rollout(scene: str, iterations: int, ls_iterations: int, n: int, T: int, substeps: int,
+            solver: str = "newton"):
     """Joint positions [n, T, nq] and the deepest penetration (m) of n closed-loop rollouts."""
     mj_model, _ = sim.load_model(sim.scene_path(scene), iterations=iterations,
-                                 ls_iterations=ls_iterations)
+                                 ls_iterations=ls_iterations, solver=solver)
     if (iterations, ls_iterations) == REFERENCE:
         mj_model.opt.tolerance = 1e-10
     rng = np.random.default_rng(0)
@@ -58,6 +60,8 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", nargs="+", default=["finger", "cylinder", "cuboid"])
     p.add_argument("--settings", nargs="+", default=["2x4", "1x4"],
                    help="solver iterations x line-search iterations, e.g. 2x4 1x4")
+    p.add_argument("--solver", choices=["newton", "cg"], default="newton",
+                   help="solver of the truncated settings (the reference is always Newton)")
     p.add_argument("--rollouts", type=int, default=4)
     p.add_argument("--T", type=int, default=100)
     p.add_argument("--substeps", type=int, default=10)
@@ -77,9 +81,9 @@ def main(argv=None) -> int:
         print(f"| {scene} | {REFERENCE[0]} x {REFERENCE[1]} (reference) | 0 | 0 | {1e3 * ref_pen:.2f} |",
               flush=True)
         for it, ls in settings:
-            Q, pen = rollout(scene, it, ls, a.rollouts, a.T, a.substeps)
+            Q, pen = rollout(scene, it, ls, a.rollouts, a.T, a.substeps, a.solver)
             err = np.abs(Q - ref)
-            print(f"| {scene} | {it} x {ls} | {err[:, :steps_01].max():.1e} | {err.max():.1e} | "
+            print(f"| {scene} | {a.solver} {it} x {ls} | {err[:, :steps_01].max():.1e} | {err.max():.1e} | "
                   f"{1e3 * pen:.2f} |", flush=True)
     return 0
 
