@@ -158,6 +158,13 @@ def bench_c_rollout(mj_model, conds_b, K, k, noise, substeps, nthread):
     return seconds, X
 
 
+def c_feedback(d, K_t, k_t, noise_t, qi, vi, lim):
+    """Sets d.ctrl by the benchmark's control law on the hand state: the MJX scan's
+    clip(K_t x + k_t + noise_t), for MuJoCo C stepping one MjData."""
+    x = np.concatenate([d.qpos[qi], d.qvel[vi]])
+    d.ctrl[:] = np.clip(K_t @ x + k_t + noise_t, -lim, lim)
+
+
 def bench_c_threads(mj_model, conds_b, K, k, noise, substeps, nthread):
     """Closed loop with a ThreadPoolExecutor over chunks of MjData (needs a GIL-free mj_step)."""
     B, T = noise.shape[:2]
@@ -169,11 +176,9 @@ def bench_c_threads(mj_model, conds_b, K, k, noise, substeps, nthread):
     def run_chunk(idx):
         for t in range(T):
             for b in idx:
-                d = datas[b]
-                x = np.concatenate([d.qpos[qi], d.qvel[vi]])
-                d.ctrl[:] = np.clip(K[t] @ x + k[t] + noise[b, t], -lim, lim)
+                c_feedback(datas[b], K[t], k[t], noise[b, t], qi, vi, lim)
                 for _ in range(substeps):
-                    mujoco.mj_step(mj_model, d)
+                    mujoco.mj_step(mj_model, datas[b])
 
     with ThreadPoolExecutor(nthread) as ex:
         t0 = time.perf_counter()

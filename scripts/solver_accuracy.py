@@ -45,8 +45,7 @@ def rollout(scene: str, iterations: int, ls_iterations: int, n: int, T: int, sub
     for b in range(n):
         d = bench_sim._c_initial(mj_model, conds[b])
         for t in range(T):
-            x = np.concatenate([d.qpos[qi], d.qvel[vi]])
-            d.ctrl[:] = np.clip(K[t] @ x + k[t] + noise[b, t], -lim, lim)
+            bench_sim.c_feedback(d, K[t], k[t], noise[b, t], qi, vi, lim)
             for _ in range(substeps):
                 mujoco.mj_step(mj_model, d)
                 if d.ncon:
