@@ -12,7 +12,9 @@ Scenes live in ``models/`` (see docs/model.md). Order conventions, shared by eve
 
 from __future__ import annotations
 
+import contextlib
 import pathlib
+import warnings
 from typing import Any, Callable, Optional, Sequence, Union
 
 import jax
@@ -21,6 +23,11 @@ import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
+
+try:  # the module whose loops ``unrolled_solver`` rewrites; see there
+    from mujoco.mjx._src import solver as _mjx_solver
+except ImportError:  # pragma: no cover - a future MJX layout
+    _mjx_solver = None
 
 from gpsjax import tactile
 from gpsjax.env import Environment
@@ -236,6 +243,91 @@ def set_joint_state(
     return SimState(data=data, taxels=read_taxels(mjx_model, data))
 
 
+# --------------------------------------------------------------------------- stepping
+SOLVER_LOOPS = ("auto", "while", "unrolled")
+
+
+class _UnrolledLax:
+    """``jax.lax`` as MJX's solver module sees it inside ``unrolled_solver``: the solver's
+    ``while_loop`` becomes ``iterations`` unrolled guarded copies of its body and the line
+    search's ``scan`` is unrolled; every other name is jax.lax's own."""
+
+    def __init__(self, iterations: int):
+        self._iterations = iterations
+
+    def __getattr__(self, name):
+        return getattr(jax.lax, name)
+
+    def while_loop(self, cond_fun, body_fun, init_val):
+        # Exact when the loop's own condition caps it at `iterations` (MJX's does:
+        # solver_niter >= opt.iterations ends it): a finished solve keeps its value.
+        val = init_val
+        for _ in range(self._iterations):
+            go = cond_fun(val)
+            nxt = body_fun(val)
+            val = jax.tree_util.tree_map(lambda a, b: jnp.where(go, a, b), nxt, val)
+        return val
+
+    def scan(self, f, init, xs=None, length=None, **kwargs):
+        kwargs["unroll"] = True
+        return jax.lax.scan(f, init, xs, length=length, **kwargs)
+
+
+class _JaxForMjxSolver:
+    def __init__(self, iterations: int):
+        self.lax = _UnrolledLax(iterations)
+
+    def __getattr__(self, name):
+        return getattr(jax, name)
+
+
+@contextlib.contextmanager
+def unrolled_solver(iterations: int):
+    """While tracing inside this block, MJX's constraint solver runs as straight-line code:
+    its ``while_loop`` over at most ``iterations`` Newton/CG iterations is unrolled into
+    guarded copies (a finished solve is kept by ``where``), its line-search ``scan`` too.
+
+    Why: at small batches a physics step is latency bound, and a ``while_loop`` with a
+    data-dependent predicate ends every iteration with a device-to-host copy of that
+    predicate and splits the step into separate launches (docs/performance.md measures
+    the effect). Under ``vmap`` the result is identical to the loop's: a batched
+    ``while_loop`` also runs the body for all lanes and selects per lane. Done by swapping
+    the ``jax`` name of MJX's solver module for the duration of the trace, since MJX has no
+    option for it; tracing is single-threaded per call, and the name is restored after.
+    """
+    if _mjx_solver is None or not hasattr(_mjx_solver, "jax"):
+        warnings.warn("unrolled_solver: this MJX has no mujoco.mjx._src.solver.jax; "
+                      "using its while loop", RuntimeWarning, stacklevel=2)
+        yield
+        return
+    saved = _mjx_solver.jax
+    _mjx_solver.jax = _JaxForMjxSolver(int(iterations))
+    try:
+        yield
+    finally:
+        _mjx_solver.jax = saved
+
+
+def resolve_solver_loop(solver_loop: str) -> str:
+    """'while' or 'unrolled' for a ``solver_loop`` name ('auto' by the default backend)."""
+    if solver_loop not in SOLVER_LOOPS:
+        raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
+    if solver_loop == "auto":
+        # Same numbers either way; the unrolled form compiles ~30 % slower on CPU, where
+        # the loop's host round trip costs nothing, and runs faster on a GPU.
+        return "while" if jax.default_backend() == "cpu" else "unrolled"
+    return solver_loop
+
+
+def physics_step(mjx_model: mjx.Model, data: mjx.Data, *, solver_loop: str = "auto") -> mjx.Data:
+    """One ``mjx.step``. solver_loop: 'while' (MJX's loop), 'unrolled'
+    (``unrolled_solver``) or 'auto' (unrolled except on CPU)."""
+    if resolve_solver_loop(solver_loop) == "while":
+        return mjx.step(mjx_model, data)
+    with unrolled_solver(mjx_model.opt.iterations):
+        return mjx.step(mjx_model, data)
+
+
 def control_step(
     mjx_model: mjx.Model,
     sim_state: SimState,
@@ -243,19 +335,22 @@ def control_step(
     substeps: int,
     *,
     pre_substep: Optional[Callable[[mjx.Model, mjx.Data], mjx.Data]] = None,
+    solver_loop: str = "auto",
+    unroll_substeps: int = 1,
 ) -> SimState:
     """One control step: ctrl [nu] clipped to the actuator ranges and held for
-    ``substeps`` ``mjx.step`` calls, then the taxels once. ``pre_substep(model, data) ->
-    data`` runs before every physics step (e.g. ``hold_servo``)."""
+    ``substeps`` physics steps (``physics_step`` with ``solver_loop``), then the taxels
+    once. ``pre_substep(model, data) -> data`` runs before every physics step (e.g.
+    ``hold_servo``); ``unroll_substeps`` is the unroll factor of the substep loop."""
     lo, hi = mjx_model.actuator_ctrlrange[:, 0], mjx_model.actuator_ctrlrange[:, 1]
     data = sim_state.data.replace(ctrl=jnp.clip(ctrl, lo, hi))
 
     def body(_, d):
         if pre_substep is not None:
             d = pre_substep(mjx_model, d)
-        return mjx.step(mjx_model, d)
+        return physics_step(mjx_model, d, solver_loop=solver_loop)
 
-    data = jax.lax.fori_loop(0, substeps, body, data)
+    data = jax.lax.fori_loop(0, substeps, body, data, unroll=max(1, int(unroll_substeps)))
     return SimState(data=data, taxels=read_taxels(mjx_model, data))
 
 
@@ -328,6 +423,8 @@ def make_environment(
     action_to_ctrl: Optional[Callable[[Any, SimState, jax.Array], jax.Array]] = None,
     dU: Optional[int] = None,
     pre_substep: Optional[Callable[[mjx.Model, mjx.Data], mjx.Data]] = None,
+    solver_loop: str = "auto",
+    unroll_substeps: int = 1,
 ) -> Environment:
     """An Environment whose params are ``mjx_model``.
 
@@ -335,8 +432,10 @@ def make_environment(
     state / observe default to ``hand_state_fn`` / ``hand_observe_fn``.
     action_to_ctrl(params, s, u [dU]) -> ctrl [nu] maps a task's action to all motors
     (default: u is ctrl, dU = nu); give dU with it. clip_action clips every action entry
-    to +-the model's torque limit; step applies ``control_step`` with ``substeps``.
+    to +-the model's torque limit; step applies ``control_step`` with ``substeps``,
+    ``solver_loop`` and ``unroll_substeps``.
     """
+    resolve_solver_loop(solver_loop)  # a bad name fails here, not at trace time
     state = state or hand_state_fn(mj_model)
     observe = observe or hand_observe_fn(mj_model)
     if action_to_ctrl is None:
@@ -352,7 +451,8 @@ def make_environment(
 
     def step(params, s, u):
         ctrl = u if action_to_ctrl is None else action_to_ctrl(params, s, u)
-        return control_step(params, s, ctrl, substeps, pre_substep=pre_substep)
+        return control_step(params, s, ctrl, substeps, pre_substep=pre_substep,
+                            solver_loop=solver_loop, unroll_substeps=unroll_substeps)
 
     example = jax.eval_shape(
         lambda m: SimState(data=mjx.make_data(m), taxels=jnp.zeros((len(_tips(m)) * tactile.TAXELS_PER_TIP,))),

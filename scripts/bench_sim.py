@@ -72,14 +72,15 @@ def controller(scene, T, dX, noise_std, B, rng):
     return K, k, noise
 
 
-def make_env(mj_model, mjx_model, substeps):
+def make_env(mj_model, mjx_model, substeps, solver_loop="auto", unroll_substeps=1):
     nq, nmocap = mj_model.nq, mj_model.nmocap
 
     def reset(params, cond):
         mocap = cond[nq:].reshape(nmocap, 3) if nmocap else None
         return sim.set_joint_state(params, cond[:nq], mocap_pos=mocap)
 
-    return sim.make_environment(mj_model, mjx_model, reset=reset, substeps=substeps)
+    return sim.make_environment(mj_model, mjx_model, reset=reset, substeps=substeps,
+                                solver_loop=solver_loop, unroll_substeps=unroll_substeps)
 
 
 def mjx_rollout_fn(env, T):
@@ -99,8 +100,9 @@ def mjx_rollout_fn(env, T):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, None, None, 0)))
 
 
-def bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, substeps, reps, compiler_options=None):
-    env = make_env(mj_model, mjx_model, substeps)
+def bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, substeps, reps, compiler_options=None,
+              solver_loop="auto", unroll_substeps=1):
+    env = make_env(mj_model, mjx_model, substeps, solver_loop, unroll_substeps)
     T = K.shape[0]
     fn = mjx_rollout_fn(env, T)
     args = (mjx_model, jnp.asarray(conds_b, jnp.float32), jnp.asarray(K, jnp.float32),
@@ -200,6 +202,10 @@ def main(argv=None) -> int:
     p.add_argument("--max-contact-points", type=int, default=None)
     p.add_argument("--max-geom-pairs", type=int, default=None)
     p.add_argument("--solver", choices=["newton", "cg"], default=None)
+    p.add_argument("--solver-loop", choices=sim.SOLVER_LOOPS, default="auto",
+                   help="MJX's solver while loop, or unrolled (sim.unrolled_solver); auto: "
+                        "unrolled except on CPU")
+    p.add_argument("--unroll-substeps", type=int, default=1, help="unroll factor of the substep loop")
     p.add_argument("--c-threads", type=int, default=os.cpu_count())
     p.add_argument("--skip-c", action="store_true")
     p.add_argument("--skip-c-threads", action="store_true", help="skip the ThreadPoolExecutor baseline")
@@ -234,8 +240,11 @@ def main(argv=None) -> int:
                        solver_iterations=int(mj_model.opt.iterations),
                        ls_iterations=int(mj_model.opt.ls_iterations),
                        solver=mujoco.mjtSolver(mj_model.opt.solver).name,
+                       solver_loop=sim.resolve_solver_loop(a.solver_loop),
+                       unroll_substeps=a.unroll_substeps,
                        xla_flags=os.environ.get("XLA_FLAGS", ""), device=str(device.device_kind))
-            s, c, finite, X_mjx = bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, a.substeps, reps, opts)
+            s, c, finite, X_mjx = bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, a.substeps, reps,
+                                            opts, a.solver_loop, a.unroll_substeps)
             row.update(mjx_s=s, mjx_compile_s=c, mjx_steps_per_s=steps / s, mjx_finite=finite)
             if not a.skip_c:
                 s_c, X_c = bench_c_rollout(mj_model, conds_b, K, k, noise, a.substeps, a.c_threads)
