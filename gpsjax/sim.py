@@ -308,21 +308,26 @@ def unrolled_solver(iterations: int):
         _mjx_solver.jax = saved
 
 
-def resolve_solver_loop(solver_loop: str) -> str:
-    """'while' or 'unrolled' for a ``solver_loop`` name ('auto' by the default backend)."""
+def resolve_solver_loop(solver_loop: str, mjx_model: Optional[mjx.Model] = None) -> str:
+    """'while' or 'unrolled' for a ``solver_loop`` name. 'auto': MJX's loop on CPU (same
+    numbers; there a loop costs no host round trip and the unrolled form compiles ~30 %
+    slower); on a GPU unrolled when the model has more degrees of freedom than actuators
+    (a passive object in the hand, whose contacts keep every solve to its full iteration
+    count), else MJX's loop, which ends early when no constraint is active (the hand
+    alone). Measured in docs/performance.md."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
-    if solver_loop == "auto":
-        # Same numbers either way; the unrolled form compiles ~30 % slower on CPU, where
-        # the loop's host round trip costs nothing, and runs faster on a GPU.
-        return "while" if jax.default_backend() == "cpu" else "unrolled"
-    return solver_loop
+    if solver_loop != "auto":
+        return solver_loop
+    if jax.default_backend() == "cpu" or mjx_model is None or mjx_model.nv <= mjx_model.nu:
+        return "while"
+    return "unrolled"
 
 
 def physics_step(mjx_model: mjx.Model, data: mjx.Data, *, solver_loop: str = "auto") -> mjx.Data:
     """One ``mjx.step``. solver_loop: 'while' (MJX's loop), 'unrolled'
-    (``unrolled_solver``) or 'auto' (unrolled except on CPU)."""
-    if resolve_solver_loop(solver_loop) == "while":
+    (``unrolled_solver``) or 'auto' (``resolve_solver_loop``)."""
+    if resolve_solver_loop(solver_loop, mjx_model) == "while":
         return mjx.step(mjx_model, data)
     with unrolled_solver(mjx_model.opt.iterations):
         return mjx.step(mjx_model, data)

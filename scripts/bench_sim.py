@@ -204,7 +204,7 @@ def main(argv=None) -> int:
     p.add_argument("--solver", choices=["newton", "cg"], default=None)
     p.add_argument("--solver-loop", choices=sim.SOLVER_LOOPS, default="auto",
                    help="MJX's solver while loop, or unrolled (sim.unrolled_solver); auto: "
-                        "unrolled except on CPU")
+                        "sim.resolve_solver_loop (unrolled on GPU for scenes with an object)")
     p.add_argument("--unroll-substeps", type=int, default=1, help="unroll factor of the substep loop")
     p.add_argument("--c-threads", type=int, default=os.cpu_count())
     p.add_argument("--skip-c", action="store_true")
@@ -240,7 +240,7 @@ def main(argv=None) -> int:
                        solver_iterations=int(mj_model.opt.iterations),
                        ls_iterations=int(mj_model.opt.ls_iterations),
                        solver=mujoco.mjtSolver(mj_model.opt.solver).name,
-                       solver_loop=sim.resolve_solver_loop(a.solver_loop),
+                       solver_loop=sim.resolve_solver_loop(a.solver_loop, mjx_model),
                        unroll_substeps=a.unroll_substeps,
                        xla_flags=os.environ.get("XLA_FLAGS", ""), device=str(device.device_kind))
             s, c, finite, X_mjx = bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, a.substeps, reps,

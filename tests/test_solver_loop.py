@@ -86,3 +86,14 @@ def test_bad_solver_loop_rejected():
     mj_model, mjx_model = sf.scene("finger")
     with pytest.raises(ValueError, match="solver_loop"):
         sim.make_environment(mj_model, mjx_model, reset=sim.hand_reset_fn(mj_model), solver_loop="scan")
+
+
+def test_auto_solver_loop_rule(monkeypatch):
+    _, finger = sf.scene("finger")
+    _, cuboid = sf.scene("cuboid")
+    assert finger.nv == finger.nu and cuboid.nv > cuboid.nu
+    assert sim.resolve_solver_loop("auto", cuboid) == "while"  # CPU (conftest)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert sim.resolve_solver_loop("auto", cuboid) == "unrolled"  # an object in the hand
+    assert sim.resolve_solver_loop("auto", finger) == "while"  # the hand alone
+    assert sim.resolve_solver_loop("unrolled", finger) == "unrolled"
