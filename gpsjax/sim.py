@@ -290,8 +290,10 @@ def unrolled_solver(iterations: int):
     Why: at small batches a physics step is latency bound, and a ``while_loop`` with a
     data-dependent predicate ends every iteration with a device-to-host copy of that
     predicate and splits the step into separate launches (docs/performance.md measures
-    the effect). Under ``vmap`` the result is identical to the loop's: a batched
-    ``while_loop`` also runs the body for all lanes and selects per lane. Done by swapping
+    the effect). The result is the loop's: a finished solve is never updated again, and
+    under ``vmap`` a batched ``while_loop`` also runs the body for every lane until all are
+    done, selecting per lane, so no work is added where every solve uses its full
+    iterations (the contact scenes; the hand alone often needs none). Done by swapping
     the ``jax`` name of MJX's solver module for the duration of the trace, since MJX has no
     option for it; tracing is single-threaded per call, and the name is restored after.
     """

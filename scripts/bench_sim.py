@@ -34,6 +34,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from gpsjax import sim  # noqa: E402
+from scripts.cli import OneLineParser, positive_int  # noqa: E402
 
 # Starting hand poses (actuator order), near the thesis's initial means; the PD gains of
 # the controller pull toward its targets.
@@ -190,23 +191,24 @@ def bench_c_threads(mj_model, conds_b, K, k, noise, substeps, nthread):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU check")
-    p.add_argument("--scenes", nargs="+", default=["finger", "cylinder", "cuboid"])
+    p.add_argument("--scenes", nargs="+", default=["finger", "cylinder", "cuboid"],
+                   choices=["finger", "cylinder", "cuboid"])
     p.add_argument("--sizes", nargs="+", default=None, help="N x M as NxM, e.g. 4x30 64x30")
-    p.add_argument("--T", type=int, default=None)
-    p.add_argument("--substeps", type=int, default=10)
-    p.add_argument("--reps", type=int, default=3)
-    p.add_argument("--iterations", type=int, default=None, help="solver iterations override")
-    p.add_argument("--ls-iterations", type=int, default=None)
-    p.add_argument("--max-contact-points", type=int, default=None)
-    p.add_argument("--max-geom-pairs", type=int, default=None)
+    p.add_argument("--T", type=positive_int, default=None)
+    p.add_argument("--substeps", type=positive_int, default=10)
+    p.add_argument("--reps", type=positive_int, default=3)
+    p.add_argument("--iterations", type=positive_int, default=None, help="solver iterations override")
+    p.add_argument("--ls-iterations", type=positive_int, default=None)
+    p.add_argument("--max-contact-points", type=positive_int, default=None)
+    p.add_argument("--max-geom-pairs", type=positive_int, default=None)
     p.add_argument("--solver", choices=["newton", "cg"], default=None)
     p.add_argument("--solver-loop", choices=sim.SOLVER_LOOPS, default="auto",
                    help="MJX's solver while loop, or unrolled (sim.unrolled_solver); auto: "
                         "sim.resolve_solver_loop (unrolled on GPU for scenes with an object)")
-    p.add_argument("--unroll-substeps", type=int, default=1, help="unroll factor of the substep loop")
-    p.add_argument("--c-threads", type=int, default=os.cpu_count())
+    p.add_argument("--unroll-substeps", type=positive_int, default=1, help="unroll factor of the substep loop")
+    p.add_argument("--c-threads", type=positive_int, default=os.cpu_count())
     p.add_argument("--skip-c", action="store_true")
     p.add_argument("--skip-c-threads", action="store_true", help="skip the ThreadPoolExecutor baseline")
     p.add_argument("--fast-compile", action="store_true", help="XLA backend optimisations off")
@@ -214,7 +216,12 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
 
     sizes = a.sizes or (["1x2", "2x2"] if a.quick else ["4x30", "64x30"])
-    sizes = [tuple(int(v) for v in s.lower().split("x")) for s in sizes]
+    try:
+        sizes = [tuple(positive_int(v) for v in s.lower().split("x")) for s in sizes]
+    except argparse.ArgumentTypeError as e:
+        p.fail(f"--sizes: {e}")
+    if any(len(nm) != 2 for nm in sizes):
+        p.fail("--sizes: give N x M as NxM, e.g. 4x30")
     T = a.T or (4 if a.quick else 100)
     reps = 1 if a.quick else a.reps
     opts = dict(xla_backend_optimization_level=0, xla_llvm_disable_expensive_passes=True) if a.fast_compile else None

@@ -97,3 +97,19 @@ def test_auto_solver_loop_rule(monkeypatch):
     assert sim.resolve_solver_loop("auto", cuboid) == "unrolled"  # an object in the hand
     assert sim.resolve_solver_loop("auto", finger) == "while"  # the hand alone
     assert sim.resolve_solver_loop("unrolled", finger) == "unrolled"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--sizes", "4x0"], "--sizes"),
+    (["--sizes", "4"], "NxM"),
+    (["--unroll-substeps", "0"], "positive"),
+    (["--solver-loop", "scan"], "--solver-loop"),
+])
+def test_bench_sim_bad_input_exits_2(argv, message, capsys):
+    from scripts import bench_sim
+
+    with pytest.raises(SystemExit) as err:
+        bench_sim.main(argv)
+    assert err.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0]
