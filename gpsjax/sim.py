@@ -79,6 +79,7 @@ def load_model(
     solver: Optional[str] = None,
     cone: Optional[str] = None,
     eulerdamp: Optional[bool] = None,
+    warmstart: Optional[bool] = None,
     integrator: Optional[str] = None,
     max_contact_points: Optional[int] = None,
     max_geom_pairs: Optional[int] = None,
@@ -89,7 +90,8 @@ def load_model(
     armature, damping: scalar or one value per ``HAND_JOINTS`` entry (actuator order),
         applied to the hand joints only (object joints keep the file's values).
     timestep, iterations, ls_iterations, solver ('newton'|'cg'), cone ('pyramidal'|
-        'elliptic'), eulerdamp, integrator ('euler'|'implicitfast'): MjOption overrides;
+        'elliptic'), eulerdamp, warmstart (the solver's start from the last step's
+        accelerations), integrator ('euler'|'implicitfast'): MjOption overrides;
         None keeps the file's value (docs/model.md explains the defaults).
     max_contact_points: MJX-only cap on contact slots (keeps the closest; MuJoCo C
         ignores it); None keeps the file's (the scenes use 16, 16, 24).
@@ -147,9 +149,11 @@ def load_model(
         opt.cone = _CONES[cone]
     if integrator is not None:
         opt.integrator = _INTEGRATORS[integrator]
-    if eulerdamp is not None:
-        bit = int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
-        opt.disableflags = (opt.disableflags & ~bit) if eulerdamp else (opt.disableflags | bit)
+    for enabled, bit in ((eulerdamp, mujoco.mjtDisableBit.mjDSBL_EULERDAMP),
+                         (warmstart, mujoco.mjtDisableBit.mjDSBL_WARMSTART)):
+        if enabled is not None:
+            bit = int(bit)
+            opt.disableflags = (opt.disableflags & ~bit) if enabled else (opt.disableflags | bit)
     return mj_model, mjx.put_model(mj_model)
 
 

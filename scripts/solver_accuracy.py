@@ -10,6 +10,7 @@ and the deepest penetration seen.
 
   python scripts/solver_accuracy.py --scenes cylinder cuboid --settings 2x4 1x4 3x2
   python scripts/solver_accuracy.py --solver cg --settings 2x4 4x4
+  python scripts/solver_accuracy.py --no-warmstart --settings 2x4 3x4
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ REFERENCE = (100, 50)
 
 
 def rollout(scene: str, iterations: int, ls_iterations: int, n: int, T: int, substeps: int,
-            solver: str = "newton"):
+            solver: str = "newton", warmstart: bool = True):
     """Joint positions [n, T, nq] and the deepest penetration (m) of n closed-loop rollouts."""
     mj_model, _ = sim.load_model(sim.scene_path(scene), iterations=iterations,
-                                 ls_iterations=ls_iterations, solver=solver)
+                                 ls_iterations=ls_iterations, solver=solver, warmstart=warmstart)
     if (iterations, ls_iterations) == REFERENCE:
         mj_model.opt.tolerance = 1e-10
     rng = np.random.default_rng(0)
@@ -61,6 +62,8 @@ def main(argv=None) -> int:
                    help="solver iterations x line-search iterations, e.g. 2x4 1x4")
     p.add_argument("--solver", choices=["newton", "cg"], default="newton",
                    help="solver of the truncated settings (the reference is always Newton)")
+    p.add_argument("--no-warmstart", action="store_true",
+                   help="truncated settings start each solve cold (the reference keeps the warm start)")
     p.add_argument("--rollouts", type=int, default=4)
     p.add_argument("--T", type=int, default=100)
     p.add_argument("--substeps", type=int, default=10)
@@ -80,9 +83,10 @@ def main(argv=None) -> int:
         print(f"| {scene} | {REFERENCE[0]} x {REFERENCE[1]} (reference) | 0 | 0 | {1e3 * ref_pen:.2f} |",
               flush=True)
         for it, ls in settings:
-            Q, pen = rollout(scene, it, ls, a.rollouts, a.T, a.substeps, a.solver)
+            Q, pen = rollout(scene, it, ls, a.rollouts, a.T, a.substeps, a.solver, not a.no_warmstart)
             err = np.abs(Q - ref)
-            print(f"| {scene} | {a.solver} {it} x {ls} | {err[:, :steps_01].max():.1e} | {err.max():.1e} | "
+            cold = ", no warm start" if a.no_warmstart else ""
+            print(f"| {scene} | {a.solver} {it} x {ls}{cold} | {err[:, :steps_01].max():.1e} | {err.max():.1e} | "
                   f"{1e3 * pen:.2f} |", flush=True)
     return 0
 

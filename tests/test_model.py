@@ -97,7 +97,7 @@ def test_torque_limit_parameter_symmetric():
 def test_parameters_and_solver_overrides():
     arm = np.linspace(1e-4, 2e-3, 16)
     m = _mj("cylinder", armature=arm, damping=0.02, iterations=5, ls_iterations=7, cone="elliptic",
-            eulerdamp=True, max_contact_points=12, max_geom_pairs=6, solver="cg")
+            eulerdamp=True, warmstart=False, max_contact_points=12, max_geom_pairs=6, solver="cg")
     np.testing.assert_allclose(m.dof_armature[sim.hand_dof_index(m)], arm)
     np.testing.assert_allclose(m.dof_damping[sim.hand_dof_index(m)], 0.02)
     hinge = m.joint("cylinder_hinge")
@@ -105,6 +105,8 @@ def test_parameters_and_solver_overrides():
     assert (m.opt.iterations, m.opt.ls_iterations) == (5, 7)
     assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
+    assert not _mj("cylinder").opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
     assert m.numeric("max_contact_points").data[0] == 12
     assert m.numeric("max_geom_pairs").data[0] == 6
     assert m.opt.solver == mujoco.mjtSolver.mjSOL_CG
