@@ -1,0 +1,151 @@
+"""Where a physics step's GPU time goes: bench_sim's closed-loop MJX rollout, run once under
+``jax.profiler`` (CUPTI kernel times in a perfetto trace), summarised per kernel family.
+
+  python scripts/profile_sim.py --scenes cylinder cuboid --out prof/   # on a GPU
+  python scripts/profile_sim.py --summarise prof/cuboid.perfetto.json.gz
+
+Prints, per scene: device kernels per physics step, their mean duration, device-busy time
+per step against the unprofiled batch's time per step (busy close to the wall time means
+the device, not the host's launches, sets the pace), the shares of the batched Cholesky
+and triangular solves (cuSOLVER potrf, cuBLAS trsm, their batch-pointer set-up, copies)
+and of scatter/gather fusions, and the kernel families with the most device time.
+"""
+
+from __future__ import annotations
+
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import shutil
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from scripts.cli import OneLineParser, positive_int  # noqa: E402
+
+LINALG = re.compile(r"potrf|trsm|MakeBatchPointers|Memcpy")
+SCATTER_GATHER = re.compile(r"scatter|gather")
+
+
+def device_kernels(trace: dict) -> list[dict]:
+    """Complete ('X') events of the busiest stream of the first device process."""
+    events = trace["traceEvents"]
+    processes = {e["pid"]: e["args"]["name"] for e in events
+                 if e.get("ph") == "M" and e.get("name") == "process_name"}
+    devices = [pid for pid, name in processes.items() if "/device:" in name]
+    spans = [e for e in events if e.get("ph") == "X" and e.get("pid") in devices]
+    if not spans:
+        return []
+    streams = collections.Counter((e["pid"], e["tid"]) for e in spans)
+    busiest = streams.most_common(1)[0][0]
+    return [e for e in spans if (e["pid"], e["tid"]) == busiest]
+
+
+def family(name: str) -> str:
+    """Kernel family: the name without instance numbers (``loop_add_fusion.12`` -> ``loop_add_fusion``)."""
+    return re.sub(r"\d+", "#", re.sub(r"[._]\d+$", "", name))[:90]
+
+
+def summarise(kernels: list[dict], physics_steps: int, top: int = 12) -> dict:
+    """Per-step counts and times (microseconds) of device kernels; shares in percent."""
+    busy = sum(e["dur"] for e in kernels)
+    by = collections.defaultdict(lambda: [0, 0.0])
+    for e in kernels:
+        entry = by[family(e["name"])]
+        entry[0] += 1
+        entry[1] += e["dur"]
+    share = lambda rx: 100.0 * sum(e["dur"] for e in kernels if rx.search(e["name"])) / busy  # noqa: E731
+    return dict(
+        kernels_per_step=len(kernels) / physics_steps,
+        mean_kernel_us=busy / len(kernels),
+        busy_us_per_step=busy / physics_steps,
+        linalg_percent=share(LINALG),
+        scatter_gather_percent=share(SCATTER_GATHER),
+        top=[(name, count, dur) for name, (count, dur) in
+             sorted(by.items(), key=lambda kv: -kv[1][1])[:top]],
+    )
+
+
+def print_summary(scene: str, s: dict, wall_us_per_step: float | None = None) -> None:
+    wall = f", unprofiled {wall_us_per_step:.0f} us/step" if wall_us_per_step else ""
+    print(f"{scene}: {s['kernels_per_step']:.0f} device kernels per physics step, mean "
+          f"{s['mean_kernel_us']:.2f} us; busy {s['busy_us_per_step']:.0f} us/step{wall}; "
+          f"Cholesky/trsm/pointers/copies {s['linalg_percent']:.0f} % of busy, scatter/gather "
+          f"fusions {s['scatter_gather_percent']:.0f} %")
+    for name, count, dur in s["top"]:
+        print(f"  {dur / 1e3:8.2f} ms {count:7d} x {dur / count:6.2f} us  {name}")
+
+
+def profile(scene: str, N: int, M: int, T: int, substeps: int, out: str) -> None:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gpsjax import sim
+    from scripts import bench_sim
+
+    mj_model, mjx_model = sim.load_model(sim.scene_path(scene))
+    rng = np.random.default_rng(0)
+    conds = np.repeat(bench_sim.conditions(mj_model, scene, N, rng), M, axis=0)
+    K, k, noise = bench_sim.controller(scene, T, 32, 0.01, N * M, rng)
+    fn = bench_sim.mjx_rollout_fn(bench_sim.make_env(mj_model, mjx_model, substeps), T)
+    args = (mjx_model, *(jnp.asarray(a, jnp.float32) for a in (conds, K, k, noise)))
+    compiled = fn.lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    steps = T * substeps
+    wall_us = (time.perf_counter() - t0) * 1e6 / steps
+    log_dir = os.path.join(out, f"{scene}-trace")
+    with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+        jax.block_until_ready(compiled(*args))
+    traces = glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    if not traces:
+        print(f"{scene}: the profiler wrote no perfetto trace", file=sys.stderr)
+        return
+    path = os.path.join(out, f"{scene}.perfetto.json.gz")
+    shutil.copy(traces[0], path)
+    with gzip.open(path, "rt") as f:
+        kernels = device_kernels(json.load(f))
+    if not kernels:
+        print(f"{scene}: no device kernels in the trace ({jax.default_backend()} run); "
+              f"unprofiled {wall_us:.0f} us/step")
+        return
+    print_summary(scene, summarise(kernels, steps), wall_us)
+
+
+def main(argv=None) -> int:
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenes", nargs="+", default=["cylinder", "cuboid"],
+                   choices=["finger", "cylinder", "cuboid"])
+    p.add_argument("--N", type=positive_int, default=4)
+    p.add_argument("--M", type=positive_int, default=30)
+    p.add_argument("--T", type=positive_int, default=10, help="control steps (keep the trace small)")
+    p.add_argument("--substeps", type=positive_int, default=10)
+    p.add_argument("--out", default="profile-sim", help="directory for the traces")
+    p.add_argument("--summarise", nargs="+", metavar="TRACE", default=None,
+                   help="only summarise existing perfetto traces (T x substeps physics steps each)")
+    a = p.parse_args(argv)
+    steps = a.T * a.substeps
+    if a.summarise:
+        for path in a.summarise:
+            try:
+                with gzip.open(path, "rt") as f:
+                    kernels = device_kernels(json.load(f))
+            except (OSError, ValueError, KeyError) as err:
+                p.fail(f"cannot read trace {path}: {err}")
+            if not kernels:
+                p.fail(f"{path}: no device kernels in the trace")
+            print_summary(os.path.basename(path), summarise(kernels, steps))
+        return 0
+    os.makedirs(a.out, exist_ok=True)
+    for scene in a.scenes:
+        profile(scene, a.N, a.M, a.T, a.substeps, a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
