@@ -54,18 +54,17 @@ def _reset(mj_model):
 
 
 @functools.lru_cache(maxsize=None)
-def environment(name: str):
+def environment(name: str, solver_loop: str = "auto"):
     mj_model, mjx_model = scene(name)
-    return sim.make_environment(mj_model, mjx_model, reset=_reset(mj_model), substeps=SUBSTEPS)
+    return sim.make_environment(mj_model, mjx_model, reset=_reset(mj_model), substeps=SUBSTEPS,
+                                solver_loop=solver_loop)
 
 
 @functools.lru_cache(maxsize=None)
-def rollout(name: str):
-    """Compiled (params, conds [B, nq + 3 nmocap], us [B, T, nu]) -> dict of arrays:
-    taxels0 [B, 92], qpos [B, T, nq], qvel [B, T, nv], taxels [B, T, 92], u [B, T, nu],
-    x [B, T, dX], o [B, T, dO] (after each control step)."""
+def compiled_rollout(name: str, solver_loop: str = "auto"):
+    """The compiled program behind ``rollout`` (for its HLO)."""
     mj_model, mjx_model = scene(name)
-    env = environment(name)
+    env = environment(name, solver_loop)
 
     def one(params, cond, us):
         s0 = env.reset(params, cond)
@@ -83,7 +82,15 @@ def rollout(name: str):
     fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
     dc = mj_model.nq + 3 * mj_model.nmocap
     lowered = fn.lower(mjx_model, jnp.zeros((B, dc)), jnp.zeros((B, T, mj_model.nu)))
-    compiled = lowered.compile(compiler_options=FAST_COMPILE)
+    return lowered.compile(compiler_options=FAST_COMPILE)
+
+
+def rollout(name: str, solver_loop: str = "auto"):
+    """Compiled (conds [B, nq + 3 nmocap], us [B, T, nu]) -> dict of arrays:
+    taxels0 [B, 92], qpos [B, T, nq], qvel [B, T, nv], taxels [B, T, 92], u [B, T, nu],
+    x [B, T, dX], o [B, T, dO] (after each control step). One compile per (scene, loop)."""
+    _, mjx_model = scene(name)
+    compiled = compiled_rollout(name, solver_loop)
     return lambda conds, us: jax.tree.map(
         np.asarray, compiled(mjx_model, jnp.asarray(conds, jnp.float32), jnp.asarray(us, jnp.float32)))
 

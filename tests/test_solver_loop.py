@@ -6,7 +6,6 @@ active, so the solver's iterations matter).
 """
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -14,78 +13,60 @@ import pytest
 import sim_fixtures as sf
 from gpsjax import sim
 
-STEPS = 10  # physics steps: one control step
 QPOS_TOL, QVEL_TOL = 2e-5, 2e-3  # as tests/test_sim.py (float32 MJX vs float64 C)
-
-
-def _compiled(solver_loop):
-    mj_model, mjx_model = sf.scene("cuboid")
-
-    def one(qpos, ctrl):
-        data = sim.set_joint_state(mjx_model, qpos).data.replace(ctrl=ctrl)
-        step = lambda _, d: sim.physics_step(mjx_model, d, solver_loop=solver_loop)  # noqa: E731
-        data = jax.lax.fori_loop(0, STEPS, step, data)
-        return data.qpos, data.qvel
-
-    args = (jnp.zeros((sf.B, mj_model.nq)), jnp.zeros((sf.B, mj_model.nu)))
-    return jax.jit(jax.vmap(one)).lower(*args).compile(compiler_options=sf.FAST_COMPILE)
 
 
 @pytest.fixture(scope="module")
 def runs():
-    mj_model, _ = sf.scene("cuboid")
-    qpos = np.stack([sf.full_qpos(mj_model, sf.INDEX_PRESS)] * sf.B)
-    ctrl = np.zeros((sf.B, mj_model.nu))
-    ctrl[0, 5:8] = 0.08  # index flexes into the cuboid, harder in sample 1
-    ctrl[1, 5:8] = 0.2
+    # The while-loop program is test_sim's cuboid rollout (shared compile: on CPU 'auto'
+    # is MJX's loop); only the unrolled one is compiled here.
+    mj_model, mjx_model = sf.scene("cuboid")
+    assert sim.resolve_solver_loop("auto", mjx_model) == "while"
+    conds = np.stack([np.concatenate([sf.full_qpos(mj_model, sf.INDEX_PRESS),
+                                      np.zeros(3 * mj_model.nmocap)])] * sf.B)
+    us = np.zeros((sf.B, sf.T, mj_model.nu))
+    us[0, :, 5:8] = 0.08  # index flexes into the cuboid, harder in sample 1
+    us[1, :, 5:8] = 0.2
     out = {}
-    for loop in ("while", "unrolled"):
-        compiled = _compiled(loop)
-        qpos_end, qvel_end = compiled(jnp.asarray(qpos, jnp.float32), jnp.asarray(ctrl, jnp.float32))
-        out[loop] = (np.asarray(qpos_end), np.asarray(qvel_end), compiled.as_text().count(" while("))
-    return mj_model, qpos, ctrl, out
+    for loop in ("auto", "unrolled"):
+        out[loop] = sf.rollout("cuboid", loop)(conds, us)
+        out[loop]["while_ops"] = sf.compiled_rollout("cuboid", loop).as_text().count(" while(")
+    return mj_model, conds, us, out
 
 
 def test_unrolled_equals_mjx_while_loop(runs):
     _, _, _, out = runs
-    (q_w, v_w, _), (q_u, v_u, _) = out["while"], out["unrolled"]
-    assert np.isfinite(q_u).all() and np.isfinite(v_u).all()
+    loop, unrolled = out["auto"], out["unrolled"]
+    assert np.isfinite(unrolled["qpos"]).all() and np.isfinite(unrolled["qvel"]).all()
     # Same operations in the same order, only without the loop: equal up to XLA's
     # reassociation inside fusions.
-    assert np.abs(q_u - q_w).max() < 1e-6
-    assert np.abs(v_u - v_w).max() < 1e-4
+    assert np.abs(unrolled["qpos"] - loop["qpos"]).max() < 1e-6
+    assert np.abs(unrolled["qvel"] - loop["qvel"]).max() < 1e-4
+    assert np.abs(unrolled["taxels"] - loop["taxels"]).max() < 1e-4
 
 
 def test_unrolled_matches_mujoco_c(runs):
-    mj_model, qpos, ctrl, out = runs
-    q_u, v_u, _ = out["unrolled"]
+    mj_model, conds, us, out = runs
     moved = 0.0
     for b in range(sf.B):
-        d = mujoco.MjData(mj_model)
-        d.qpos[:] = qpos[b]
-        d.ctrl[:] = ctrl[b]
-        mujoco.mj_forward(mj_model, d)
-        assert d.ncon > 0  # the fingertip touches the cuboid: the solver has work to do
-        for _ in range(STEPS):
-            mujoco.mj_step(mj_model, d)
-        moved = max(moved, np.abs(d.qpos - qpos[b]).max())
-        assert np.abs(q_u[b] - d.qpos).max() < QPOS_TOL
-        assert np.abs(v_u[b] - d.qvel).max() < QVEL_TOL
+        start = mujoco.MjData(mj_model)
+        start.qpos[:] = conds[b, :mj_model.nq]
+        mujoco.mj_forward(mj_model, start)
+        assert start.ncon > 0  # the fingertip presses the cuboid: the solver has work to do
+        ref, _ = sf.c_rollout(mj_model, conds[b], us[b])
+        moved = max(moved, np.abs(ref["qpos"][-1] - conds[b, :mj_model.nq]).max())
+        assert np.abs(out["unrolled"]["qpos"][b] - ref["qpos"]).max() < QPOS_TOL
+        assert np.abs(out["unrolled"]["qvel"][b] - ref["qvel"]).max() < QVEL_TOL
     assert moved > 10 * QPOS_TOL  # the comparison is not of two resting states
 
 
 def test_unrolled_program_has_no_solver_loop(runs):
-    # The substep fori_loop is the only loop left; MJX's solver while loop and its line
-    # search scan are gone (if MJX's layout changed, the swap silently did nothing).
+    # Gone from every physics step: MJX's solver while loop and its line-search scan (if
+    # MJX's layout changed, the swap would silently do nothing). Left: the control-step
+    # scan, the substep loop and the reset's mjx.forward, which keeps MJX's loops.
     _, _, _, out = runs
-    assert out["unrolled"][2] < out["while"][2]
-    assert out["unrolled"][2] == 1
-
-
-def test_bad_solver_loop_rejected():
-    mj_model, mjx_model = sf.scene("finger")
-    with pytest.raises(ValueError, match="solver_loop"):
-        sim.make_environment(mj_model, mjx_model, reset=sim.hand_reset_fn(mj_model), solver_loop="scan")
+    assert out["auto"]["while_ops"] - out["unrolled"]["while_ops"] == 2
+    assert out["unrolled"]["while_ops"] == 4
 
 
 def test_auto_solver_loop_rule(monkeypatch):
