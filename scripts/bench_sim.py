@@ -101,17 +101,24 @@ def mjx_rollout_fn(env, T):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, None, None, 0)))
 
 
-def bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, substeps, reps, compiler_options=None,
-              solver_loop="auto", unroll_substeps=1):
+def compile_mjx(mj_model, mjx_model, conds_b, K, k, noise, substeps, compiler_options=None,
+                solver_loop="auto", unroll_substeps=1):
+    """(compiled rollout, its arguments, compile seconds), warmed up by one call."""
     env = make_env(mj_model, mjx_model, substeps, solver_loop, unroll_substeps)
-    T = K.shape[0]
-    fn = mjx_rollout_fn(env, T)
+    fn = mjx_rollout_fn(env, K.shape[0])
     args = (mjx_model, jnp.asarray(conds_b, jnp.float32), jnp.asarray(K, jnp.float32),
             jnp.asarray(k, jnp.float32), jnp.asarray(noise, jnp.float32))
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile(compiler_options=compiler_options)
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(*args))  # warm-up
+    return compiled, args, compile_s
+
+
+def bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, substeps, reps, compiler_options=None,
+              solver_loop="auto", unroll_substeps=1):
+    compiled, args, compile_s = compile_mjx(mj_model, mjx_model, conds_b, K, k, noise, substeps,
+                                            compiler_options, solver_loop, unroll_substeps)
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()

@@ -69,6 +69,12 @@ def summarise(kernels: list[dict], physics_steps: int, top: int = 12) -> dict:
     )
 
 
+def read_kernels(path: str) -> list[dict]:
+    """``device_kernels`` of a gzipped perfetto trace file."""
+    with gzip.open(path, "rt") as f:
+        return device_kernels(json.load(f))
+
+
 def print_summary(scene: str, s: dict, wall_us_per_step: float | None = None) -> None:
     wall = f", unprofiled {wall_us_per_step:.0f} us/step" if wall_us_per_step else ""
     print(f"{scene}: {s['kernels_per_step']:.0f} device kernels per physics step, mean "
@@ -81,7 +87,6 @@ def print_summary(scene: str, s: dict, wall_us_per_step: float | None = None) ->
 
 def profile(scene: str, N: int, M: int, T: int, substeps: int, out: str) -> None:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from gpsjax import sim
@@ -91,10 +96,7 @@ def profile(scene: str, N: int, M: int, T: int, substeps: int, out: str) -> None
     rng = np.random.default_rng(0)
     conds = np.repeat(bench_sim.conditions(mj_model, scene, N, rng), M, axis=0)
     K, k, noise = bench_sim.controller(scene, T, 32, 0.01, N * M, rng)
-    fn = bench_sim.mjx_rollout_fn(bench_sim.make_env(mj_model, mjx_model, substeps), T)
-    args = (mjx_model, *(jnp.asarray(a, jnp.float32) for a in (conds, K, k, noise)))
-    compiled = fn.lower(*args).compile()
-    jax.block_until_ready(compiled(*args))
+    compiled, args, _ = bench_sim.compile_mjx(mj_model, mjx_model, conds, K, k, noise, substeps)
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args))
     steps = T * substeps
@@ -108,8 +110,7 @@ def profile(scene: str, N: int, M: int, T: int, substeps: int, out: str) -> None
         return
     path = os.path.join(out, f"{scene}.perfetto.json.gz")
     shutil.copy(traces[0], path)
-    with gzip.open(path, "rt") as f:
-        kernels = device_kernels(json.load(f))
+    kernels = read_kernels(path)
     if not kernels:
         print(f"{scene}: no device kernels in the trace ({jax.default_backend()} run); "
               f"unprofiled {wall_us:.0f} us/step")
@@ -133,8 +134,7 @@ def main(argv=None) -> int:
     if a.summarise:
         for path in a.summarise:
             try:
-                with gzip.open(path, "rt") as f:
-                    kernels = device_kernels(json.load(f))
+                kernels = read_kernels(path)
             except (OSError, ValueError, KeyError) as err:
                 p.fail(f"cannot read trace {path}: {err}")
             if not kernels:
