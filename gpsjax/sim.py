@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
+from gpsjax._quiet import mjx  # MJX without its Warp probe messages
 
 try:  # the module whose loops ``unrolled_solver`` rewrites; see there
     from mujoco.mjx._src import solver as _mjx_solver

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from gpsjax._quiet import mjx  # MJX without its Warp probe messages
 
 TAXELS_PER_TIP = 23
 
