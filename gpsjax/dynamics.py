@@ -101,7 +101,7 @@ def conditional_gaussian_fit(
     sig_zz = sig_zz + jnp.diag(regularization + relative_regularization * jnp.diagonal(sig_zz))
     sig_zy = sigma[:dim_in, dim_in:]
     sig_yy = sigma[dim_in:, dim_in:]
-    chol = jnp.linalg.cholesky(sig_zz)
+    chol = linalg.cholesky(sig_zz)
     half = linalg.solve_triangular(chol, sig_zy, lower=True)  # L^-1 sigma_zy
     F = linalg.solve_triangular(chol.T, half, lower=False).T
     f = mu[dim_in:] - F @ mu[:dim_in]

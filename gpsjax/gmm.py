@@ -82,7 +82,7 @@ def _component_log_densities(gmm: GaussianMixture, points: jax.Array) -> jax.Arr
     """log N(points_p | mean_k, cov_k): [P, K]; -inf for a component whose covariance is
     not positive definite (so it takes no responsibility and gets reseeded)."""
     d = points.shape[-1]
-    chol = jnp.linalg.cholesky(gmm.covs)
+    chol = linalg.cholesky(gmm.covs)
     diag = jnp.diagonal(chol, axis1=-2, axis2=-1)
     ok = jnp.all(jnp.isfinite(chol), axis=(-2, -1)) & jnp.all(diag > 0, axis=-1)
     chol = jnp.where(ok[:, None, None], chol, _eye_like(d, points.dtype))

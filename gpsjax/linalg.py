@@ -1,11 +1,16 @@
-"""Triangular solves that cannot wedge jaxlib's CPU runtime.
+"""Cholesky factorisation and triangular solves that cannot wedge jaxlib's CPU runtime.
 
-On CPU, jaxlib 0.10-0.11 runs a batched LAPACK triangular solve (strsm) by fanning the
-batch out into the intra-op thread pool it is already running on and blocking; two such
-solves running at once wedge a 2-core machine for good (gdb: both XLAEigen workers in
-lapack_strsm's ParallelBatchMap; gps_iteration hung on its 2nd-5th call, CI included).
-On CPU these functions use plain substitution in a ``fori_loop`` instead (the matrices
-here are at most ~100 wide); on GPU and elsewhere, LAPACK/cuSOLVER as usual.
+On CPU, jaxlib 0.10-0.11 runs a batched LAPACK factorisation or triangular solve
+(spotrf, strsm) by fanning the batch out into the intra-op thread pool it is already
+running on and blocking until the pieces are done; two such calls running at once (two
+independent ones inside one program, or two programs in flight) can each hold a worker
+while waiting for work only the other worker could run, which wedges a 2-core machine
+for good (gdb: both XLAEigen workers in ParallelBatchMap's BlockingCounter::Wait, under
+lapack_strsm and later lapack_spotrf; training hung after iteration 1 or 2, CI too).
+On CPU these functions therefore never call LAPACK: the factorisation is the
+column-by-column Cholesky-Banachiewicz recurrence and the solves plain substitution,
+each a ``fori_loop`` of vector operations (the matrices here are at most ~150 wide, so
+the O(n^3) loop costs little). On GPU and elsewhere, cuSOLVER/LAPACK as usual.
 """
 
 from __future__ import annotations
@@ -25,6 +30,35 @@ def _substitute(T, B, lower: bool):
         return X.at[i].set((B[i] - T[i] @ X) / T[i, i])
 
     return jax.lax.fori_loop(0, n, body, jnp.zeros_like(B))
+
+
+def _cholesky_columns(A):
+    """Lower Cholesky factor of one symmetric A [n, n] by columns; NaN where A is not PD,
+    as LAPACK's result is (callers test ``isfinite``)."""
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+
+    def body(j, L):
+        # Columns >= j of L are still zero, so L @ L[j] sums over k < j only.
+        v = A[:, j] - L @ L[j]
+        pivot = jnp.sqrt(v[j])  # NaN for a non-positive pivot
+        column = jnp.where(rows > j, v / pivot, jnp.where(rows == j, pivot, 0.0))
+        return L.at[:, j].set(column)
+
+    return jax.lax.fori_loop(0, n, body, jnp.zeros_like(A))
+
+
+def cholesky(A: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of symmetric A [..., n, n] (symmetrised first, as
+    jnp.linalg.cholesky does). Not PD: non-finite entries, as jnp.linalg.cholesky."""
+
+    def cpu(A):
+        # jnp.linalg.cholesky symmetrises its input the same way.
+        A = 0.5 * (A + jnp.swapaxes(A, -1, -2))
+        flat = A.reshape((-1,) + A.shape[-2:])
+        return jax.vmap(_cholesky_columns)(flat).reshape(A.shape)
+
+    return jax.lax.platform_dependent(A, cpu=cpu, default=jnp.linalg.cholesky)
 
 
 def solve_triangular(T: jax.Array, B: jax.Array, lower: bool) -> jax.Array:

@@ -54,13 +54,13 @@ def safe_cholesky(matrix: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     ``chol @ chol.T == repaired_matrix``. ``failed`` is a bool scalar.
     """
     matrix = symmetrize(matrix)
-    chol = jnp.linalg.cholesky(matrix)
+    chol = linalg.cholesky(matrix)
     failed = ~jnp.all(jnp.isfinite(chol))
     # Both branches are evaluated anyway under vmap, so compute the shift unconditionally.
     eye = jnp.eye(matrix.shape[-1], dtype=matrix.dtype)
     safe_input = jnp.where(jnp.isfinite(matrix), matrix, 0.0)
     shifted = safe_input + _gershgorin_shift(safe_input) * eye
-    chol_shifted = jnp.linalg.cholesky(shifted)
+    chol_shifted = linalg.cholesky(shifted)
     chol = jnp.where(failed, chol_shifted, chol)
     repaired = jnp.where(failed, shifted, matrix)
     return chol, repaired, failed

@@ -121,7 +121,7 @@ class PolicyNetwork:
 def set_covariance(state: PolicyState, cov: jax.Array) -> PolicyState:
     """Stores Sigma^pi [dU, dU] (must be PD) together with its Cholesky factor and inverse."""
     cov = symmetrize(cov)
-    chol = jnp.linalg.cholesky(cov)
+    chol = linalg.cholesky(cov)
     eye = jnp.eye(cov.shape[-1], dtype=cov.dtype)
     inv_cov = symmetrize(linalg.cho_solve(chol, eye))
     return state.replace(cov=cov, chol=chol, inv_cov=inv_cov)
@@ -366,7 +366,7 @@ def badmm_targets(
       the precision, pass ``train`` weights that do not contain nu again (validity only).
     """
     if inv_cov is None:
-        chol = jnp.linalg.cholesky(symmetrize(cov))
+        chol = linalg.cholesky(symmetrize(cov))
         eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
         inv_cov = symmetrize(linalg.cho_solve(chol, eye))
     inv_nu = jnp.where(nu > 0, 1.0 / jnp.where(nu > 0, nu, 1.0), 0.0)
