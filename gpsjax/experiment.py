@@ -248,8 +248,9 @@ def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
 def iterate(run: Run, start: int) -> Iterable[dict]:
     """Runs iterations start..iterations-1, saving after each; yields each metrics row.
 
-    The next iteration is dispatched (JAX runs it asynchronously) before this one's
-    checkpoint, metrics line and plot are written, so the file work overlaps the device's.
+    On an accelerator the next iteration is dispatched (JAX runs it asynchronously) before
+    this one's checkpoint, metrics line and plot are written, so the file work overlaps
+    the device's; on CPU it is dispatched after them.
     ``seconds`` in a row is the wall-clock time between consecutive rows."""
     base_key = jax.random.PRNGKey(run.seed)
     num_validation = int(run.validation_conditions.shape[0])
@@ -267,6 +268,10 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
         state, metrics = gps_iteration(run.problem, state, jax.random.fold_in(base_key, iteration))
         return state, metrics, evaluate(run.problem, state, tests)
 
+    # On CPU nothing is dispatched ahead: there a program in flight beside another one can
+    # wedge jaxlib's thread pool inside LAPACK (MJX factors its mass matrix with it; see
+    # gpsjax/linalg.py), and the overlap saves ~1 s of an iteration that takes minutes.
+    overlap = jax.default_backend() != "cpu"
     began = time.perf_counter()
     pending = dispatch(run.state, start) if start < run.iterations else None
     for iteration in range(start, run.iterations):
@@ -274,7 +279,7 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
         row = {"iteration": iteration}
         row.update({k: to_plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
         row.update(evaluation_summary(run.task, evaluation, num_validation))
-        if iteration + 1 < run.iterations:
+        if overlap and iteration + 1 < run.iterations:
             pending = dispatch(state, iteration + 1)
         now = time.perf_counter()
         row["seconds"] = now - began
@@ -292,6 +297,8 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
                                      {"iteration": iteration, "score": score})
         run.state = state
         plot_learning_curve(run.directory, run.task)
+        if not overlap and iteration + 1 < run.iterations:
+            pending = dispatch(state, iteration + 1)
         yield row
 
 
