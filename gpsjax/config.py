@@ -78,11 +78,16 @@ class GPSConfig:
             problems.append(f"T must be at least 2, got {self.T}")
         if self.algorithm not in ALGORITHMS:
             problems.append(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
-        for name in ("kl_step", "init_var", "policy_lr", "policy_init_var", "nu_init",
-                     "dynamics_min_points_per_cluster", "policy_min_points_per_cluster"):
+        for name, (low, strict) in TRACED_RANGES.items():
             value = getattr(self, name)
-            if isinstance(value, (int, float)) and not value > 0:
-                problems.append(f"{name} must be positive, got {value!r}")
+            if _is_concrete_number(value) and not _in_range(value, low, strict):
+                problems.append(f"{name} must be a finite number {'>' if strict else '>='} {low:g}, got {value!r}")
+        if _is_concrete_number(self.noise_smoothing_sigma) and not _in_range(self.noise_smoothing_sigma, 0, False):
+            problems.append(f"noise_smoothing_sigma must be a finite number >= 0, got {self.noise_smoothing_sigma!r}")
+        for low, high in (("min_step_mult", "max_step_mult"), ("eta_min", "eta_max"), ("nu_min", "nu_max")):
+            a, b = getattr(self, low), getattr(self, high)
+            if _is_concrete_number(a) and _is_concrete_number(b) and np.isfinite(a) and np.isfinite(b) and a > b:
+                problems.append(f"{low} ({a!r}) must not exceed {high} ({b!r})")
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -102,6 +107,36 @@ class GPSConfig:
         if "policy_hidden" in values:
             values["policy_hidden"] = tuple(values["policy_hidden"])
         return cls(**values)
+
+
+# Every traced field: (lower bound, strictly above it?). All must also be finite: an inf
+# or NaN here runs to the end with rc 0 and learns nothing (init_var=inf drops every
+# policy sample, policy_lr=inf gives a NaN loss, a negative prior strength or
+# regularisation fails every fit), so it is refused where the config is built.
+TRACED_RANGES = {
+    "kl_step": (0, True), "min_step_mult": (0, True), "max_step_mult": (0, True),
+    "init_var": (0, True), "dynamics_prior_strength": (0, False), "policy_prior_strength": (0, False),
+    "dynamics_min_points_per_cluster": (0, True), "policy_min_points_per_cluster": (0, True),
+    "regularization": (0, False), "eta_init": (0, True), "eta_min": (0, True), "eta_max": (0, True),
+    "policy_lr": (0, True), "policy_init_var": (0, True), "nu_init": (0, True), "lagrange_rate": (0, False),
+    "policy_kl_target": (0, True), "nu_increase": (1, False), "nu_decrease": (0, True),
+    "nu_min": (0, True), "nu_max": (0, True),
+}
+
+
+def _is_concrete_number(value) -> bool:
+    """A plain Python or NumPy scalar: what a config is built from (task defaults, --set,
+    run.json). Not an array: the pytree is rebuilt with tracers inside jit, with JAX
+    arrays after a restore and with whatever a tree.map over a state returns, and those
+    values were checked when the config was first built."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    return isinstance(value, (int, float, np.integer, np.floating))
+
+
+def _in_range(value, low, strict: bool) -> bool:
+    value = float(value)
+    return bool(np.isfinite(value) and (value > low if strict else value >= low))
 
 
 def to_plain(value):
