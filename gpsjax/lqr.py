@@ -106,6 +106,7 @@ def backward_pass(
     cost: QuadraticCost,
     dynamics: LinearGaussianDynamics,
     *,
+    value_scale: jax.Array | None = None,
     return_value: bool = False,
 ):
     """Maximum-entropy LQR backward pass (thesis 3.4.1, eq. 15 and the recursion below).
@@ -116,6 +117,12 @@ def backward_pass(
     covariance ``S_t = Q_uu^{-1}`` (the max-entropy solution). ``V_t`` keeps only the
     quadratic and linear terms (constants do not change the controller).
 
+    ``value_scale`` [T] (default ones) multiplies ``V_{t+1}`` inside ``Q_t``: it is the
+    ratio ``w_{t+1} / w_t`` of the entropy weights when the objective is
+    ``sum_t w_t (E[cost_t] - H_t)`` with cost_t already divided by w_t (the BADMM C-step,
+    whose w_t = eta + nu_t varies over t; see ``trajopt.entropy_weights``). The value
+    function returned is then the one of the scaled problem, V_t / w_t.
+
     When ``Q_uu`` is not positive definite at some step, that step uses a Gershgorin-
     shifted ``Q_uu`` (``safe_cholesky``) so the returned controller is finite and has a PD
     covariance, and ``non_pd`` is set: the caller should treat the solution as invalid
@@ -124,6 +131,7 @@ def backward_pass(
     Args:
       cost: Cm [T, dXU, dXU], cv [T, dXU] (cc unused).
       dynamics: Fm [T, dX, dXU], fv [T, dX]; the covariances do not enter.
+      value_scale: [T] or None; entry t scales V_{t+1} (the last entry is unused).
       return_value: also return the value function (static).
 
     Returns:
@@ -136,8 +144,9 @@ def backward_pass(
 
     def step(carry, inputs):
         Vxx_next, Vx_next = carry
-        Cm, cv, Fm, fv = inputs
+        Cm, cv, Fm, fv, scale = inputs
         # At t = T the carry is zero, so the (unused) last dynamics contribute nothing.
+        Vxx_next, Vx_next = scale * Vxx_next, scale * Vx_next
         Qm = symmetrize(Cm + Fm.T @ Vxx_next @ Fm)
         qv = cv + Fm.T @ (Vx_next + Vxx_next @ fv)
         Q_xx, Q_xu = Qm[:dX, :dX], Qm[:dX, dX:]
@@ -165,7 +174,11 @@ def backward_pass(
         jnp.zeros((dX, dX), dtype=cost.Cm.dtype),
         jnp.zeros((dX,), dtype=cost.Cm.dtype),
     )
-    inputs = (cost.Cm, cost.cv, dynamics.Fm, dynamics.fv)
+    T = cost.Cm.shape[0]
+    if value_scale is None:
+        value_scale = jnp.ones((T,), dtype=cost.Cm.dtype)
+    value_scale = jnp.broadcast_to(jnp.asarray(value_scale, cost.Cm.dtype), (T,))
+    inputs = (cost.Cm, cost.cv, dynamics.Fm, dynamics.fv, value_scale)
     _, (K, k, cov, chol, inv_cov, failed, Vxx, Vx) = jax.lax.scan(
         step, zeros, inputs, reverse=True
     )

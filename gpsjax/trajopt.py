@@ -33,6 +33,7 @@ __all__ = [
     "adapt_step_multiplier",
     "augmented_cost",
     "dual_search_eta",
+    "entropy_weights",
     "estimate_cost",
 ]
 
@@ -51,11 +52,15 @@ def augmented_cost(
     policy: Optional[LinearGaussianController] = None,
     lagrange: Optional[jax.Array] = None,
 ) -> QuadraticCost:
-    """Surrogate cost ``c~`` whose max-entropy LQR solves the Lagrangian (13) for fixed eta.
+    """Per-step surrogate cost ``c~_t`` of the Lagrangian (14) for fixed eta.
 
     Thesis eq. (14) and below, with ``c_t = l_t - lagrange_t^T u - nu_t log policy(u|x)``:
     ``c~_t = c_t / (eta + nu_t) + eta / (eta + nu_t) * (-log anchor(u|x))``
-    (normalising constants of the Gaussians dropped). ``anchor`` is the distribution
+    (normalising constants of the Gaussians dropped). The thesis writes one divisor for
+    the whole trajectory; with a per-step nu_t, step t is divided by its own entropy
+    weight w_t = eta + nu_t, and the max-entropy LQR of ``c~`` solves (14) only when it
+    carries V_{t+1} back scaled by w_{t+1} / w_t (``entropy_weights``, ``value_scales``;
+    ``dual_search_eta`` does). Dividing keeps the surrogate O(1) when eta reaches 1e16. ``anchor`` is the distribution
     the KL step is measured from: the previous local controller (BADMM, plain trajectory
     optimisation) or the linearised global policy (MDGPS). ``policy`` is the linearised
     global policy of the BADMM policy-KL term, weighted by ``nu``.
@@ -99,11 +104,31 @@ def augmented_cost(
     )
 
 
+def entropy_weights(eta: jax.Array, nu: Optional[jax.Array], T: int, dtype=jnp.float32) -> jax.Array:
+    """w_t = eta + nu_t [T]: the weight of the step-t action entropy in the Lagrangian.
+
+    Expanding (14) with KL(zeta || pi) = -H_t - E[log pi] per step and
+    eta KL(zeta || anchor) = -eta H - eta E[log anchor] gives
+    ``sum_t E[c_t - eta log anchor_t] - sum_t (eta + nu_t) H_t``: each step's entropy has
+    its own weight once nu_t varies over t, so dividing step t by w_t (``augmented_cost``)
+    is the same problem only if V_{t+1} is carried back scaled by w_{t+1} / w_t
+    (``value_scales``)."""
+    nu = jnp.zeros((T,), dtype) if nu is None else jnp.broadcast_to(jnp.asarray(nu, dtype), (T,))
+    return jnp.maximum(eta + nu, jnp.finfo(dtype).tiny)
+
+
+def value_scales(weights: jax.Array) -> jax.Array:
+    """w_{t+1} / w_t [T] for ``lqr.backward_pass(value_scale=)``; the last entry is unused (1)."""
+    return jnp.concatenate([weights[1:] / weights[:-1], jnp.ones((1,), weights.dtype)])
+
+
 def _solve_at_eta(log_eta, cost, dynamics, anchor, nu, policy, lagrange):
-    """Controller, KL to the anchor and non-PD flag for the surrogate at exp(log_eta)."""
+    """Controller, KL to the anchor and non-PD flag for the surrogate at exp(log_eta):
+    the minimiser of the Lagrangian (14) over linear-Gaussian controllers."""
     eta = jnp.exp(log_eta)
     surrogate = augmented_cost(cost, eta, anchor, nu=nu, policy=policy, lagrange=lagrange)
-    controller, non_pd = backward_pass(surrogate, dynamics)
+    weights = entropy_weights(eta, nu, cost.cc.shape[0], cost.cc.dtype)
+    controller, non_pd = backward_pass(surrogate, dynamics, value_scale=value_scales(weights))
     traj = forward_pass(controller, dynamics)
     kl = jnp.sum(trajectory_kl(controller, anchor, traj))
     return controller, kl, non_pd
