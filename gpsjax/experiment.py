@@ -6,17 +6,28 @@ A run directory holds
   learning_curve.png  cost and the task's headline metric per iteration (thesis Fig. 11)
   checkpoints/    orbax checkpoints of the full GPS state, one per iteration
   best/           the checkpoint of the iteration whose policy did best on the validation
-                  conditions (held out from training and from the unseen test set)
-  best.json       which iteration best/ holds and its validation score, written after it
+                  conditions (held out from training and from the unseen test set): a
+                  verified copy of that step of checkpoints/
+  best.json       which iteration best/ holds and its validation score, written after it;
+                  the one record of the choice (summary, plot and evaluate --best read it)
+Every checkpoint is sealed with checksums (gpsjax.checkpoint). A resumed run repairs
+whatever a kill at any point left behind (unfinished saves, a partial metrics line, a
+best/ or best.json one step behind), so the files always agree with each other and with
+an uninterrupted run.
 The scripts in scripts/ are thin command lines over these functions.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import json
 import os
+import shutil
+import signal
+import sys
+import threading
 import time
 from typing import Iterable, Optional
 
@@ -92,6 +103,19 @@ def parse_overrides(assignments: list[str]) -> dict:
     return values
 
 
+def merge_overrides(flags: dict, assignments: dict, flag_names: Optional[dict] = None) -> dict:
+    """Named flags' values (None: not given) with --set's: a field given both ways with
+    different values is a RunError (neither silently wins); ``flag_names``: field -> flag."""
+    merged = dict(flags)
+    for name, value in assignments.items():
+        given = flags.get(name)
+        if given is not None and json.dumps(to_plain(given)) != json.dumps(to_plain(value)):
+            flag = (flag_names or {}).get(name, f"--{name}")
+            raise RunError(f"{flag} {given} and --set {name}={to_plain(value)} disagree; give one of them")
+        merged[name] = value
+    return merged
+
+
 _ENVIRONMENTS: dict = {}
 
 
@@ -162,12 +186,73 @@ def _is_run_directory(directory: str) -> bool:
     return os.path.exists(os.path.join(directory, RUN_RECORD))
 
 
+def is_run_directory(directory: str) -> bool:
+    """Whether ``directory`` holds a run (its run.json)."""
+    return _is_run_directory(directory)
+
+
+def warn(message: str) -> None:
+    """One line on stderr: something was repaired or is suspect, and the run goes on."""
+    print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+def _plain(value):
+    return json.loads(json.dumps(to_plain(value)))
+
+
+def resume_settings(directory: str, task: Optional[str] = None, seed: Optional[int] = None,
+                    overrides: Optional[dict] = None, test_conditions: Optional[int] = None,
+                    validation_conditions: Optional[int] = None, flags: Optional[dict] = None) -> dict:
+    """The settings to resume ``directory``'s run with, from its run.json, so that no
+    original flag has to be retyped. A value given (not None) must agree with the stored
+    one, else RunError naming the field and the flag that set it (``flags``: field ->
+    flag, default ``--set FIELD``): a different config is a different run. Only
+    ``iterations`` may differ (to extend a run); not given, the stored count is kept.
+
+    Returns build_run's keyword arguments: task_name, seed, overrides, test_conditions,
+    validation_conditions."""
+    record = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
+    flags = flags or {}
+    try:
+        stored_config = GPSConfig.from_dict(record["config"])
+        stored = {"task": record["task"], "seed": int(record["seed"]),
+                  "test_conditions": int(record.get("test_conditions", 1)),
+                  "validation_conditions": int(record.get("validation_conditions", 0))}
+    except (KeyError, TypeError, ValueError) as error:
+        raise RunError(f"run record {os.path.join(directory, RUN_RECORD)} is malformed: {error}") from None
+    given = {"task": task, "seed": seed, "test_conditions": test_conditions,
+             "validation_conditions": validation_conditions}
+    values = {f.name: getattr(stored_config, f.name) for f in dataclasses.fields(GPSConfig)}
+    for name, value in (overrides or {}).items():
+        if value is not None and name != "iterations":
+            if name not in values:
+                raise RunError(f"unknown config field {name!r}")
+            given[name] = value
+    for name, value in given.items():
+        want = stored[name] if name in stored else values[name]
+        if value is not None and _plain(value) != _plain(want):
+            flag = flags.get(name, f"--{name.replace('_', '-')}" if name in stored else f"--set {name}")
+            raise RunError(f"{directory} holds a run with a different {name} ({_plain(want)!r}, not "
+                           f"{_plain(value)!r} from {flag}); drop {flag.split()[0]} to resume it as stored, "
+                           f"or choose another --output")
+    iterations = (overrides or {}).get("iterations")
+    values["iterations"] = int(record.get("iterations", 1)) if iterations is None else iterations
+    return {"task_name": stored["task"], "seed": stored["seed"], "overrides": values,
+            "test_conditions": stored["test_conditions"],
+            "validation_conditions": stored["validation_conditions"]}
+
+
 def prepare_directory(run: Run, resume: bool) -> int:
     """Creates or reopens the run directory; returns the iteration to start from.
 
     Never overwrites: a directory holding another run is refused unless ``resume`` and
-    its record matches this run's task, seed and config; a resumed run continues from
-    its last checkpoint (the metrics of later, unsaved iterations are dropped)."""
+    its record matches this run's task, seed and config (the first field that differs is
+    named). A resumed run continues from its last checkpoint; the checkpoints are the
+    truth and the rest is repaired to match them, with a one-line warning each: unfinished
+    saves are removed, an unsealed last step (killed before its seal) is dropped, later
+    and partial metrics lines are dropped, best/ and best.json are rebuilt from the
+    metrics where a kill left them behind. A corrupt last checkpoint is refused, naming
+    the last intact one: falling back silently would throw iterations away."""
     directory = run.directory
     if os.path.exists(directory) and not os.path.isdir(directory):
         raise RunError(f"{directory} exists and is not a directory")
@@ -178,17 +263,23 @@ def prepare_directory(run: Run, resume: bool) -> int:
         saved = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
         mine = run.record
         for key in ("task", "seed", "config", "test_conditions", "validation_conditions"):
-            if saved.get(key, 0) != json.loads(json.dumps(mine[key])):
+            if saved.get(key, 0) != _plain(mine[key]):
+                if key == "config" and isinstance(saved.get(key), dict):
+                    fields = sorted(k for k in set(saved[key]) | set(mine[key])
+                                    if saved[key].get(k) != _plain(mine[key].get(k)))
+                    key = f"{key} ({', '.join(f'{k}: {saved[key].get(k)!r} stored' for k in fields)})"
                 raise RunError(f"{directory} holds a run with a different {key}; resume it with the same "
                                f"settings or choose another --output")
-        step = checkpoint.latest_step(os.path.join(directory, CHECKPOINTS))
-        if step is None:
-            raise RunError(f"{directory} has no checkpoint to resume from")
+        step = resume_step(directory)
         if step > run.iterations:
             raise RunError(f"{directory} already ran {step} iterations, more than --iterations {run.iterations}")
-        _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, step)
-        run.state = place_state(restored)
-        _truncate_metrics(os.path.join(directory, METRICS), step)
+        if step > 0:
+            _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, step)
+            run.state = place_state(restored)
+        rows = repair_metrics(directory, step)
+        note = reconcile_best(directory, run.task, rows)
+        if note:
+            warn(note)
         checkpoint.write_sidecar(os.path.join(directory, RUN_RECORD), {**saved, "iterations": run.iterations})
         return step
     if resume:
@@ -200,23 +291,80 @@ def prepare_directory(run: Run, resume: bool) -> int:
     return 0
 
 
-def _truncate_metrics(path: str, iterations: int) -> None:
-    if not os.path.exists(path):
-        return
+def resume_step(directory: str) -> int:
+    """The checkpoint a resumed run starts from (0: none was finished), after removing
+    what a kill left unfinished in checkpoints/; CheckpointError if it is corrupt."""
+    checkpoints = os.path.join(directory, CHECKPOINTS)
+    removed = checkpoint.remove_unfinished(checkpoints)
+    if removed:
+        warn(f"removed {len(removed)} unfinished checkpoint save(s) in {checkpoints} ({', '.join(removed)}): "
+             f"the run was stopped while saving")
+    step = checkpoint.latest_step(checkpoints)
+    if step is None:
+        return 0
+    reason = checkpoint.check(checkpoints, step)
+    if reason == checkpoint.NOT_SEALED and (checkpoint.is_sealed(checkpoints) or checkpoint.steps(checkpoints) == [step]):
+        # Orbax had finished it but the seal was not written: the run was killed in between.
+        shutil.rmtree(os.path.join(checkpoints, str(step)))
+        warn(f"dropped checkpoint {step} in {checkpoints}: the run was stopped before it was sealed; "
+             f"iteration {step} runs again")
+        return resume_step(directory)
+    if reason == checkpoint.NOT_SEALED:
+        warn(f"the checkpoints in {checkpoints} carry no checksums (written by an older gpsjax): "
+             f"resuming from {step} unverified")
+    elif reason is not None:
+        raise checkpoint.CheckpointError(checkpoint.corrupt_message(checkpoints, step, reason))
+    return step
+
+
+def _parse_metrics(path: str) -> tuple[list[dict], bool]:
+    """The rows of a metrics file and whether its last line was partial (dropped: the
+    process died while writing it). Any other unreadable line is a RunError naming it."""
     with open(path) as handle:
-        rows = [line for line in handle if line.strip()]
-    kept = [line for line in rows if json.loads(line)["iteration"] < iterations]
-    with open(path + ".tmp", "w") as handle:
-        handle.writelines(kept)
-    os.replace(path + ".tmp", path)
+        lines = handle.read().split("\n")
+    numbered = [(number, line) for number, line in enumerate(lines, 1) if line.strip()]
+    rows, partial = [], False
+    for index, (number, line) in enumerate(numbered):
+        try:
+            row = json.loads(line)
+            if not isinstance(row, dict) or not isinstance(row.get("iteration"), int):
+                raise ValueError("no iteration")
+        except ValueError as error:
+            if index == len(numbered) - 1:
+                partial = True
+                break
+            raise RunError(f"{path} line {number} is unreadable ({error}); remove that line or the run") from None
+        rows.append(row)
+    return rows, partial
+
+
+def repair_metrics(directory: str, iterations: int) -> list[dict]:
+    """Keeps the metrics rows of the first ``iterations`` iterations (the checkpointed
+    ones) and returns them; a partial last line is dropped with a warning naming the file.
+    RunError if a checkpointed iteration has no row (the file was edited or lost)."""
+    path = os.path.join(directory, METRICS)
+    rows, partial = _parse_metrics(path) if os.path.exists(path) else ([], False)
+    if partial:
+        warn(f"dropped the partial last line of {path}: the run was stopped while writing it")
+    kept = [row for row in rows if row["iteration"] < iterations]
+    if [row["iteration"] for row in kept] != list(range(iterations)):
+        have = sorted({row["iteration"] + 1 for row in kept})
+        raise RunError(f"{path} lacks rows of iterations its checkpoints hold (checkpoint {iterations}; "
+                       f"rows for iterations {have or 'none'}); restore the file or start a new run")
+    if partial or len(kept) != len(rows):
+        with open(path + ".tmp", "w") as handle:
+            handle.writelines(json.dumps(row) + "\n" for row in kept)
+        os.replace(path + ".tmp", path)
+    return kept
 
 
 def read_metrics(directory: str) -> list[dict]:
+    """The metrics rows of a run (a partial last line, from a process killed while
+    writing it, left out: a resume drops it for good)."""
     path = os.path.join(directory, METRICS)
     if not os.path.exists(path):
         return []
-    with open(path) as handle:
-        return [json.loads(line) for line in handle if line.strip()]
+    return _parse_metrics(path)[0]
 
 
 def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
@@ -257,8 +405,8 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
     # Validation rows ride in the unseen-test batch: one rollout call either way.
     tests = jnp.asarray(np.concatenate([run.test_conditions, run.validation_conditions])
                         if num_validation else run.test_conditions)
-    # The score of what best/ holds, from its own record: rebuilding it from the metrics
-    # could disagree with best/ after a crash between the two writes.
+    # The score of what best/ holds, from its own record (prepare_directory made it agree
+    # with best/ and the metrics on resume).
     record = read_best(run.directory) if start > 0 else None
     best = record["score"] if record is not None else np.inf
 
@@ -284,22 +432,106 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
         now = time.perf_counter()
         row["seconds"] = now - began
         began = now
-        # Metrics line first, checkpoint second: a crash between them resumes from the
-        # previous checkpoint and drops this line, so every kept line has its checkpoint.
-        with open(os.path.join(run.directory, METRICS), "a") as handle:
-            handle.write(json.dumps(row) + "\n")
-        checkpoint.save(os.path.join(run.directory, CHECKPOINTS), iteration + 1, state)
-        score = validation_score(run.task, row)
-        if score < best:
-            best = score
-            checkpoint.save(os.path.join(run.directory, BEST), iteration + 1, state, keep=1)
-            checkpoint.write_sidecar(os.path.join(run.directory, BEST_RECORD),
-                                     {"iteration": iteration, "score": score})
-        run.state = state
-        plot_learning_curve(run.directory, run.task)
+        with interrupts_deferred():
+            best = record_iteration(run, iteration, state, row, best)
         if not overlap and iteration + 1 < run.iterations:
             pending = dispatch(state, iteration + 1)
         yield row
+
+
+def record_iteration(run: Run, iteration: int, state: GPSState, row: dict, best: float) -> float:
+    """Writes a finished iteration's files; returns the best validation score so far.
+
+    Metrics line first, checkpoint second: a kill between them resumes from the previous
+    checkpoint and drops this line, so every kept line has its checkpoint. best/ comes
+    from that checkpoint, then best.json names it, then the older best step goes: a kill
+    anywhere leaves best.json naming an intact step of best/, and a resume re-scores
+    from the metrics whatever did not finish (reconcile_best)."""
+    with open(os.path.join(run.directory, METRICS), "a") as handle:
+        handle.write(json.dumps(row) + "\n")
+    checkpoint.save(os.path.join(run.directory, CHECKPOINTS), iteration + 1, state)
+    score = validation_score(run.task, row)
+    if score < best:
+        best = score
+        save_best(run.directory, iteration + 1, score)
+    run.state = state
+    plot_learning_curve(run.directory, run.task)
+    return best
+
+
+def save_best(directory: str, step: int, score: float) -> None:
+    """Makes checkpoint ``step`` the run's best: a verified copy into best/ (the same
+    bytes as checkpoints/, no second serialisation), best.json naming it (atomically),
+    then the previous best step removed."""
+    best = os.path.join(directory, BEST)
+    checkpoint.copy_step(os.path.join(directory, CHECKPOINTS), step, best)
+    checkpoint.write_sidecar(os.path.join(directory, BEST_RECORD), {"iteration": step - 1, "score": score})
+    checkpoint.remove_steps(best, keep=step)
+
+
+def best_choice(task, rows: list[dict]) -> Optional[tuple[int, float]]:
+    """(iteration, score) that an uninterrupted run over ``rows`` keeps as its best: the
+    first strictly lowest finite validation score; None if none is finite."""
+    chosen, best = None, np.inf
+    for row in rows:
+        score = validation_score(task, row)
+        if score < best:
+            chosen, best = (row["iteration"], score), score
+    return chosen
+
+
+def reconcile_best(directory: str, task, rows: list[dict]) -> Optional[str]:
+    """Makes best/ and best.json hold what an uninterrupted run over ``rows`` (the
+    checkpointed iterations' metrics) would hold, after a kill between or during their
+    writes, or a corrupt best/; returns a line saying what was repaired, or None.
+
+    Derived from the metrics, not from best.json: a kill after the checkpoint but before
+    best/ leaves an iteration whose better score nothing else remembers."""
+    best = os.path.join(directory, BEST)
+    record_path = os.path.join(directory, BEST_RECORD)
+    removed = checkpoint.remove_unfinished(best)
+    choice = best_choice(task, rows)
+    if choice is None:
+        stale = os.path.exists(record_path) or checkpoint.steps(best)
+        if os.path.exists(record_path):
+            os.remove(record_path)
+        shutil.rmtree(best, ignore_errors=True)
+        return (f"removed {BEST}/ and {BEST_RECORD} of {directory}: no checkpointed iteration has a "
+                f"finite validation score") if stale else None
+    iteration, score = choice
+    step = iteration + 1
+    try:
+        record = read_best(directory)
+    except checkpoint.CheckpointError:
+        record = None
+    sealed = checkpoint.is_sealed(best) or checkpoint.is_sealed(os.path.join(directory, CHECKPOINTS))
+    intact = checkpoint.check(best, step) is None or (not sealed and os.path.isdir(os.path.join(best, str(step))))
+    if record == {"iteration": iteration, "score": score} and intact and checkpoint.steps(best) == [step]:
+        return None
+    save_best(directory, step, score)
+    why = "an unfinished save removed, " if removed else ""
+    return (f"repaired {BEST}/ and {BEST_RECORD} of {directory} ({why}the run was stopped while writing them or "
+            f"best/ was damaged): they now hold iteration {step}, the best validation score so far")
+
+
+@contextlib.contextmanager
+def interrupts_deferred():
+    """Holds a Ctrl-C (SIGINT) back until the block ends, then raises it: an iteration's
+    files are written whole or not at all, and no KeyboardInterrupt lands inside orbax,
+    whose half-done save printed its own traceback and an asyncio one. Outside the main
+    thread, or where SIGINT is not Python's default handler, it changes nothing."""
+    caught = []
+    previous = None
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+            if caught:
+                raise KeyboardInterrupt
 
 
 def validation_score(task, row: dict) -> float:
@@ -315,7 +547,82 @@ def validation_score(task, row: dict) -> float:
 def read_best(directory: str) -> Optional[dict]:
     """best.json of a run ({"iteration", "score"}), or None if it has none."""
     path = os.path.join(directory, BEST_RECORD)
-    return checkpoint.read_sidecar(path) if os.path.exists(path) else None
+    if not os.path.exists(path):
+        return None
+    record = checkpoint.read_sidecar(path)
+    if not isinstance(record, dict) or not isinstance(record.get("iteration"), int) or "score" not in record:
+        raise checkpoint.CheckpointError(f"{path} is malformed: {record!r}"[:200])
+    return record
+
+
+# Counters that are zero when every part of an iteration did its job; a non-zero one
+# means that part was skipped or patched over (the run goes on, but may learn nothing),
+# so the progress line and the summary show them instead of leaving them to
+# metrics.jsonl. One place: (metrics key, short label for the progress line, words for the
+# summary). A key a row lacks (an older run, a counter added later) is skipped, and any
+# other key ending in _failures or _fallbacks is shown under its own name.
+PROBLEM_COUNTERS = (
+    ("invalid_samples", "invalid", "invalid (diverged) training samples"),
+    ("trajopt_fallbacks", "fallbacks", "dual-search fallbacks (controller kept)"),
+    ("dynamics_fit_failures", "fit_fail", "dynamics-fit failures"),
+    ("dynamics_prior_failures", "dyn_prior_fail", "dynamics-prior failures"),
+    ("policy_prior_failures", "pol_prior_fail", "policy-prior failures"),
+    ("policy_dropped_samples", "dropped", "dropped policy samples"),
+    ("policy_kl_nonfinite", "kl_nan", "time steps with a non-finite policy KL"),
+    ("policy_loss", "loss_nan", "non-finite policy loss"),  # counted 1 when NaN/inf
+    ("local_invalid", "eval_local_invalid", "diverged local-controller evaluations"),
+    ("policy_train_invalid", "eval_seen_invalid", "diverged policy rollouts, seen conditions"),
+    ("policy_test_invalid", "eval_unseen_invalid", "diverged policy rollouts, unseen conditions"),
+    ("policy_validation_invalid", "eval_val_invalid", "diverged policy rollouts, validation conditions"),
+)
+_NON_FINITE_COUNTED = ("policy_loss",)  # a value, not a count: 1 when non-finite
+
+
+def problems(row: dict) -> dict:
+    """{metrics key: count} of the row's non-zero problem counters (PROBLEM_COUNTERS, in
+    that order, then unlisted *_failures / *_fallbacks keys); empty for a healthy iteration.
+    Per-condition lists are summed."""
+    known = [key for key, _, _ in PROBLEM_COUNTERS]
+    extra = sorted(k for k in row if k.endswith(("_failures", "_fallbacks")) and k not in known)
+    found = {}
+    for key in known + extra:
+        if key not in row or row[key] is None:
+            continue
+        values = np.asarray(row[key], dtype=float)
+        if key in _NON_FINITE_COUNTED:
+            count = float(np.sum(~np.isfinite(values)))
+        else:
+            # A NaN counter still says something went wrong: count it as one.
+            count = float(np.sum(np.where(np.isfinite(values), values, 1.0)))
+        if count:
+            found[key] = int(count) if count == int(count) else count
+    return found
+
+
+def problem_status(row: dict) -> str:
+    """The progress line's short form of problems(row): "fallbacks=3 dropped=12", or ""."""
+    labels = {key: short for key, short, _ in PROBLEM_COUNTERS}
+    return " ".join(f"{labels.get(k, k)}={v}" for k, v in problems(row).items())
+
+
+def problem_summary(rows: list[dict]) -> list[str]:
+    """Summary lines: per counter, its total over the rows, in how many iterations it was
+    non-zero and the last one; a single line saying so when every counter stayed zero."""
+    words = {key: text for key, _, text in PROBLEM_COUNTERS}
+    totals, seen, last = {}, {}, {}
+    for row in rows:
+        for key, count in problems(row).items():
+            totals[key] = totals.get(key, 0) + count
+            seen[key] = seen.get(key, 0) + 1
+            last[key] = row["iteration"] + 1
+    if not totals:
+        return ["problem counters: all zero (no fallbacks, fit failures, dropped samples or NaN losses)"]
+    lines = [f"WARNING: problems in {len({r['iteration'] for r in rows if problems(r)})} of {len(rows)} "
+             f"iterations (details per iteration in {METRICS}):"]
+    for key, total in totals.items():
+        amount = "" if key in _NON_FINITE_COUNTED else f"{total:g} "
+        lines.append(f"  {amount}{words.get(key, key)}: in {seen[key]} iteration(s), last in iteration {last[key]}")
+    return lines
 
 
 CURVES = (("local", "local controllers"), ("policy_train", "global policy, seen"),
@@ -333,12 +640,26 @@ def plot_learning_curve(directory: str, task) -> str:
     path = os.path.join(directory, PLOT)
     if not rows:
         return path
+    figure = learning_curve_figure(task, rows, best_row(rows, directory))
+    figure.savefig(path + ".tmp.png", dpi=110)
+    plt.close(figure)
+    os.replace(path + ".tmp.png", path)
+    return path
+
+
+def learning_curve_figure(task, rows: list[dict], best: Optional[dict] = None):
+    """The matplotlib figure plot_learning_curve saves (``best``: the best_row to mark)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
     iterations = [r["iteration"] + 1 for r in rows]
     figure, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for key, label in CURVES:
         axes[0].plot(iterations, [r[f"{key}_cost"] for r in rows], marker=".", label=label)
         axes[1].plot(iterations, [r[f"{key}_{task.headline}"] for r in rows], marker=".", label=label)
-    best = best_row(rows, directory)
     if best is not None:
         axes[1].plot(iterations, [r.get(f"policy_validation_{task.headline}", np.nan) for r in rows],
                      linestyle=":", color="gray", label="global policy, validation")
@@ -352,19 +673,18 @@ def plot_learning_curve(directory: str, task) -> str:
     axes[1].set_yscale("log" if all(v > 0 for v in headline_values) else "linear")
     for axis in axes:
         axis.set_xlabel("iteration")
+        axis.xaxis.set_major_locator(MaxNLocator(integer=True))  # no 1.5th iteration
         axis.grid(alpha=0.3)
     axes[1].legend()
     figure.suptitle(f"{task.name}: {task.description}")
     figure.tight_layout()
-    figure.savefig(path + ".tmp.png", dpi=110)
-    plt.close(figure)
-    os.replace(path + ".tmp.png", path)
-    return path
+    return figure
 
 
 def summary_table(task, rows: list[dict], directory: Optional[str] = None) -> str:
-    """A plain-text table of the last iteration's results, and of the best validation
-    iteration when ``directory`` (the run's) has one."""
+    """A plain-text table of the last iteration's results, the problem counters over all
+    rows (so a run whose every update fell back does not read like one that learned), and
+    the best validation iteration when ``directory`` (the run's) has one."""
     if not rows:
         return "(no iterations)"
     last = rows[-1]
@@ -372,6 +692,7 @@ def summary_table(task, rows: list[dict], directory: Optional[str] = None) -> st
              f"{'':24s} {'cost':>12s} {task.headline:>22s}"]
     for key, label in CURVES:
         lines.append(f"{label:24s} {last[f'{key}_cost']:12.4g} {last[f'{key}_{task.headline}']:22.4g}")
+    lines.extend(problem_summary(rows))
     best = best_row(rows, directory)
     if best is not None:
         lines.append(f"best validation iteration {best['iteration'] + 1} (saved in {BEST}/): "
@@ -406,6 +727,17 @@ def load_run(directory: str, best: bool = False) -> Run:
     overrides["iterations"] = record.get("iterations", 1)
     run = build_run(directory, task.name, seed, overrides, int(record.get("test_conditions", 1)),
                     int(record.get("validation_conditions", 0)))
-    _, restored = checkpoint.restore(os.path.join(directory, BEST if best else CHECKPOINTS), run.state)
+    if best:
+        chosen = read_best(directory)
+        if chosen is None:
+            raise RunError(f"{directory} has no best iteration ({BEST_RECORD} is missing: no validation "
+                           f"conditions, or none scored yet)")
+        try:
+            _, restored = checkpoint.restore(os.path.join(directory, BEST), run.state, int(chosen["iteration"]) + 1)
+        except checkpoint.CheckpointError as error:
+            raise checkpoint.CheckpointError(f"{error}; python scripts/train.py --resume --output {directory} "
+                                             f"rebuilds {BEST}/ from checkpoints/") from None
+    else:
+        _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state)
     run.state = place_state(restored)
     return run

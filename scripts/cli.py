@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -40,3 +41,32 @@ def positive_float(text: str) -> float:
     if not value > 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive finite number")
     return value
+
+
+def add_compile_cache_argument(parser: argparse.ArgumentParser) -> None:
+    """--compile-cache, the same for every script that compiles a GPS program: the first
+    compile of a finger program takes a minute or more on a CPU, a cached one seconds.
+    Pass its value to gpsjax.experiment.enable_compile_cache."""
+    parser.add_argument("--compile-cache", metavar="DIR",
+                        help="persistent XLA compilation cache, so a rerun with the same shapes skips "
+                             "compiling (default $GPSJAX_COMPILE_CACHE or ~/.cache/gpsjax/xla; '' disables)")
+
+
+DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops"
+
+
+def set_deterministic_gpu_ops(enabled: bool, environ=None) -> str:
+    """Puts ``--xla_gpu_deterministic_ops=true|false`` into XLA_FLAGS (``environ``:
+    os.environ by default) and returns the new value.
+
+    Without it, GPU reductions (atomics, autotuned kernels) may sum in a different order
+    on every run, so two runs with one seed on one GPU drift apart from the first
+    iteration. XLA reads XLA_FLAGS once, when its first backend starts: call this before
+    anything runs a JAX computation. Other flags in XLA_FLAGS are kept; an earlier setting
+    of this one is replaced, so the command-line choice is the one in force. The CPU
+    backend ignores it (CPU runs repeat bit for bit without it)."""
+    environ = os.environ if environ is None else environ
+    kept = [flag for flag in environ.get("XLA_FLAGS", "").split()
+            if flag.split("=", 1)[0] != DETERMINISTIC_FLAG]
+    environ["XLA_FLAGS"] = " ".join(kept + [f"{DETERMINISTIC_FLAG}={'true' if enabled else 'false'}"])
+    return environ["XLA_FLAGS"]

@@ -1,6 +1,13 @@
 #!/usr/bin/env python
 """Evaluate a trained run's global policy on fresh unseen conditions:
-python scripts/evaluate.py RUN_DIR --conditions 100 --seed S"""
+python scripts/evaluate.py RUN_DIR --conditions 100 --seed S
+
+Three rows, from two sets of conditions: "local controllers" and "global policy, seen"
+roll out on the run's own training conditions (the local controllers exist only for
+those), "global policy, unseen" on --conditions fresh ones drawn with --seed from a
+stream that training, its per-iteration test set and its validation set never use. Each
+row names its conditions, so the fixed training rows are not read as fresh results.
+"""
 
 from __future__ import annotations
 
@@ -10,16 +17,20 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, non_negative_int, positive_int  # noqa: E402
+from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int, positive_int  # noqa: E402
 
 
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir")
-    parser.add_argument("--conditions", type=positive_int, default=100, help="unseen conditions to draw")
-    parser.add_argument("--seed", type=non_negative_int, default=1, help="seed of the fresh conditions")
+    parser.add_argument("--conditions", type=positive_int, default=100,
+                        help="fresh unseen conditions for the 'global policy, unseen' row (the other two rows "
+                             "use the run's training conditions)")
+    parser.add_argument("--seed", type=non_negative_int, default=1,
+                        help="seed of the fresh unseen conditions (not of the training rows)")
     parser.add_argument("--best", action="store_true",
                         help="the best validation iteration's policy (best/) instead of the last")
+    add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
     if not os.path.isdir(args.run_dir):
         parser.fail(f"{args.run_dir} is not a run directory")
@@ -31,6 +42,7 @@ def main(argv=None) -> int:
     from gpsjax.checkpoint import CheckpointError
     from gpsjax.gps import evaluate
 
+    experiment.enable_compile_cache(args.compile_cache)
     try:
         run = experiment.load_run(args.run_dir, best=args.best)
     except (experiment.RunError, CheckpointError) as error:
@@ -40,13 +52,19 @@ def main(argv=None) -> int:
     result = evaluate(run.problem, run.state, jnp.asarray(conditions))
     summary = experiment.evaluation_summary(run.task, result)
     iteration = int(run.state.iteration)
-    print(f"{run.task.name} run {args.run_dir} after {iteration} iterations; "
-          f"{args.conditions} fresh unseen conditions (seed {args.seed})")
+    trained = int(run.config.conditions)
+    print(f"{run.task.name} run {args.run_dir} after {iteration} iterations")
+    print(f"  seen: the run's {trained} training conditions (its seed {run.seed}; fixed by the run, "
+          f"--conditions and --seed do not change them)")
+    print(f"  unseen: {args.conditions} fresh unseen conditions (--seed {args.seed}), never trained on")
     metrics = sorted({k.split("_", 2)[-1] for k in summary if k.startswith("policy_test_")} - {"cost", "invalid"})
-    header = f"{'':24s} {'cost':>10s}" + "".join(f" {m:>24s}" for m in metrics) + f" {'diverged':>9s}"
+    sources = {"local": f"{trained} seen", "policy_train": f"{trained} seen",
+               "policy_test": f"{args.conditions} unseen"}
+    header = f"{'':24s} {'conditions':>12s} {'cost':>10s}" + "".join(f" {m:>24s}" for m in metrics) \
+        + f" {'diverged':>9s}"
     print(header)
     for key, label in experiment.CURVES:
-        line = f"{label:24s} {summary[f'{key}_cost']:10.4g}"
+        line = f"{label:24s} {sources[key]:>12s} {summary[f'{key}_cost']:10.4g}"
         line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
         print(line + f" {summary[f'{key}_invalid']:9d}")
     return 0

@@ -14,48 +14,101 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, non_negative_int, positive_float, positive_int  # noqa: E402
+from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
+                         positive_float, positive_int, set_deterministic_gpu_ops)
+
+# --deterministic's default: XLA's deterministic GPU ops, so that two runs with one seed on
+# one GPU (and a resumed run and an uninterrupted one) give the same numbers. The one
+# place to change once its GPU cost is measured.
+DETERMINISTIC_DEFAULT = True
+
+
+# Which flag sets which field, to name it when it disagrees with --set or a stored run.
+FLAGS = {"iterations": "--iterations", "conditions": "--conditions", "samples": "--samples",
+         "algorithm": "--algorithm", "T": "--horizon", "policy_steps": "--policy-steps", "kl_step": "--kl-step",
+         "task": "--task", "seed": "--seed", "test_conditions": "--test-conditions",
+         "validation_conditions": "--validation-conditions"}
 
 
 def main(argv=None) -> int:
+    """Ctrl-C ends a run between iterations' file work (experiment.interrupts_deferred)
+    with one line and exit status 130; every finished iteration is kept for --resume."""
+    where = {}
+    try:
+        return _main(argv, where)
+    except KeyboardInterrupt:
+        from tqdm import tqdm
+
+        for bar in list(getattr(tqdm, "_instances", ())):
+            bar.close()
+        output = where.get("output")
+        if output is None or not os.path.exists(os.path.join(output, "run.json")):
+            print("interrupted before training started", file=sys.stderr, flush=True)
+            return 130
+        from gpsjax import checkpoint
+
+        done = checkpoint.latest_step(os.path.join(output, "checkpoints")) or 0
+        print(f"interrupted after iteration {done}; resume with --resume --output {output}",
+              file=sys.stderr, flush=True)
+        return 130
+
+
+def _main(argv, where: dict) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="finger", help="finger | pointmass (cylinder and cuboid: not yet)")
+    parser.add_argument("--task", help="finger (default) | pointmass (cylinder and cuboid: not yet)")
     parser.add_argument("--iterations", type=positive_int, help="GPS iterations (task default: thesis)")
-    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--seed", type=non_negative_int, help="default 0")
     parser.add_argument("--conditions", type=positive_int, help="training initial conditions N")
     parser.add_argument("--samples", type=positive_int, help="rollouts per condition M")
     parser.add_argument("--algorithm", choices=("badmm", "mdgps"))
     parser.add_argument("--horizon", type=positive_int, help="control steps T (thesis: 100)")
-    parser.add_argument("--test-conditions", type=positive_int, default=100,
-                        help="unseen conditions the policy is evaluated on every iteration")
-    parser.add_argument("--validation-conditions", type=non_negative_int, default=20,
+    parser.add_argument("--test-conditions", type=positive_int,
+                        help="unseen conditions the policy is evaluated on every iteration (default 100)")
+    parser.add_argument("--validation-conditions", type=non_negative_int,
                         help="held-out conditions that choose the best iteration's policy (saved in "
-                             "best/); never trained on, disjoint from the unseen test set; 0: none")
+                             "best/); never trained on, disjoint from the unseen test set; 0: none (default 20)")
     parser.add_argument("--policy-steps", type=positive_int, help="Adam steps per policy update")
     parser.add_argument("--kl-step", type=positive_float, help="KL step epsilon per time step")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override any GPSConfig field, e.g. --set init_var=1e-3 (repeatable)")
     parser.add_argument("--output", help="run directory (default runs/<task>-seed<seed>)")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --output")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --output with its stored settings (run.json); flags given "
+                             "must agree with them, except --iterations, which may extend the run")
     parser.add_argument("--no-progress", action="store_true", help="print one line per iteration instead")
-    parser.add_argument("--compile-cache", metavar="DIR",
-                        help="persistent XLA compilation cache, so a rerun with the same shapes skips "
-                             "compiling (default $GPSJAX_COMPILE_CACHE or ~/.cache/gpsjax/xla; '' disables)")
+    add_compile_cache_argument(parser)
+    parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=DETERMINISTIC_DEFAULT,
+                        help="deterministic GPU ops (XLA_FLAGS=--xla_gpu_deterministic_ops=true, appended to "
+                             "any XLA_FLAGS given): same seed, same GPU, same numbers, resume included; "
+                             "CPU runs repeat without it (default: %(default)s)")
     args = parser.parse_args(argv)
+    # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
+    set_deterministic_gpu_ops(args.deterministic)
 
     from gpsjax import experiment  # heavy imports after argument checks
     from gpsjax.checkpoint import CheckpointError
 
     experiment.enable_compile_cache(args.compile_cache)
 
-    output = args.output or os.path.join("runs", f"{args.task}-seed{args.seed}")
-    overrides = dict(iterations=args.iterations, conditions=args.conditions, samples=args.samples,
-                     algorithm=args.algorithm, T=args.horizon, policy_steps=args.policy_steps,
-                     kl_step=args.kl_step)
+    task = args.task or "finger"
+    seed = 0 if args.seed is None else args.seed
+    output = args.output or os.path.join("runs", f"{task}-seed{seed}")
+    where["output"] = output
+    flags = dict(iterations=args.iterations, conditions=args.conditions, samples=args.samples,
+                 algorithm=args.algorithm, T=args.horizon, policy_steps=args.policy_steps,
+                 kl_step=args.kl_step)
     try:
-        overrides.update(experiment.parse_overrides(args.set))
-        run = experiment.build_run(output, args.task, args.seed, overrides, args.test_conditions,
-                                   args.validation_conditions)
+        overrides = experiment.merge_overrides(flags, experiment.parse_overrides(args.set), FLAGS)
+        if args.resume and experiment.is_run_directory(output):
+            # The stored settings, so no original flag has to be retyped.
+            settings = experiment.resume_settings(output, args.task, args.seed, overrides, args.test_conditions,
+                                                  args.validation_conditions, flags=FLAGS)
+        else:
+            settings = dict(task_name=task, seed=seed, overrides=overrides,
+                            test_conditions=100 if args.test_conditions is None else args.test_conditions,
+                            validation_conditions=20 if args.validation_conditions is None
+                            else args.validation_conditions)
+        run = experiment.build_run(output, **settings)
         start = experiment.prepare_directory(run, args.resume)
     except (experiment.RunError, CheckpointError, ValueError) as error:
         parser.fail(str(error))
@@ -64,25 +117,59 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     print(f"{run.task.name}: {run.iterations} iterations, N={run.config.conditions} x M={run.config.samples}, "
-          f"T={run.config.T}, {run.config.algorithm}, device {jax.devices()[0].platform}; writing {output}",
+          f"T={run.config.T}, {run.config.algorithm}, device {_device(args.deterministic)}; writing {output}",
           flush=True)
     headline = run.task.headline
-    bar = tqdm(total=run.iterations, initial=start, unit="it", disable=args.no_progress, dynamic_ncols=True)
     rows = experiment.read_metrics(output)
+    if start < run.iterations:
+        print(compile_notice(run.task, jax.devices()[0].platform), flush=True)
+    # smoothing=0: the rate is iterations over time since the bar's start, which is reset
+    # after the first iteration, so the compile does not inflate the ETA.
+    bar = tqdm(total=run.iterations, initial=start, unit="it", disable=args.no_progress, dynamic_ncols=True,
+               smoothing=0, desc="compiling")
     for row in experiment.iterate(run, start):
         rows.append(row)
         status = {"cost": f"{row['local_cost']:.3g}", "local": f"{row[f'local_{headline}']:.3g}",
                   "seen": f"{row[f'policy_train_{headline}']:.3g}",
                   "unseen": f"{row[f'policy_test_{headline}']:.3g}", "s": f"{row['seconds']:.1f}"}
+        problems = experiment.problem_status(row)
+        if problems:  # only when non-zero: a run that learns nothing must not look fine
+            status["PROBLEMS"] = problems
         if args.no_progress:
             print(f"iteration {row['iteration'] + 1}: " + " ".join(f"{k}={v}" for k, v in status.items()), flush=True)
-        else:
+        elif bar.n == start:  # the first iteration held the compile: time only the rest
+            bar.write(f"first iteration: {row['seconds']:.0f} s, compile included", file=sys.stderr)
+            bar.set_description("training", refresh=False)
+            bar.n = bar.initial = start + 1
+            bar.start_t = bar.last_print_t = bar._time()
             bar.set_postfix(status)
+        else:
+            bar.set_postfix(status, refresh=False)
             bar.update(1)
     bar.close()
     print(experiment.summary_table(run.task, rows, output))
     print(f"plot: {os.path.join(output, experiment.PLOT)}")
     return 0
+
+
+def _device(deterministic: bool) -> str:
+    import jax
+
+    platform = jax.devices()[0].platform
+    # On a GPU the choice decides whether a rerun repeats this one bit for bit.
+    return f"{platform} ({'deterministic' if deterministic else 'non-deterministic'} ops)" \
+        if platform == "gpu" else platform
+
+
+def compile_notice(task, platform: str) -> str:
+    """The line printed before the first iteration, which compiles the whole GPS iteration
+    first (minutes on a CPU for an MJX task): says so, with the task's measured CPU figure."""
+    seconds = getattr(task, "cpu_compile_seconds", None)
+    if platform == "cpu" and seconds:
+        estimate = f"about {seconds / 60:.0f} min" if seconds >= 120 else f"about {seconds:.0f} s"
+        return (f"compiling the first iteration ({estimate} on a 2-core CPU; seconds when the compile "
+                f"cache holds it)...")
+    return "compiling the first iteration..."
 
 
 if __name__ == "__main__":

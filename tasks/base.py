@@ -27,7 +27,12 @@ class Task:
     numbers; headline: the metric the progress bar and summary table lead with;
     defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
     initial_controllers(config, env, conditions) -> controllers [N, ...] or None for the
-    zero-gain start."""
+    zero-gain start; render_scene: the scene scripts/render.py draws, if any;
+    render_target(mj_model, qpos [nq]) -> (ghost qpos [nq], body names or None): the goal,
+    which render.py draws as a transparent ghost over each frame (qpos is the frame's, so an
+    object task can keep the hand where it is and move only the object to its target; the
+    names pick the bodies whose geoms make the ghost, None: every body); cpu_compile_seconds:
+    the measured compile of one GPS iteration on a 2-core CPU, for train.py's notice."""
 
     name: str
     description: str
@@ -39,6 +44,8 @@ class Task:
     defaults: dict
     initial_controllers: Optional[Callable] = None
     render_scene: Optional[str] = None  # scene name for sim.scene_path (rendering), if any
+    render_target: Optional[Callable] = None
+    cpu_compile_seconds: Optional[float] = None
 
     def training_conditions(self, seed: int, n: int) -> np.ndarray:
         return self.sample_conditions(np.random.default_rng([seed, 0]), n)

@@ -103,6 +103,11 @@ def test_evaluate_script_prints_table(runs, capsys):
     assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3"]) == 0
     out = capsys.readouterr().out
     assert "unseen" in out and "final_distance" in out
+    # Which conditions each row used: --conditions and --seed apply to the unseen row only.
+    assert "the run's 4 training conditions (its seed 0;" in out and "5 fresh unseen conditions (--seed 3)" in out
+    rows = {line[:24].strip(): line[24:].split()[:2] for line in out.splitlines()}
+    assert rows["local controllers"] == rows["global policy, seen"] == ["4", "seen"]
+    assert rows["global policy, unseen"] == ["5", "unseen"]
 
 
 @pytest.mark.parametrize("args, message", [
@@ -147,3 +152,68 @@ def test_corrupt_or_missing_checkpoint_is_a_one_line_error(runs, tmp_path, capsy
     with pytest.raises(SystemExit):
         evaluate_script.main([str(broken)])
     assert "unreadable" in capsys.readouterr().err
+
+
+def test_deterministic_gpu_ops_reach_xla_flags(monkeypatch, capsys, tmp_path):
+    from scripts.cli import set_deterministic_gpu_ops
+
+    # Appended to the flags already given, never clobbering them; a repeat replaces itself.
+    env = {"XLA_FLAGS": "--xla_dump_to=/tmp/x --xla_gpu_deterministic_ops=false"}
+    assert set_deterministic_gpu_ops(True, env) == "--xla_dump_to=/tmp/x --xla_gpu_deterministic_ops=true"
+    assert set_deterministic_gpu_ops(True, env) == env["XLA_FLAGS"] and env["XLA_FLAGS"].count("determin") == 1
+    assert set_deterministic_gpu_ops(False, {}) == "--xla_gpu_deterministic_ops=false"
+    # train.py sets it from its flag (default on) before importing jax, i.e. before any
+    # later failure: a bad task still gets here.
+    for flags, expected in (([], "true"), (["--no-deterministic"], "false"), (["--deterministic"], "true")):
+        monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+        with pytest.raises(SystemExit):
+            train.main(["--task", "juggling", "--output", str(tmp_path / "x"), *flags])
+        assert os.environ["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=1 "
+                                           f"--xla_gpu_deterministic_ops={expected}")
+    assert train.DETERMINISTIC_DEFAULT is True
+    capsys.readouterr()
+
+
+def test_problem_counters_are_listed_generically():
+    from gpsjax import experiment
+
+    healthy = {"iteration": 0, "trajopt_fallbacks": 0, "policy_loss": 0.3, "dynamics_fit_failures": 0,
+               "policy_kl_nonfinite": 0, "policy_dropped_samples": 0, "invalid_samples": 0}
+    assert experiment.problems(healthy) == {} and experiment.problem_status(healthy) == ""
+    sick = {"iteration": 1, "trajopt_fallbacks": [1, 2], "policy_loss": float("nan"),
+            "policy_dropped_samples": 40, "policy_prior_failures": 3, "cylinder_fit_failures": 1}
+    assert experiment.problems(sick) == {"trajopt_fallbacks": 3, "policy_dropped_samples": 40,
+                                         "policy_loss": 1, "policy_prior_failures": 3,
+                                         "cylinder_fit_failures": 1}
+    assert experiment.problem_status(sick) == ("fallbacks=3 pol_prior_fail=3 dropped=40 loss_nan=1 "
+                                               "cylinder_fit_failures=1")
+    lines = experiment.problem_summary([healthy, sick, {**sick, "iteration": 2}])
+    assert lines[0].startswith("WARNING: problems in 2 of 3 iterations")
+    assert "  6 dual-search fallbacks (controller kept): in 2 iteration(s), last in iteration 3" in lines
+    assert "  non-finite policy loss: in 2 iteration(s), last in iteration 3" in lines
+    assert experiment.problem_summary([healthy])[0].startswith("problem counters: all zero")
+
+
+def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path, monkeypatch, capsys):
+    from gpsjax import experiment
+
+    # Two diverged unseen rollouts in every iteration, as the evaluation would count them.
+    real = experiment.evaluation_summary
+    monkeypatch.setattr(experiment, "evaluation_summary",
+                        lambda *a, **k: {**real(*a, **k), "policy_test_invalid": 2})
+    directory = str(tmp_path / "sick")
+    assert train.main(["--task", "pointmass", "--test-conditions", "8", "--iterations", "2",
+                       "--output", directory]) == 0
+    captured = capsys.readouterr()
+    assert "compiling the first iteration" in captured.out
+    assert "first iteration: " in captured.err and "compile included" in captured.err  # the bar's line
+    assert "PROBLEMS=eval_unseen_invalid=2" in captured.err
+    assert "WARNING: problems in 2 of 2 iterations" in captured.out
+    assert "  4 diverged policy rollouts, unseen conditions: in 2 iteration(s)" in captured.out
+    assert _train("--iterations", "3", "--output", directory, "--resume") == 0
+    assert "iteration 3: " in (out := capsys.readouterr().out) and "PROBLEMS=eval_unseen_invalid=2" in out
+    # The learning curve's iteration axis has whole numbers only.
+    figure = experiment.learning_curve_figure(experiment.load_task("pointmass"), experiment.read_metrics(directory))
+    for axis in figure.axes:
+        ticks = axis.get_xticks()
+        assert len(ticks) and all(float(t).is_integer() for t in ticks), ticks
