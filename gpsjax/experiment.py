@@ -153,17 +153,25 @@ class Run:
     problem: GPSProblem
     state: GPSState
     validation_conditions: np.ndarray  # [V, dC], V may be 0
+    start: str = "task"  # initial local controllers: see START_CHOICES
 
     @property
     def record(self) -> dict:
-        return {"task": self.task.name, "seed": self.seed, "iterations": self.iterations,
+        return {"task": self.task.name, "seed": self.seed, "iterations": self.iterations, "start": self.start,
                 "test_conditions": int(self.test_conditions.shape[0]),
                 "validation_conditions": int(self.validation_conditions.shape[0]),
                 "config": self.config.to_dict()}
 
 
+# Where the local controllers start: "task" = the task's own start (finger: PD toward the
+# target), "zero" = the thesis' start, K = 0 and k = 0 (zero torque) with noise init_var I.
+START_CHOICES = ("task", "zero")
+
+
 def build_run(directory: str, task_name: str, seed: int, overrides: dict, test_conditions: int,
-              validation_conditions: int = 0) -> Run:
+              validation_conditions: int = 0, start: str = "task") -> Run:
+    if start not in START_CHOICES:
+        raise RunError(f"unknown start {start!r}; choose one of {', '.join(START_CHOICES)}")
     task = load_task(task_name)
     config, iterations = make_config(task, overrides)
     if test_conditions < 1:
@@ -175,11 +183,11 @@ def build_run(directory: str, task_name: str, seed: int, overrides: dict, test_c
     tests = task.test_conditions(seed, test_conditions)
     validation = task.validation_conditions(seed, validation_conditions)
     problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost)
-    controllers = None
-    if task.initial_controllers is not None:
+    controllers = None  # init_gps_state's default is the zero start
+    if start == "task" and task.initial_controllers is not None:
         controllers = task.initial_controllers(config, env, conditions)
     state = init_gps_state(problem, config, jax.random.PRNGKey(seed), controllers)
-    return Run(directory, task, config, iterations, seed, tests, problem, state, validation)
+    return Run(directory, task, config, iterations, seed, tests, problem, state, validation, start)
 
 
 def _is_run_directory(directory: str) -> bool:
@@ -202,7 +210,8 @@ def _plain(value):
 
 def resume_settings(directory: str, task: Optional[str] = None, seed: Optional[int] = None,
                     overrides: Optional[dict] = None, test_conditions: Optional[int] = None,
-                    validation_conditions: Optional[int] = None, flags: Optional[dict] = None) -> dict:
+                    validation_conditions: Optional[int] = None, flags: Optional[dict] = None,
+                    start: Optional[str] = None) -> dict:
     """The settings to resume ``directory``'s run with, from its run.json, so that no
     original flag has to be retyped. A value given (not None) must agree with the stored
     one, else RunError naming the field and the flag that set it (``flags``: field ->
@@ -217,11 +226,12 @@ def resume_settings(directory: str, task: Optional[str] = None, seed: Optional[i
         stored_config = GPSConfig.from_dict(record["config"])
         stored = {"task": record["task"], "seed": int(record["seed"]),
                   "test_conditions": int(record.get("test_conditions", 1)),
-                  "validation_conditions": int(record.get("validation_conditions", 0))}
+                  "validation_conditions": int(record.get("validation_conditions", 0)),
+                  "start": str(record.get("start", "task"))}
     except (KeyError, TypeError, ValueError) as error:
         raise RunError(f"run record {os.path.join(directory, RUN_RECORD)} is malformed: {error}") from None
     given = {"task": task, "seed": seed, "test_conditions": test_conditions,
-             "validation_conditions": validation_conditions}
+             "validation_conditions": validation_conditions, "start": start}
     values = {f.name: getattr(stored_config, f.name) for f in dataclasses.fields(GPSConfig)}
     for name, value in (overrides or {}).items():
         if value is not None and name != "iterations":
@@ -239,7 +249,7 @@ def resume_settings(directory: str, task: Optional[str] = None, seed: Optional[i
     values["iterations"] = int(record.get("iterations", 1)) if iterations is None else iterations
     return {"task_name": stored["task"], "seed": stored["seed"], "overrides": values,
             "test_conditions": stored["test_conditions"],
-            "validation_conditions": stored["validation_conditions"]}
+            "validation_conditions": stored["validation_conditions"], "start": stored["start"]}
 
 
 def prepare_directory(run: Run, resume: bool) -> int:
@@ -261,8 +271,9 @@ def prepare_directory(run: Run, resume: bool) -> int:
             raise RunError(f"{directory} already holds a run; pass --resume to continue it or choose "
                            f"another --output")
         saved = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
+        saved.setdefault("start", "task")  # runs recorded before starts were selectable
         mine = run.record
-        for key in ("task", "seed", "config", "test_conditions", "validation_conditions"):
+        for key in ("task", "seed", "start", "config", "test_conditions", "validation_conditions"):
             if saved.get(key, 0) != _plain(mine[key]):
                 if key == "config" and isinstance(saved.get(key), dict):
                     fields = sorted(k for k in set(saved[key]) | set(mine[key])
@@ -726,7 +737,7 @@ def load_run(directory: str, best: bool = False) -> Run:
     overrides = config.to_dict()
     overrides["iterations"] = record.get("iterations", 1)
     run = build_run(directory, task.name, seed, overrides, int(record.get("test_conditions", 1)),
-                    int(record.get("validation_conditions", 0)))
+                    int(record.get("validation_conditions", 0)), str(record.get("start", "task")))
     if best:
         chosen = read_best(directory)
         if chosen is None:

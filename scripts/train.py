@@ -62,6 +62,10 @@ def _main(argv, where: dict) -> int:
     parser.add_argument("--samples", type=positive_int, help="rollouts per condition M")
     parser.add_argument("--algorithm", choices=("badmm", "mdgps"))
     parser.add_argument("--horizon", type=positive_int, help="control steps T (thesis: 100)")
+    parser.add_argument("--start", choices=("task", "zero"),
+                        help="initial local controllers: task = the task's own (finger: PD toward the target; "
+                             "default), zero = the thesis' start K = 0, k = 0 with noise init_var I (the "
+                             "thesis' exactly: --start zero --set init_var=1e-4)")
     parser.add_argument("--test-conditions", type=positive_int,
                         help="unseen conditions the policy is evaluated on every iteration (default 100)")
     parser.add_argument("--validation-conditions", type=non_negative_int,
@@ -102,12 +106,12 @@ def _main(argv, where: dict) -> int:
         if args.resume and experiment.is_run_directory(output):
             # The stored settings, so no original flag has to be retyped.
             settings = experiment.resume_settings(output, args.task, args.seed, overrides, args.test_conditions,
-                                                  args.validation_conditions, flags=FLAGS)
+                                                  args.validation_conditions, flags=FLAGS, start=args.start)
         else:
             settings = dict(task_name=task, seed=seed, overrides=overrides,
                             test_conditions=100 if args.test_conditions is None else args.test_conditions,
                             validation_conditions=20 if args.validation_conditions is None
-                            else args.validation_conditions)
+                            else args.validation_conditions, start=args.start or "task")
         run = experiment.build_run(output, **settings)
         start = experiment.prepare_directory(run, args.resume)
     except (experiment.RunError, CheckpointError, ValueError) as error:
