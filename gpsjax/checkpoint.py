@@ -1,64 +1,279 @@
-"""Orbax checkpoints of the whole GPS state, one per iteration, with a JSON sidecar.
+"""Orbax checkpoints of the whole GPS state, one per iteration, each sealed with checksums.
 
-The sidecar (``run.json`` beside the checkpoints) records what produced the run (task,
+The run record (``run.json`` beside the checkpoints) records what produced the run (task,
 seed, config); restoring into a different config is refused with one clear line rather
 than a shape error deep inside orbax.
+
+Every step directory gets a seal, ``gpsjax_sha256.json``: the SHA-256 of each of its
+files, written after orbax has finalised the save. Orbax itself checks nothing of what it
+reads back: 64 bytes overwritten in a data file restored silently into Adam moments of
+3e38. So a restore verifies the seal first and refuses a corrupt step in one line that
+names the damaged file and the newest intact step to fall back on. A step without a seal
+in a directory whose other steps have one is a save that did not finish; a directory
+with no seal at all was written before seals existed and restores unverified.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
-from typing import Any
+import shutil
+import sys
+import threading
+from typing import Any, Optional
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+SEAL = "gpsjax_sha256.json"
+# Orbax writes a step into "<step>.orbax-checkpoint-tmp-<time>" and renames it when done;
+# copy_step uses the same mark, so one rule finds every unfinished write.
+UNFINISHED = ".orbax-checkpoint-tmp"
+
+
+NOT_SEALED = "it has no checksum record: its save did not finish"
+
 
 class CheckpointError(RuntimeError):
-    """A checkpoint that is missing, unreadable or from a different run."""
+    """A checkpoint that is missing, unreadable, corrupt or from a different run."""
 
 
 def _manager(directory: str, keep: int | None = None) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
-    return ocp.CheckpointManager(os.path.abspath(directory), options=options)
+    return ocp.CheckpointManager(os.path.abspath(directory), options=options,
+                                 item_handlers=ocp.StandardCheckpointHandler())
 
 
 def save(directory: str, step: int, state: Any, keep: int | None = None) -> None:
-    """Writes ``state`` as checkpoint ``step`` (atomically: orbax finalises a temporary
-    directory, so an interrupted save leaves the previous checkpoints intact); ``keep``
-    bounds how many of the newest checkpoints stay (None: all)."""
+    """Writes ``state`` as checkpoint ``step`` and seals it (atomically: orbax finalises a
+    temporary directory, so an interrupted save leaves the previous checkpoints intact and
+    an unsealed or temporary step that ``restore`` will not trust); ``keep`` bounds how many
+    of the newest checkpoints stay (None: all)."""
     with _manager(directory, keep) as manager:
         manager.save(step, args=ocp.args.StandardSave(state))
         manager.wait_until_finished()
+    seal(os.path.join(directory, str(step)))
+
+
+def _digests(step_directory: str) -> dict:
+    digests = {}
+    for root, dirs, files in os.walk(step_directory):
+        dirs.sort()
+        for name in sorted(files):
+            path = os.path.join(root, name)
+            relative = os.path.relpath(path, step_directory)
+            if relative == SEAL or relative.startswith(SEAL + "."):
+                continue
+            sha = hashlib.sha256()
+            with open(path, "rb") as handle:
+                for block in iter(lambda: handle.read(1 << 20), b""):
+                    sha.update(block)
+            digests[relative] = sha.hexdigest()
+    return digests
+
+
+def seal(step_directory: str) -> None:
+    """Records the SHA-256 of every file of a finished step (atomically: the seal exists
+    whole or not at all)."""
+    path = os.path.join(step_directory, SEAL)
+    with open(path + ".tmp", "w") as handle:
+        json.dump({"sha256": _digests(step_directory)}, handle, indent=1, sort_keys=True)
+    os.replace(path + ".tmp", path)
+
+
+def steps(directory: str) -> list[int]:
+    """The finished (orbax-finalised) steps in ``directory``, oldest first."""
+    if not os.path.isdir(directory):
+        return []
+    return sorted(int(name) for name in os.listdir(directory)
+                  if name.isdigit() and os.path.isdir(os.path.join(directory, name)))
 
 
 def latest_step(directory: str) -> int | None:
-    if not os.path.isdir(directory):
-        return None
-    with _manager(directory) as manager:
-        return manager.latest_step()
+    found = steps(directory)
+    return found[-1] if found else None
+
+
+def is_sealed(directory: str) -> bool:
+    """Whether any step in ``directory`` carries a seal (else: written before seals)."""
+    return any(os.path.exists(os.path.join(directory, str(s), SEAL)) for s in steps(directory))
+
+
+def check(directory: str, step: int) -> Optional[str]:
+    """None when step ``step`` matches its seal, else the reason in a few words."""
+    step_directory = os.path.join(directory, str(step))
+    if not os.path.isdir(step_directory):
+        return "it is missing"
+    try:
+        with open(os.path.join(step_directory, SEAL)) as handle:
+            recorded = json.load(handle)["sha256"]
+    except FileNotFoundError:
+        return NOT_SEALED
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"its checksum record {SEAL} is unreadable"
+    actual = _digests(step_directory)
+    for name in sorted(recorded):
+        if name not in actual:
+            return f"{name} is missing"
+        if actual[name] != recorded[name]:
+            return f"checksum mismatch in {name}"
+    extra = sorted(set(actual) - set(recorded))
+    return f"{extra[0]} is not in its checksum record" if extra else None
+
+
+def last_intact(directory: str, before: Optional[int] = None) -> Optional[int]:
+    """The newest step (below ``before``, if given) that matches its seal, or None."""
+    for step in reversed(steps(directory)):
+        if (before is None or step < before) and check(directory, step) is None:
+            return step
+    return None
+
+
+def corrupt_message(directory: str, step: int, reason: str) -> str:
+    """One line: which checkpoint is bad, why, and what the user can do about it."""
+    fallback = last_intact(directory, before=step)
+    offer = (f"the last intact one is {fallback}: remove {os.path.join(directory, str(step))} to fall back to it"
+             if fallback is not None else "no earlier intact checkpoint is left")
+    return f"checkpoint {step} in {directory} is corrupt ({reason}); {offer}"
+
+
+def remove_unfinished(directory: str) -> list[str]:
+    """Deletes the temporary directories of saves or copies that were killed (orbax never
+    reuses nor removes them); returns their names. Only for the process that owns the
+    run: another one's save in progress looks the same."""
+    removed = []
+    if os.path.isdir(directory):
+        for name in sorted(os.listdir(directory)):
+            if UNFINISHED in name:
+                shutil.rmtree(os.path.join(directory, name), ignore_errors=True)
+                removed.append(name)
+    return removed
+
+
+def copy_step(source: str, step: int, destination: str) -> None:
+    """Puts a verified copy of ``source``'s step into ``destination`` (replacing any step
+    of that number there), atomically by a rename: a kill mid-copy leaves only a temporary
+    directory that remove_unfinished clears."""
+    reason = check(source, step) if is_sealed(source) else None  # unsealed: an older run
+    if reason is not None:
+        raise CheckpointError(corrupt_message(source, step, reason))
+    os.makedirs(destination, exist_ok=True)
+    temporary = os.path.join(destination, f"{step}{UNFINISHED}-copy")
+    shutil.rmtree(temporary, ignore_errors=True)
+    shutil.copytree(os.path.join(source, str(step)), temporary)
+    target = os.path.join(destination, str(step))
+    if os.path.exists(target):
+        shutil.rmtree(target)
+    os.rename(temporary, target)
+
+
+def remove_steps(directory: str, keep: int) -> None:
+    """Deletes every finished step but ``keep``."""
+    for step in steps(directory):
+        if step != keep:
+            shutil.rmtree(os.path.join(directory, str(step)))
+
+
+def _path_name(path) -> str:
+    return "/".join(str(next((getattr(k, a) for a in ("key", "name", "idx") if hasattr(k, a)), k)) for k in path)
+
+
+def _shape_mismatch(metadata: Any, abstract: Any) -> Optional[str]:
+    """Compares the stored arrays' shapes (orbax metadata, read without loading) with the
+    template's, so a mismatch is one named line before orbax starts reading."""
+    stored = {_path_name(p): getattr(leaf, "shape", None)
+              for p, leaf in jax.tree_util.tree_leaves_with_path(metadata)}
+    for path, leaf in jax.tree_util.tree_leaves_with_path(abstract):
+        name = _path_name(path)
+        if name not in stored:
+            return f"holds no array {name}"
+        if stored[name] is not None and tuple(stored[name]) != tuple(leaf.shape):
+            return f"holds {name} of shape {tuple(stored[name])} where this run expects {tuple(leaf.shape)}"
+    return None
+
+
+def _first_sentence(text: str, limit: int = 160) -> str:
+    """The first sentence of an error message, cut at a word, never mid-word."""
+    line = text.strip().splitlines()[0] if text.strip() else ""
+    sentence = line.split(". ")[0].rstrip(".")
+    if len(sentence) > limit:
+        sentence = sentence[:limit].rsplit(" ", 1)[0] + " ..."
+    return sentence
+
+
+def _from_orbax(exc_traceback, obj=None) -> bool:
+    names = []
+    code = getattr(obj, "cr_code", None) or getattr(obj, "gi_code", None)
+    if code is not None:
+        names.append(code.co_filename)
+    while exc_traceback is not None:
+        names.append(exc_traceback.tb_frame.f_code.co_filename)
+        exc_traceback = exc_traceback.tb_next
+    return any(part in name for name in names for part in ("orbax", "tensorstore", "asyncio"))
+
+
+def silence_orbax() -> None:
+    """After a failed restore orbax leaves reads in flight in its own event loops; as they
+    die they print hundreds of lines of "Event loop is closed" and "Exception ignored in
+    <coroutine>" tracebacks after our one-line error (from tensorstore's threads, through
+    sys.excepthook, sys.unraisablehook and threading.excepthook). Mutes those (and orbax's loggers);
+    anything not from orbax, tensorstore or asyncio is still reported."""
+    for name in ("absl", "asyncio", "orbax", "tensorstore"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+    if getattr(sys.unraisablehook, "_gpsjax_quiet", False):
+        return
+    unraisable, thread_hook, excepthook = sys.unraisablehook, threading.excepthook, sys.excepthook
+
+    def quiet_unraisable(info):
+        if not _from_orbax(info.exc_traceback, info.object):
+            unraisable(info)
+
+    def quiet_thread(info):
+        if not _from_orbax(info.exc_traceback):
+            thread_hook(info)
+
+    def quiet_except(kind, value, exc_traceback):  # tensorstore's callbacks print through it
+        if not _from_orbax(exc_traceback):
+            excepthook(kind, value, exc_traceback)
+
+    quiet_unraisable._gpsjax_quiet = True
+    sys.unraisablehook, threading.excepthook, sys.excepthook = quiet_unraisable, quiet_thread, quiet_except
 
 
 def restore(directory: str, template: Any, step: int | None = None) -> tuple[int, Any]:
     """Restores checkpoint ``step`` (default: the latest) into the structure of ``template``.
 
-    Raises CheckpointError with a one-line reason when there is none, it is unreadable,
-    or its arrays do not match the template (a different task or config)."""
+    Raises CheckpointError with a one-line reason when there is none, it fails its
+    checksums (naming the newest intact step), it is unreadable, or its arrays do not
+    match the template (a different task or config)."""
     if not os.path.isdir(directory):
         raise CheckpointError(f"no checkpoint directory at {directory}")
+    step = latest_step(directory) if step is None else step
+    if step is None:
+        raise CheckpointError(f"no checkpoint in {directory}")
+    if is_sealed(directory) or os.path.exists(os.path.join(directory, str(step), SEAL)):
+        reason = check(directory, step)
+        if reason is not None:
+            raise CheckpointError(corrupt_message(directory, step, reason))
+    elif not os.path.isdir(os.path.join(directory, str(step))):
+        raise CheckpointError(f"no checkpoint {step} in {directory}")
     abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype), template)
-    with _manager(directory) as manager:
-        step = manager.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"no checkpoint in {directory}")
-        try:
+    try:
+        with _manager(directory) as manager:
+            mismatch = _shape_mismatch(manager.item_metadata(step), abstract)
+            if mismatch is not None:
+                raise CheckpointError(f"checkpoint {step} in {directory} {mismatch}: it was saved "
+                                      f"with another config (an edited run.json?)")
             restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
-        except Exception as error:  # orbax raises many types; the reason is what matters
-            reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-            raise CheckpointError(f"checkpoint {step} in {directory} is unreadable or does not match "
-                                  f"this run ({reason[:200]})") from error
+    except CheckpointError:
+        raise
+    except Exception as error:  # orbax raises many types; the reason is what matters
+        silence_orbax()
+        raise CheckpointError(f"checkpoint {step} in {directory} is unreadable or does not match this run "
+                              f"({_first_sentence(str(error)) or type(error).__name__})") from None
     # Compare leaf by leaf: orbax may silently cast or broadcast a mismatched array.
     for got, want in zip(jax.tree.leaves(restored), jax.tree.leaves(abstract)):
         if np.shape(got) != want.shape:
