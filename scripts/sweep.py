@@ -1,0 +1,146 @@
+#!/usr/bin/env python
+"""Run several training runs side by side on one machine and tabulate first vs last iteration.
+
+    python scripts/sweep.py --output sweeps/zero-start \\
+        --run "badmm-s0=--start zero --seed 0" --run "mdgps-s0=--start zero --algorithm mdgps --seed 0"
+
+Each --run NAME=FLAGS starts ``scripts/train.py --no-progress --output OUTPUT/NAME FLAGS``
+(task finger unless FLAGS say otherwise) as its own process, all at once (a GPU is shared;
+each process gets an equal slice of its memory). When all have ended, OUTPUT/summary.md
+holds one row per run: the first and the last iteration's local / seen / unseen headline
+metric and unseen cost, the counted failures over the run, wall clock and exit status;
+OUTPUT/summary.json the same numbers. Runs keep their own files (metrics.jsonl, plot).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from scripts.cli import OneLineParser  # noqa: E402
+
+# Counted failures summed over a run's iterations (a run that learned nothing shows here).
+FAILURE_COUNTERS = ("trajopt_fallbacks", "invalid_samples", "dynamics_fit_failures", "dynamics_prior_failures",
+                    "policy_prior_failures", "policy_dropped_samples", "policy_kl_nonfinite")
+
+
+def parse_run(text: str) -> tuple[str, list[str]]:
+    name, sep, flags = text.partition("=")
+    name = name.strip()
+    if not sep or not name or "/" in name or name.startswith("."):
+        raise ValueError(f"--run expects NAME=FLAGS with a plain NAME, got {text!r}")
+    return name, shlex.split(flags)
+
+
+def summarise(directory: str, name: str, returncode: int, seconds: float) -> dict:
+    """First and last metrics row of one run, reduced to what a results table shows."""
+    from gpsjax import experiment
+
+    row = {"run": name, "returncode": returncode, "wall_seconds": round(seconds, 1)}
+    try:
+        record = json.load(open(os.path.join(directory, experiment.RUN_RECORD)))
+        task = experiment.load_task(record["task"])
+        rows = experiment.read_metrics(directory)
+    except (OSError, ValueError, KeyError, experiment.RunError):
+        return row
+    if not rows:
+        return row
+    headline = task.headline
+    row.update(task=record["task"], seed=record["seed"], start=record.get("start", "task"),
+               algorithm=record["config"]["algorithm"], conditions=record["config"]["conditions"],
+               iterations=len(rows), headline=headline)
+    for label, r in (("first", rows[0]), ("last", rows[-1])):
+        for key in ("local", "policy_train", "policy_test"):
+            row[f"{label}_{key}"] = r.get(f"{key}_{headline}")
+        row[f"{label}_policy_test_cost"] = r.get("policy_test_cost")
+    row["failures"] = {c: int(sum(r.get(c, 0) or 0 for r in rows)) for c in FAILURE_COUNTERS
+                       if any(c in r for r in rows)}
+    best = experiment.read_best(directory) if os.path.exists(os.path.join(directory, experiment.BEST_RECORD)) else None
+    if best is not None:
+        matching = [r for r in rows if r["iteration"] == best["iteration"]]
+        if matching:
+            row["best_iteration"] = best["iteration"] + 1
+            row["best_policy_test"] = matching[0].get(f"policy_test_{headline}")
+    row["run_seconds"] = round(sum(r["seconds"] for r in rows), 1)
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    def fmt(value):
+        return "-" if value is None else f"{value:.3g}" if isinstance(value, float) else str(value)
+
+    head = ("run", "algorithm", "start", "N", "seed", "iters", "local 1st->last", "seen 1st->last",
+            "unseen 1st->last", "unseen cost 1st->last", "best val it (unseen)", "failures", "s", "rc")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        pair = lambda k: f"{fmt(r.get('first_' + k))} -> {fmt(r.get('last_' + k))}"
+        failures = ", ".join(f"{k} {v}" for k, v in r.get("failures", {}).items() if v) or "none"
+        best = f"{r['best_iteration']} ({fmt(r['best_policy_test'])})" if "best_iteration" in r else "-"
+        lines.append("| " + " | ".join([r["run"], fmt(r.get("algorithm")), fmt(r.get("start")), fmt(r.get("conditions")),
+                                        fmt(r.get("seed")), fmt(r.get("iterations")), pair("local"),
+                                        pair("policy_train"), pair("policy_test"), pair("policy_test_cost"), best,
+                                        failures, fmt(r.get("run_seconds")), str(r["returncode"])]) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = OneLineParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--output", required=True, help="directory for the runs and the summary")
+    parser.add_argument("--run", action="append", default=[], metavar="NAME=FLAGS", help="repeatable")
+    parser.add_argument("--timeout", type=float, default=None, help="seconds before every run still going is stopped")
+    args = parser.parse_args(argv)
+    try:
+        runs = [parse_run(text) for text in args.run]
+    except ValueError as error:
+        parser.fail(str(error))
+    if not runs:
+        parser.fail("give at least one --run NAME=FLAGS")
+    names = [name for name, _ in runs]
+    if len(set(names)) != len(names):
+        parser.fail("run names must be distinct")
+    os.makedirs(args.output, exist_ok=True)
+    env = dict(os.environ)
+    # Without this every JAX process would reserve 75% of the GPU's memory at start.
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.9 / len(runs), 0.75):.3f}")
+    train = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train.py")
+    processes = {}
+    for name, flags in runs:
+        if "--task" not in flags:
+            flags = ["--task", "finger", *flags]
+        log = open(os.path.join(args.output, f"{name}.log"), "w")
+        command = [sys.executable, train, "--no-progress", "--output", os.path.join(args.output, name), *flags]
+        log.write(" ".join(shlex.quote(c) for c in command) + "\n")
+        log.flush()
+        processes[name] = (subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), time.time(), log)
+    print(f"{len(runs)} runs started; logs in {args.output}/<name>.log", flush=True)
+    deadline = None if args.timeout is None else time.time() + args.timeout
+    ended = {}
+    while len(ended) < len(processes):
+        for name, (process, began, log) in processes.items():
+            if name in ended:
+                continue
+            if deadline is not None and time.time() > deadline and process.poll() is None:
+                process.terminate()
+            if process.poll() is not None:
+                ended[name] = (process.returncode, time.time() - began)
+                log.close()
+                print(f"{name}: exit {process.returncode} after {ended[name][1]:.0f} s", flush=True)
+        time.sleep(1.0)
+    rows = [summarise(os.path.join(args.output, name), name, *ended[name]) for name in names]
+    with open(os.path.join(args.output, "summary.json"), "w") as handle:
+        json.dump(rows, handle, indent=1)
+    text = table(rows)
+    with open(os.path.join(args.output, "summary.md"), "w") as handle:
+        handle.write(text + "\n")
+    print(text)
+    return 0 if all(r["returncode"] == 0 for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
