@@ -4,7 +4,9 @@
 Rolls the saved global policy out (mean action, no noise) on --conditions fresh unseen
 conditions, records the MJX state at every control step, and renders it offscreen with
 MuJoCo on the task's scene: one clip per condition, concatenated, T + 1 frames each (the
-initial state, then the state after every action). Writes RUN_DIR/policy.mp4 when
+initial state, then the state after every action). The scene is lit for pictures (a sky
+gradient, key lights, lighter links: ``lit_model``) and the task's goal, where it defines
+one (Task.render_target; finger: the target joint angles), is a translucent green ghost. Writes RUN_DIR/policy.mp4 when
 imageio-ffmpeg is installed, else RUN_DIR/policy.gif (imageio + pillow); an existing file
 is never replaced unless --overwrite. Playback defaults to real time, capped at 50 frames
 per second (the finger task's 10 ms control steps then play at half speed).
@@ -22,7 +24,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, non_negative_int, positive_float, positive_int  # noqa: E402
+from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
+                         positive_float, positive_int)
 
 GL_CANDIDATES = ("egl", "osmesa")
 GL_HINT = ("install an offscreen OpenGL library: EGL (apt-get install libegl1, with a GPU driver or Mesa) "
@@ -180,11 +183,63 @@ def camera_id(mj_model, name: str | None) -> int:
     return cid
 
 
+GHOST_RGBA = (0.2, 0.85, 0.35, 0.35)  # the target: translucent green over the real scene
+SKY = ((0.92, 0.94, 0.97), (0.55, 0.62, 0.72))  # gradient background, top and bottom
+KEY_LIGHTS = ((0.6, 0.4, -0.7), (-0.6, -0.5, -0.6))  # directions of two directional lights
+FREE_VIEW = (210.0, -25.0)  # azimuth, elevation (deg) of the default view: all four fingers
+
+
+def lit_model(path: str):
+    """The scene at ``path`` compiled for pictures: a gradient sky instead of black, two
+    directional lights besides the scene's own, and dark geoms (the hand's links are 0.2
+    grey) lifted by 0.3, so the hand reads against the background. Kinematics and qpos
+    layout are the file's. Raises ValueError (one line) for a missing or malformed file."""
+    import mujoco
+
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except Exception as error:  # mujoco raises ValueError with a multi-line message
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(f"cannot load scene {path}: {first}") from None
+    spec.add_texture(name="render_sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+                     builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, rgb1=list(SKY[0]), rgb2=list(SKY[1]),
+                     width=256, height=256)
+    for k, direction in enumerate(KEY_LIGHTS):
+        spec.worldbody.add_light(name=f"render_key{k}", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                                 dir=list(direction), diffuse=[0.5, 0.5, 0.5], specular=[0.2, 0.2, 0.2],
+                                 castshadow=False)
+    mj_model = spec.compile()
+    dark = mj_model.geom_rgba[:, :3].max(axis=1) < 0.3
+    mj_model.geom_rgba[dark, :3] += 0.3
+    return mj_model
+
+
+def _add_ghost(mj_model, ghost_data, option, scene, bodies) -> int:
+    """Adds the moving geoms of ``ghost_data`` (kinematics done) to ``scene`` as translucent
+    GHOST_RGBA copies; geoms of bodies outside ``bodies`` (ids; None: all) are made fully
+    transparent. Returns how many geoms it added."""
+    import mujoco
+
+    first = scene.ngeom
+    mujoco.mjv_addGeoms(mj_model, ghost_data, option, mujoco.MjvPerturb(), mujoco.mjtCatBit.mjCAT_DYNAMIC, scene)
+    for i in range(first, scene.ngeom):
+        geom = scene.geoms[i]
+        keep = bodies is None or (geom.objtype == mujoco.mjtObj.mjOBJ_GEOM
+                                  and int(mj_model.geom_bodyid[geom.objid]) in bodies)
+        geom.rgba[:] = GHOST_RGBA if keep else (0.0, 0.0, 0.0, 0.0)
+    return scene.ngeom - first
+
+
 def render_frames(mj_model, qpos, mocap_pos=None, mocap_quat=None, *, width: int = 640, height: int = 480,
-                  camera: str | None = None, progress: bool = True, description: str = "rendering"):
+                  camera: str | None = None, progress: bool = True, description: str = "rendering",
+                  target=None):
     """Yields uint8 frames [height, width, 3], one per row of qpos [F, nq] (with mocap_pos
     [F, nmocap, 3] and mocap_quat [F, nmocap, 4] for models with mocap bodies): sets MjData,
-    runs mj_forward and renders. The offscreen GL backend must be chosen (select_gl_backend)."""
+    runs mj_forward and renders. The offscreen GL backend must be chosen (select_gl_backend).
+
+    ``target``: a task's render_target, (mj_model, qpos) -> (goal qpos, body names or None),
+    drawn as a translucent ghost in every frame. Without --camera the free camera looks
+    from FREE_VIEW (MuJoCo's default view shows the hand edge on)."""
     import mujoco
     import numpy as np
     from tqdm import tqdm
@@ -193,12 +248,20 @@ def render_frames(mj_model, qpos, mocap_pos=None, mocap_quat=None, *, width: int
     if qpos.ndim != 2 or qpos.shape[1] != mj_model.nq:
         raise ValueError(f"qpos must be [frames, {mj_model.nq}], got {list(qpos.shape)}")
     cid = camera_id(mj_model, camera)
+    view = cid
+    if cid < 0:
+        view = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(mj_model, view)
+        view.azimuth, view.elevation = FREE_VIEW
+    option = mujoco.MjvOption()
+    ghost = mujoco.MjData(mj_model) if target is not None else None
     # The offscreen framebuffer is sized from the model's visual settings at context creation.
     mj_model.vis.global_.offwidth = max(int(mj_model.vis.global_.offwidth), width)
     mj_model.vis.global_.offheight = max(int(mj_model.vis.global_.offheight), height)
-    # The scenes' dark grey links on the black background are hard to see: a brighter headlight.
-    mj_model.vis.headlight.ambient[:] = np.maximum(mj_model.vis.headlight.ambient, 0.35)
-    mj_model.vis.headlight.diffuse[:] = np.maximum(mj_model.vis.headlight.diffuse, 0.7)
+    # A headlight so that the faces toward the camera are never black (lit_model adds the
+    # key lights; with a plain model this alone keeps the hand visible).
+    mj_model.vis.headlight.ambient[:] = np.maximum(mj_model.vis.headlight.ambient, 0.3)
+    mj_model.vis.headlight.diffuse[:] = np.maximum(mj_model.vis.headlight.diffuse, 0.45)
     data = mujoco.MjData(mj_model)
     try:
         renderer = mujoco.Renderer(mj_model, height, width)
@@ -215,7 +278,14 @@ def render_frames(mj_model, qpos, mocap_pos=None, mocap_quat=None, *, width: int
             if mj_model.nmocap and mocap_quat is not None:
                 data.mocap_quat[:] = np.asarray(mocap_quat[f]).reshape(mj_model.nmocap, 4)
             mujoco.mj_forward(mj_model, data)
-            renderer.update_scene(data, camera=cid)
+            renderer.update_scene(data, camera=view, scene_option=option)
+            if ghost is not None:
+                goal, names = target(mj_model, np.array(data.qpos))
+                ghost.qpos[:] = goal
+                ghost.mocap_pos[:], ghost.mocap_quat[:] = data.mocap_pos, data.mocap_quat
+                mujoco.mj_kinematics(mj_model, ghost)
+                bodies = None if names is None else {mj_model.body(name).id for name in names}
+                _add_ghost(mj_model, ghost, option, renderer.scene, bodies)
             yield renderer.render()
     finally:
         renderer.close()
@@ -303,6 +373,7 @@ def main(argv=None) -> int:
     parser.add_argument("--camera", help="a named camera of the scene (default: MuJoCo's free camera)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
 
     if not os.path.isdir(args.run_dir):
@@ -335,6 +406,8 @@ def main(argv=None) -> int:
 
     from gpsjax import checkpoint, experiment  # heavy imports after the cheap checks
 
+    experiment.enable_compile_cache(args.compile_cache)
+
     # The task first, from the record alone: a task without a scene fails before the
     # (possibly slow) rebuild of its run.
     try:
@@ -358,7 +431,7 @@ def main(argv=None) -> int:
     from gpsjax.gps import policy_network
 
     try:
-        mj_model, _ = sim.load_model(sim.scene_path(task.render_scene))
+        mj_model = lit_model(sim.scene_path(task.render_scene))
         camera_id(mj_model, args.camera)
     except ValueError as error:
         parser.fail(str(error))
@@ -395,15 +468,16 @@ def main(argv=None) -> int:
     frames = render_frames(mj_model, qpos.reshape(count, mj_model.nq), mocap_pos.reshape(count, mj_model.nmocap, 3),
                            mocap_quat.reshape(count, mj_model.nmocap, 4),
                            width=args.width, height=args.height, camera=args.camera,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, target=task.render_target)
     try:
         count = write_video(output, frames, fps, args.overwrite)
     except EnvironmentProblem as error:
         _environment_fail(parser, str(error))
     except FileExistsError as error:
         parser.fail(str(error))
+    ghost = "; the target is the green ghost" if task.render_target is not None else ""
     print(f"wrote {output}: {args.conditions} clips x {T + 1} frames = {count} frames, {args.width}x{args.height}, "
-          f"{fps:g} fps ({fps / real_fps:.2g}x real time), OpenGL {backend}")
+          f"{fps:g} fps ({fps / real_fps:.2g}x real time), OpenGL {backend}{ghost}")
     return 0
 
 

@@ -94,6 +94,13 @@ def metrics(X: np.ndarray, U: np.ndarray) -> dict:
             "final_max_joint_error_deg": np.degrees(error.max(axis=-1))}
 
 
+def render_target(mj_model, qpos: np.ndarray):
+    """The goal for scripts/render.py's ghost: the frame's qpos with the hand at q*."""
+    goal = np.array(qpos, np.float64)
+    goal[sim.hand_qpos_index(mj_model)] = target()
+    return goal, None
+
+
 TASK = Task(
     name="finger",
     description="finger positioning under gravity (thesis 4.2)",
@@ -107,4 +114,6 @@ TASK = Task(
                   init_var=1e-3, nu_min=5e-3),
     initial_controllers=pd_controllers,
     render_scene="finger",
+    render_target=render_target,
+    cpu_compile_seconds=70.0,  # 2-core CPU: first iteration 99 s, later ones 28 s (README)
 )

@@ -66,4 +66,5 @@ TASK = Task(
     defaults=dict(iterations=10, T=40, conditions=4, samples=10, policy_hidden=(64, 64), policy_steps=1000,
                   policy_batch=64, dynamics_clusters=2, policy_clusters=2, dynamics_buffer=40,
                   policy_buffer=40, init_var=0.1, kl_step=1.0, dynamics_prior_strength=1.0),
+    cpu_compile_seconds=30.0,  # 2-core CPU: first iteration 36 s, later ones under 1 s
 )

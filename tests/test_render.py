@@ -122,13 +122,45 @@ def test_render_script_on_a_finger_run(finger_run, capsys):
     assert render.main([finger_run, "--conditions", "2", "--seed", "5", "--width", "96", "--height", "72",
                         "--output", os.path.join(finger_run, "policy.gif"), "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert "wrote" in out and "clip 2: final_joint_error_deg=" in out
+    assert "wrote" in out and "clip 2: final_joint_error_deg=" in out and "green ghost" in out
     video = iio.imread(os.path.join(finger_run, "policy.gif"), index=None)
     # 2 clips x (T + 1) frames; pillow merges identical consecutive frames, and the
     # untrained policy moves the hand, so none are.
     assert video.shape == (2 * 5, 72, 96, 3) and video.std() > 5
     assert "already exists" in _one_line_exit(capsys, [finger_run, "--output",
                                                        os.path.join(finger_run, "policy.gif")])
+
+
+@needs_gl
+def test_lit_scene_shows_the_finger_target_as_a_ghost():
+    from tasks import finger
+
+    render.select_gl_backend()
+    mj_model = render.lit_model(sim.scene_path("finger"))
+    assert mj_model.nq == sim.load_model(sim.scene_path("finger"))[0].nq  # same qpos layout
+    qpos = np.tile(mj_model.qpos0, (2, 1))
+    qpos[1, sim.hand_qpos_index(mj_model)] = 0.8  # far from the target: ghost and hand apart
+    plain, lit = (list(render.render_frames(mj_model, qpos, width=96, height=72, progress=False, target=target))
+                  for target in (None, finger.TASK.render_target))
+    for frame in plain + lit:
+        assert frame[0].mean() > 100 and frame[-1].mean() > 60  # the sky, not black
+    rgb = np.asarray(lit[1], int)
+    green = (rgb[..., 1] > rgb[..., 0] + 40) & (rgb[..., 1] > rgb[..., 2] + 40)
+    assert green.sum() > 50, "no ghost"
+    rgb = np.asarray(plain[1], int)
+    assert not ((rgb[..., 1] > rgb[..., 0] + 40) & (rgb[..., 1] > rgb[..., 2] + 40)).any()
+
+
+def test_render_and_evaluate_take_the_compile_cache(monkeypatch, capsys, tmp_path):
+    from scripts import evaluate as evaluate_script
+
+    calls = []
+    monkeypatch.setattr(experiment, "enable_compile_cache", calls.append)
+    # Both turn the cache on before loading the run (here: an empty directory, refused).
+    assert "no run record" in _one_line_exit(capsys, [str(tmp_path), "--compile-cache", str(tmp_path / "xla")])
+    with pytest.raises(SystemExit):
+        evaluate_script.main([str(tmp_path), "--compile-cache", ""])
+    assert calls == [str(tmp_path / "xla"), ""]
 
 
 @needs_gl

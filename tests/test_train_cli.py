@@ -205,7 +205,8 @@ def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path,
     assert train.main(["--task", "pointmass", "--test-conditions", "8", "--iterations", "2",
                        "--output", directory]) == 0
     captured = capsys.readouterr()
-    assert "compiling the first iteration" in captured.out
+    assert "compiling the first iteration (about 30 s on a 2-core CPU" in captured.out
+    assert train.compile_notice(experiment.load_task("finger"), "gpu") == "compiling the first iteration..."
     assert "first iteration: " in captured.err and "compile included" in captured.err  # the bar's line
     assert "PROBLEMS=eval_unseen_invalid=2" in captured.err
     assert "WARNING: problems in 2 of 2 iterations" in captured.out
