@@ -142,7 +142,7 @@ def _main(argv, where: dict) -> int:
         if args.no_progress:
             print(f"iteration {row['iteration'] + 1}: " + " ".join(f"{k}={v}" for k, v in status.items()), flush=True)
         elif bar.n == start:  # the first iteration held the compile: time only the rest
-            bar.write(f"first iteration: {row['seconds']:.0f} s, compile included", file=sys.stderr)
+            bar.write(f"iteration {row['iteration'] + 1}: {row['seconds']:.0f} s, compile included", file=sys.stderr)
             bar.set_description("training", refresh=False)
             bar.n = bar.initial = start + 1
             bar.start_t = bar.last_print_t = bar._time()

@@ -207,7 +207,7 @@ def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path,
     captured = capsys.readouterr()
     assert "compiling the first iteration (about 30 s on a 2-core CPU" in captured.out
     assert train.compile_notice(experiment.load_task("finger"), "gpu") == "compiling the first iteration..."
-    assert "first iteration: " in captured.err and "compile included" in captured.err  # the bar's line
+    assert "iteration 1: " in captured.err and "s, compile included" in captured.err  # the bar's line
     assert "PROBLEMS=eval_unseen_invalid=2" in captured.err
     assert "WARNING: problems in 2 of 2 iterations" in captured.out
     assert "  4 diverged policy rollouts, unseen conditions: in 2 iteration(s)" in captured.out
