@@ -177,4 +177,10 @@ def compile_notice(task, platform: str) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    status = main()
+    # Done (or already reported): a Ctrl-C during the interpreter's teardown would turn
+    # this status into a silent death by SIGINT (rc -2, seen when it came as a run ended).
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(status)
