@@ -57,10 +57,13 @@ def conditional_gaussian_fit(
     cbfinn's dwts = 1/N). The mean is mu_hat (cbfinn) unless ``map_mean``, which uses
     the NIW posterior mean (m mu0 + n mu_hat) / (m + n) (the thesis code used
     (m mu0 + n0 mu_hat) / (m + n0), facts sheet §6; not reproduced). The input block
-    only gets regularization + relative_regularization * sigma_zz[i, i] on its diagonal
-    (cbfinn's sig_reg[it, it] = regularization, in float64; the relative part is a
-    float32 safeguard for constant or collinear inputs, a ridge of 1e-6 in
-    standardised units); then
+    gets regularization + relative_regularization * sigma_zz[i, i] on its diagonal: a
+    ridge. This is not the reference's regulariser: cbfinn's ``sig_reg[it, it] = reg``
+    assigns the scalar to every entry of the [x, u] block (numpy slice assignment), a
+    rank-one all-ones term that lifts only the direction (1, ..., 1) and leaves a
+    singular block singular; the ridge lifts every direction, which a float32 fit of
+    constant or collinear inputs (joints at their limits) needs. The relative part is a
+    ridge of 1e-6 in standardised units. Then
     F = sigma_zz^-1 sigma_zy (Cholesky), f = mu_y - F mu_z,
     cov = sigma_yy - sigma_yz sigma_zz^-1 sigma_zy. With a null prior
     (m = n0 = 0, Phi = 0) and tiny regularisation this is least squares with intercept,

@@ -270,7 +270,10 @@ def gmm_em(
     """
     points, weights, valid = _sanitize(points, weights)
     k_max, d = gmm.means.shape
-    dtype = points.dtype
+    # One dtype for the EM carry (a float32 warm start may meet float64 points under x64).
+    dtype = jnp.result_type(points, gmm.means)
+    points, weights = points.astype(dtype), weights.astype(dtype)
+    gmm = jax.tree.map(lambda a: a.astype(dtype), gmm)
     min_weight = min_cluster_weight / k_max
     global_mean, global_cov, total = _weighted_moments(points, weights)
     jitter = _jitter(global_cov, regularization, relative_regularization)
@@ -303,7 +306,8 @@ def gmm_em(
         means = jnp.where(active[:, None], means, gmm.means)
         covs = jnp.where(active[:, None, None], covs, gmm.covs)
         log_weights = _normalized_log_weights(frac, active, min_weight)
-        return GaussianMixture(log_weights=log_weights, means=means, covs=covs), jnp.sum(empty)
+        # int32 whatever jax_enable_x64 says: the count rides in an int32 scan carry.
+        return GaussianMixture(log_weights=log_weights, means=means, covs=covs), jnp.sum(empty, dtype=jnp.int32)
 
     def step(carry, _):
         gmm, failed, reseeded, _ = carry

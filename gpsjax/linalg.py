@@ -64,6 +64,9 @@ def cholesky(A: jax.Array) -> jax.Array:
 def solve_triangular(T: jax.Array, B: jax.Array, lower: bool) -> jax.Array:
     """T^-1 B for a triangular T [..., n, n] and B [..., n] or [..., n, k]."""
     vector = B.ndim == T.ndim - 1
+    # One dtype for both (a float32 factor may meet float64 data under jax_enable_x64).
+    dtype = jnp.result_type(T, B)
+    T, B = T.astype(dtype), B.astype(dtype)
     B2 = B[..., None] if vector else B
 
     def cpu(T, B2):

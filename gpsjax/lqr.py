@@ -96,7 +96,10 @@ def forward_pass(
         sigma_next = symmetrize(Fm @ sigma @ Fm.T + dyn_cov)
         return (mu_next, sigma_next), (mu, sigma)
 
-    init = (dynamics.x0_mean, symmetrize(dynamics.x0_cov))
+    # The carry takes the inputs' common dtype (float32 controllers may meet float64
+    # dynamics under jax_enable_x64).
+    dtype = jnp.result_type(controller.K, controller.cov, dynamics.Fm, dynamics.cov, dynamics.x0_mean)
+    init = (dynamics.x0_mean.astype(dtype), symmetrize(dynamics.x0_cov).astype(dtype))
     inputs = (controller.K, controller.k, controller.cov, dynamics.Fm, dynamics.fv, dynamics.cov)
     _, (mean, cov) = jax.lax.scan(step, init, inputs)
     return TrajectoryDistribution(mean=mean, cov=cov)
@@ -170,9 +173,10 @@ def backward_pass(
         out = (K, k, pol_cov, chol_cov, Q_uu, failed, Vxx, Vx)
         return (Vxx, Vx), out
 
+    dtype = jnp.result_type(cost.Cm, cost.cv, dynamics.Fm, dynamics.fv)
     zeros = (
-        jnp.zeros((dX, dX), dtype=cost.Cm.dtype),
-        jnp.zeros((dX,), dtype=cost.Cm.dtype),
+        jnp.zeros((dX, dX), dtype=dtype),
+        jnp.zeros((dX,), dtype=dtype),
     )
     T = cost.Cm.shape[0]
     if value_scale is None:

@@ -186,7 +186,11 @@ def dual_search_eta(
       evaluations), ``converged``, ``inactive``, ``saturated``, ``non_pd`` (the returned
       controller came from a non-PD pass), ``fallback`` (bool).
     """
-    dtype = cost.cc.dtype
+    # Everything in the inputs' common dtype, so the loop carry keeps one (a float32 cost
+    # may meet a float64 anchor under jax_enable_x64).
+    dtype = jnp.result_type(*jax.tree.leaves((cost, dynamics, anchor, policy)))
+    cast = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, dtype), tree)
+    cost, dynamics, anchor, policy, nu, lagrange = cast((cost, dynamics, anchor, policy, nu, lagrange))
     log_min = jnp.log(jnp.asarray(eta_min, dtype))
     log_max = jnp.log(jnp.asarray(eta_max, dtype))
     tolerance = jnp.asarray(tolerance, dtype)
