@@ -202,7 +202,7 @@ def _linearize_policy(problem: GPSProblem, state: GPSState, policy_state, prior,
         samples.X, U_policy, samples.valid, prior)
     # The linearisation's noise is the fit residual plus the policy's own covariance.
     linearization = LinearGaussianController.from_cov(K, k, residual_cov + policy_state.cov)
-    return linearization, prior, fit_info
+    return linearization, prior, {"prior": info, "fit": fit_info}
 
 
 def _adapt_step_size(state: GPSState, dynamics, cost) -> jax.Array:
@@ -222,9 +222,12 @@ def _adapt_step_size(state: GPSState, dynamics, cost) -> jax.Array:
     return jnp.where(previous.available, adapted, state.step_mult)
 
 
-def _c_step(state: GPSState, cost, dynamics, anchor, step_mult, nu=None, policy=None, lagrange=None):
-    """KL-bounded trajectory optimisation for every condition (eqs. 13-15)."""
+def _c_step(state: GPSState, cost, dynamics, anchor, step_mult, nu=None, policy=None, lagrange=None,
+            eta_init=None):
+    """KL-bounded trajectory optimisation for every condition (eqs. 13-15); the dual
+    search starts from ``eta_init`` [N] (default: the last iteration's eta)."""
     config = state.config
+    eta_init = state.eta if eta_init is None else eta_init
     kl_target = config.kl_step * step_mult * config.T
 
     def per_condition(c, d, a, target, eta0, n, p, lam):
@@ -234,7 +237,7 @@ def _c_step(state: GPSState, cost, dynamics, anchor, step_mult, nu=None, policy=
 
     axes = (0, 0, 0, 0, 0, None if nu is None else 0, None if policy is None else 0,
             None if lagrange is None else 0)
-    return jax.vmap(per_condition, in_axes=axes)(cost, dynamics, anchor, kl_target, state.eta, nu, policy,
+    return jax.vmap(per_condition, in_axes=axes)(cost, dynamics, anchor, kl_target, eta_init, nu, policy,
                                                  lagrange) + (kl_target,)
 
 
@@ -244,6 +247,8 @@ def _s_step(problem: GPSProblem, state: GPSState, policy_state, controllers: Lin
     nu_t C^-1 (3.5.1); covariance in closed form (3.5.2)."""
     config = state.config
     network = policy_network(config, problem.env)
+    # The Adam state holds its learning rate; config.policy_lr (traced) is the truth.
+    policy_state = policy_lib.set_learning_rate(policy_state, config.policy_lr)
     targets, precision = jax.vmap(policy_lib.badmm_targets)(
         controllers.K, controllers.k, controllers.cov, samples.X, lagrange, nu)
     N, M, T, dU = targets.shape
@@ -306,7 +311,7 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
     dynamics_prior, dynamics, dynamics_prior_info, dynamics_info = _fit_dynamics(state, samples, dynamics_key)
 
     # 4. Linearise the global policy on the new samples.
-    policy_linearization, policy_prior, _ = _linearize_policy(
+    policy_linearization, policy_prior, policy_prior_info = _linearize_policy(
         problem, state, state.policy, state.policy_prior, samples, key=policy_prior_key)
 
     # 5. Step size from the last C-step's predicted vs actual improvement.
@@ -316,10 +321,12 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
     if config.algorithm == "badmm":
         # 6-8. BADMM: C-step anchored at the sampling controllers with the policy KL term,
         # S-step, dual update; inner_iterations times without new samples.
+        eta = state.eta
         for inner in range(config.inner_iterations):
+            # Each inner C-step warm-starts from the previous inner one's eta.
             controllers, eta, kl, search_info, kl_target = _c_step(
                 state, cost, dynamics, state.controllers, step_mult, nu=nu, policy=policy_linearization,
-                lagrange=lagrange)
+                lagrange=lagrange, eta_init=eta)
             policy_state, train_metrics = _s_step(problem, state, policy_state, controllers, samples, nu,
                                                   lagrange, jax.random.fold_in(train_key, inner))
             policy_linearization, _, _ = _linearize_policy(problem, state, policy_state, policy_prior, samples)
@@ -366,6 +373,9 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
         "policy_dropped_samples": train_metrics["num_dropped"],
         "dynamics_fit_failures": jnp.sum(dynamics_info["failed"]),
         "dynamics_prior_failures": jnp.sum(dynamics_prior_info["failed"]),
+        # Policy GMM prior EM failures and failed linearisation fits of the sampled policy.
+        "policy_prior_failures": jnp.sum(policy_prior_info["prior"]["failed"]),
+        "policy_fit_failures": jnp.sum(policy_prior_info["fit"]["failed"]),
     }
     new_state = state.replace(
         iteration=state.iteration + 1,

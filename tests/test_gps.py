@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from gpsjax.config import GPSConfig
-from gpsjax.gps import GPSProblem, evaluate, gps_iteration, init_gps_state
+from gpsjax.gps import GPSProblem, evaluate, gps_iteration, init_gps_state, place_state
 from systems import lqr_optimum, point_mass, point_mass_cost
 from tasks import pointmass
 
@@ -115,3 +115,43 @@ def test_dual_update_keeps_duals_where_the_policy_kl_or_gap_is_nan():
     np.testing.assert_allclose(np.asarray(new_lagrange)[..., 0], [[0.005, 0.005, 0.005], [0.005, 0.005, 0.0]],
                                rtol=1e-6)
     assert np.all(np.isfinite(np.asarray(new_nu))) and np.all(np.isfinite(np.asarray(new_lagrange)))
+
+
+def test_policy_lr_takes_effect_without_recompiling(badmm_run):
+    """policy_lr is a traced field: 0 freezes the policy's weights, the default moves them,
+    and neither change compiles the iteration again."""
+    (problem, state, history), _ = badmm_run
+    params = lambda s: jax.tree.leaves(s.policy.params)
+    # place_state commits every leaf (jit keys its cache on that too, so the first call
+    # may compile for this all-committed state; the second, with another lr, must not).
+    with_lr = lambda lr: place_state(state.replace(config=state.config.replace(policy_lr=jnp.float32(lr))))
+    frozen, _ = gps_iteration(problem, with_lr(0.0), jax.random.PRNGKey(7))
+    before = gps_iteration._cache_size()
+    moved, _ = gps_iteration(problem, with_lr(1e-3), jax.random.PRNGKey(7))
+    assert all(np.array_equal(a, b) for a, b in zip(params(frozen), params(state)))
+    assert any(not np.allclose(a, b) for a, b in zip(params(moved), params(state)))
+    assert gps_iteration._cache_size() == before
+    # The policy prior's EM and the policy linearisation report their failures too.
+    assert all(int(h["policy_prior_failures"]) == 0 and int(h["policy_fit_failures"]) == 0 for h in history)
+
+
+def test_inner_iterations_warm_start_each_dual_search_from_the_last(monkeypatch):
+    """With inner_iterations > 1 the second C-step's eta search starts where the first
+    ended, not from the iteration's starting eta (traced only: nothing compiles)."""
+    from gpsjax import gps
+
+    calls = []
+    real_c_step = gps._c_step
+
+    def spy(*args, eta_init=None, **kwargs):
+        out = real_c_step(*args, eta_init=eta_init, **kwargs)
+        calls.append((eta_init, out[1]))
+        return out
+
+    monkeypatch.setattr(gps, "_c_step", spy)
+    config = _config("badmm").replace(inner_iterations=2, T=5, samples=3, policy_steps=2)
+    problem = GPSProblem(env=point_mass(), conditions=jnp.zeros((config.conditions, 2)), cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    jax.eval_shape(gps._gps_iteration, problem, state, jax.random.PRNGKey(1))
+    assert len(calls) == 2
+    assert calls[1][0] is calls[0][1]
