@@ -15,13 +15,17 @@ whatever a kill at any point left behind (unfinished saves, a partial metrics li
 best/ or best.json one step behind), so the files always agree with each other and with
 an uninterrupted run.
 The scripts in scripts/ are thin command lines over these functions.
+
+Tasks are handed in (``build_run(directory, task, ...)`` takes a ``gpsjax.task.Task``):
+this module never looks one up by name. run.json keeps the task's name, so ``load_run``
+and ``resume_settings`` take the task back from their caller, as a ``Task`` or as a
+resolver name -> Task (the scripts pass ``tasks.get``, the registry of ``tasks/``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib
 import json
 import os
 import shutil
@@ -29,7 +33,7 @@ import signal
 import sys
 import threading
 import time
-from typing import Iterable, Optional
+from typing import Callable, Iterable, Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -38,9 +42,8 @@ import numpy as np
 from gpsjax import checkpoint
 from gpsjax.config import GPSConfig, to_plain
 from gpsjax.gps import GPSProblem, GPSState, evaluate, gps_iteration, init_gps_state, place_state
+from gpsjax.task import Task
 
-TASK_NAMES = ("finger", "pointmass")
-PLANNED_TASKS = ("cylinder", "cuboid")  # thesis 4.3 and 4.4: scenes in models/, no task yet
 RUN_RECORD = "run.json"
 METRICS = "metrics.jsonl"
 PLOT = "learning_curve.png"
@@ -68,13 +71,28 @@ class RunError(RuntimeError):
     """A request that cannot be honoured (bad task, a directory holding another run...)."""
 
 
-def load_task(name: str):
-    if name in PLANNED_TASKS:
-        raise RunError(f"task {name!r} is not implemented yet (its scene is in models/); "
-                       f"choose one of {', '.join(TASK_NAMES)}")
-    if name not in TASK_NAMES:
-        raise RunError(f"unknown task {name!r}; choose one of {', '.join(TASK_NAMES)}")
-    return importlib.import_module(f"tasks.{name}").TASK
+# What load_run / resume_settings take to get a run's task back from the name in run.json:
+# the Task itself, or a resolver name -> Task (e.g. tasks.get).
+TaskSource = Union[Task, Callable[[str], Task]]
+
+
+def _check_task(task, where: str) -> Task:
+    if not isinstance(task, Task):
+        hint = " (tasks.get(name) looks up the project's tasks by name)" if isinstance(task, str) else ""
+        raise RunError(f"{where} takes a gpsjax.task.Task, got {task!r}{hint}"[:300])
+    return task
+
+
+def resolve_task(name: str, tasks: TaskSource) -> Task:
+    """The Task of a run whose record names ``name``: ``tasks`` itself when it is a Task
+    (RunError if its name differs), else ``tasks(name)``."""
+    if isinstance(tasks, Task):
+        if tasks.name != name:
+            raise RunError(f"the run is of task {name!r}, not {tasks.name!r}")
+        return tasks
+    if not callable(tasks):
+        raise RunError(f"expected a Task or a resolver name -> Task, got {tasks!r}"[:300])
+    return _check_task(tasks(name), f"the task resolver for {name!r}")
 
 
 def parse_overrides(assignments: list[str]) -> dict:
@@ -120,11 +138,12 @@ _ENVIRONMENTS: dict = {}
 
 
 def environment(task):
-    """The task's Environment, built once per process: its functions are static parts of
-    the compiled program, so a rebuilt (equal but new) closure would compile it again."""
-    if task.name not in _ENVIRONMENTS:
-        _ENVIRONMENTS[task.name] = task.make_env()
-    return _ENVIRONMENTS[task.name]
+    """The task's Environment, built once per process (per ``task.make_env``): its
+    functions are static parts of the compiled program, so a rebuilt (equal but new)
+    closure would compile it again."""
+    if task.make_env not in _ENVIRONMENTS:
+        _ENVIRONMENTS[task.make_env] = task.make_env()
+    return _ENVIRONMENTS[task.make_env]
 
 
 def make_config(task, overrides: dict) -> tuple[GPSConfig, int]:
@@ -168,11 +187,14 @@ class Run:
 START_CHOICES = ("task", "zero")
 
 
-def build_run(directory: str, task_name: str, seed: int, overrides: dict, test_conditions: int,
+def build_run(directory: str, task: Task, seed: int, overrides: dict, test_conditions: int,
               validation_conditions: int = 0, start: str = "task") -> Run:
+    """A run of ``task`` (a ``gpsjax.task.Task``: one of tasks/ via ``tasks.get``, or your
+    own) in memory: config from the task's defaults and ``overrides``, conditions drawn
+    with ``seed``, the initial GPS state. Nothing is written (prepare_directory does)."""
+    task = _check_task(task, "build_run")
     if start not in START_CHOICES:
         raise RunError(f"unknown start {start!r}; choose one of {', '.join(START_CHOICES)}")
-    task = load_task(task_name)
     config, iterations = make_config(task, overrides)
     if test_conditions < 1:
         raise RunError(f"test conditions must be positive, got {test_conditions}")
@@ -208,7 +230,7 @@ def _plain(value):
     return json.loads(json.dumps(to_plain(value)))
 
 
-def resume_settings(directory: str, task: Optional[str] = None, seed: Optional[int] = None,
+def resume_settings(directory: str, tasks: TaskSource, task: Optional[str] = None, seed: Optional[int] = None,
                     overrides: Optional[dict] = None, test_conditions: Optional[int] = None,
                     validation_conditions: Optional[int] = None, flags: Optional[dict] = None,
                     start: Optional[str] = None) -> dict:
@@ -218,8 +240,11 @@ def resume_settings(directory: str, task: Optional[str] = None, seed: Optional[i
     flag, default ``--set FIELD``): a different config is a different run. Only
     ``iterations`` may differ (to extend a run); not given, the stored count is kept.
 
-    Returns build_run's keyword arguments: task_name, seed, overrides, test_conditions,
-    validation_conditions."""
+    ``tasks``: the stored task's Task, or a resolver name -> Task (``tasks.get``); ``task``:
+    the task name given on the command line, if any, checked like the other values.
+
+    Returns build_run's keyword arguments: task (the Task), seed, overrides,
+    test_conditions, validation_conditions, start."""
     record = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
     flags = flags or {}
     try:
@@ -247,7 +272,7 @@ def resume_settings(directory: str, task: Optional[str] = None, seed: Optional[i
                            f"or choose another --output")
     iterations = (overrides or {}).get("iterations")
     values["iterations"] = int(record.get("iterations", 1)) if iterations is None else iterations
-    return {"task_name": stored["task"], "seed": stored["seed"], "overrides": values,
+    return {"task": resolve_task(stored["task"], tasks), "seed": stored["seed"], "overrides": values,
             "test_conditions": stored["test_conditions"],
             "validation_conditions": stored["validation_conditions"], "start": stored["start"]}
 
@@ -724,19 +749,21 @@ def best_row(rows: list[dict], directory: Optional[str]) -> Optional[dict]:
     return matching[0] if matching else None
 
 
-def load_run(directory: str, best: bool = False) -> Run:
+def load_run(directory: str, tasks: TaskSource, best: bool = False) -> Run:
     """Rebuilds a saved run from its record and restores its latest checkpoint (with
-    ``best``, the checkpoint of its best validation iteration)."""
+    ``best``, the checkpoint of its best validation iteration). ``tasks``: the run's Task,
+    or a resolver name -> Task for the name run.json stores (``tasks.get``)."""
     record = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
     try:
         config = GPSConfig.from_dict(record["config"])
-        task = load_task(record["task"])
+        name = record["task"]
         seed = int(record["seed"])
     except (KeyError, TypeError, ValueError) as error:
         raise RunError(f"run record in {directory} is malformed: {error}") from None
+    task = resolve_task(name, tasks)
     overrides = config.to_dict()
     overrides["iterations"] = record.get("iterations", 1)
-    run = build_run(directory, task.name, seed, overrides, int(record.get("test_conditions", 1)),
+    run = build_run(directory, task, seed, overrides, int(record.get("test_conditions", 1)),
                     int(record.get("validation_conditions", 0)), str(record.get("start", "task")))
     if best:
         chosen = read_best(directory)

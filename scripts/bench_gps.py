@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
+    import tasks
     from gpsjax import experiment
     from gpsjax.gps import evaluate, gps_iteration
 
@@ -40,7 +41,7 @@ def main(argv=None) -> int:
     rows = []
     for n in args.conditions:
         overrides = dict(conditions=n, samples=args.samples, T=args.horizon, policy_steps=args.policy_steps)
-        run = experiment.build_run("/nonexistent", args.task, 0, overrides, args.test_conditions)
+        run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions)
         tests = jnp.asarray(run.test_conditions)
         state = run.state
         began = time.perf_counter()

@@ -38,13 +38,14 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
+    import tasks
     from gpsjax import experiment
     from gpsjax.checkpoint import CheckpointError
     from gpsjax.gps import evaluate
 
     experiment.enable_compile_cache(args.compile_cache)
     try:
-        run = experiment.load_run(args.run_dir, best=args.best)
+        run = experiment.load_run(args.run_dir, tasks.get, best=args.best)
     except (experiment.RunError, CheckpointError) as error:
         parser.fail(str(error))
     # A stream no training or per-iteration test draw uses: fresh conditions.

@@ -404,6 +404,7 @@ def main(argv=None) -> int:
         except EnvironmentProblem as error:
             _environment_fail(parser, str(error))
 
+    import tasks
     from gpsjax import checkpoint, experiment  # heavy imports after the cheap checks
 
     experiment.enable_compile_cache(args.compile_cache)
@@ -414,7 +415,7 @@ def main(argv=None) -> int:
         record = checkpoint.read_sidecar(os.path.join(args.run_dir, experiment.RUN_RECORD))
         if not isinstance(record, dict):
             raise experiment.RunError(f"run record in {args.run_dir} is malformed")
-        task = experiment.load_task(record.get("task"))
+        task = tasks.get(record.get("task"))
     except (experiment.RunError, checkpoint.CheckpointError) as error:
         parser.fail(str(error))
     if task.render_scene is None:
@@ -436,7 +437,7 @@ def main(argv=None) -> int:
     except ValueError as error:
         parser.fail(str(error))
     try:
-        run = experiment.load_run(args.run_dir)
+        run = experiment.load_run(args.run_dir, task)
     except (experiment.RunError, checkpoint.CheckpointError, ValueError) as error:
         parser.fail(str(error))
 

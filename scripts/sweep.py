@@ -40,12 +40,13 @@ def parse_run(text: str) -> tuple[str, list[str]]:
 
 def summarise(directory: str, name: str, returncode: int, seconds: float) -> dict:
     """First and last metrics row of one run, reduced to what a results table shows."""
+    import tasks
     from gpsjax import experiment
 
     row = {"run": name, "returncode": returncode, "wall_seconds": round(seconds, 1)}
     try:
         record = json.load(open(os.path.join(directory, experiment.RUN_RECORD)))
-        task = experiment.load_task(record["task"])
+        task = tasks.get(record["task"])
         rows = experiment.read_metrics(directory)
     except (OSError, ValueError, KeyError, experiment.RunError):
         return row

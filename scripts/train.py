@@ -89,6 +89,7 @@ def _main(argv, where: dict) -> int:
     # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
     set_deterministic_gpu_ops(args.deterministic)
 
+    import tasks
     from gpsjax import experiment  # heavy imports after argument checks
     from gpsjax.checkpoint import CheckpointError
 
@@ -105,10 +106,11 @@ def _main(argv, where: dict) -> int:
         overrides = experiment.merge_overrides(flags, experiment.parse_overrides(args.set), FLAGS)
         if args.resume and experiment.is_run_directory(output):
             # The stored settings, so no original flag has to be retyped.
-            settings = experiment.resume_settings(output, args.task, args.seed, overrides, args.test_conditions,
-                                                  args.validation_conditions, flags=FLAGS, start=args.start)
+            settings = experiment.resume_settings(output, tasks.get, args.task, args.seed, overrides,
+                                                  args.test_conditions, args.validation_conditions, flags=FLAGS,
+                                                  start=args.start)
         else:
-            settings = dict(task_name=task, seed=seed, overrides=overrides,
+            settings = dict(task=tasks.get(task), seed=seed, overrides=overrides,
                             test_conditions=100 if args.test_conditions is None else args.test_conditions,
                             validation_conditions=20 if args.validation_conditions is None
                             else args.validation_conditions, start=args.start or "task")

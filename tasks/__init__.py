@@ -1,0 +1,29 @@
+"""The project's named tasks, looked up by the scripts (``--task NAME``); the library never
+imports this package (tasks are handed to it as ``gpsjax.Task`` objects).
+
+``tasks.get(name)`` returns a registered task's ``Task``; ``REGISTRY`` maps each name to
+the module whose ``TASK`` it is, imported only when asked for (finger loads an MJX model).
+A task of your own needs no entry here: build a ``gpsjax.Task`` and pass it to
+``gpsjax.experiment.build_run``.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+REGISTRY = {"finger": "tasks.finger", "pointmass": "tasks.pointmass"}
+PLANNED = ("cylinder", "cuboid")  # thesis 4.3 and 4.4: scenes in models/, no task yet
+NAMES = tuple(REGISTRY)
+
+
+def get(name: str):
+    """The registered ``Task`` called ``name``; ``gpsjax.experiment.RunError`` (one line)
+    for a planned or unknown name."""
+    if name not in REGISTRY:
+        from gpsjax.experiment import RunError
+
+        if name in PLANNED:
+            raise RunError(f"task {name!r} is not implemented yet (its scene is in models/); "
+                           f"choose one of {', '.join(NAMES)}")
+        raise RunError(f"unknown task {name!r}; choose one of {', '.join(NAMES)}")
+    return importlib.import_module(REGISTRY[name]).TASK

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpsjax import sim
-from tasks.base import Task
+from gpsjax.task import Task
 
 TORQUE_LIMIT = sim.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 INITIAL_VARIANCE = 0.05

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpsjax.env import Environment
-from tasks.base import Task
+from gpsjax.task import Task
 
 DT = 0.05
 DRAG = 0.5

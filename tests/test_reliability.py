@@ -19,6 +19,7 @@ import jax
 import numpy as np
 import pytest
 
+import tasks
 from gpsjax import checkpoint, experiment
 from gpsjax.config import GPSConfig
 from runs import metric_rows
@@ -58,7 +59,7 @@ def _best_after_two(directory):
     """best/ and best.json as they were after iteration 2 (before iteration 3's writes)."""
     shutil.rmtree(os.path.join(directory, "best"))
     os.remove(os.path.join(directory, "best.json"))
-    iteration, score = experiment.best_choice(experiment.load_task("pointmass"), metric_rows(directory)[:2])
+    iteration, score = experiment.best_choice(tasks.get("pointmass"), metric_rows(directory)[:2])
     experiment.save_best(directory, iteration + 1, score)
     return iteration + 1
 
@@ -68,7 +69,7 @@ def _undo_checkpoint_3(directory):
 
 
 def _state_leaves(directory, best=False):
-    return jax.tree.leaves(jax.device_get(experiment.load_run(directory, best=best).state))
+    return jax.tree.leaves(jax.device_get(experiment.load_run(directory, tasks.get, best=best).state))
 
 
 def _assert_same_run(resumed, straight):
@@ -136,7 +137,7 @@ def _kill_between_best_and_record(d):
 def _kill_before_old_best_removed(d):
     _best_after_two(d)
     checkpoint.copy_step(_checkpoints(d), 3, os.path.join(d, "best"))
-    score = experiment.validation_score(experiment.load_task("pointmass"), metric_rows(d)[2])
+    score = experiment.validation_score(tasks.get("pointmass"), metric_rows(d)[2])
     checkpoint.write_sidecar(os.path.join(d, "best.json"), {"iteration": 2, "score": score})
     return None  # nothing to warn about: only the old step is left to remove
 
@@ -164,7 +165,7 @@ def test_kill_between_best_and_its_record_keeps_summary_and_evaluate_in_agreemen
     named = experiment.read_best(directory)["iteration"] + 1
     assert named != 3
     assert f"best validation iteration {named} " in experiment.summary_table(
-        experiment.load_task("pointmass"), experiment.read_metrics(directory), directory)
+        tasks.get("pointmass"), experiment.read_metrics(directory), directory)
     assert evaluate_script.main([directory, "--best", "--conditions", "5"]) == 0
     assert f"after {named} iterations" in capsys.readouterr().out
 

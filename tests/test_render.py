@@ -10,6 +10,7 @@ import os
 import numpy as np
 import pytest
 
+import tasks
 from gpsjax import checkpoint, experiment, sim
 from scripts import render, train
 
@@ -48,7 +49,7 @@ def pointmass_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def finger_run(tmp_path_factory):
     directory = str(tmp_path_factory.mktemp("render") / "finger")
-    run = experiment.build_run(directory, "finger", 0, dict(iterations=1, T=4, conditions=1, samples=1,
+    run = experiment.build_run(directory, tasks.get("finger"), 0, dict(iterations=1, T=4, conditions=1, samples=1,
                                                             policy_hidden=(8,)), 1)
     experiment.prepare_directory(run, resume=False)
     checkpoint.save(os.path.join(directory, experiment.CHECKPOINTS), 1, run.state)

@@ -10,6 +10,7 @@ import os
 import numpy as np
 import pytest
 
+import tasks
 from gpsjax import checkpoint
 from runs import metric_rows
 from scripts import evaluate as evaluate_script
@@ -206,7 +207,7 @@ def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path,
                        "--output", directory]) == 0
     captured = capsys.readouterr()
     assert "compiling the first iteration (about 30 s on a 2-core CPU" in captured.out
-    assert train.compile_notice(experiment.load_task("finger"), "gpu") == "compiling the first iteration..."
+    assert train.compile_notice(tasks.get("finger"), "gpu") == "compiling the first iteration..."
     assert "iteration 1: " in captured.err and "s, compile included" in captured.err  # the bar's line
     assert "PROBLEMS=eval_unseen_invalid=2" in captured.err
     assert "WARNING: problems in 2 of 2 iterations" in captured.out
@@ -214,7 +215,7 @@ def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path,
     assert _train("--iterations", "3", "--output", directory, "--resume") == 0
     assert "iteration 3: " in (out := capsys.readouterr().out) and "PROBLEMS=eval_unseen_invalid=2" in out
     # The learning curve's iteration axis has whole numbers only.
-    figure = experiment.learning_curve_figure(experiment.load_task("pointmass"), experiment.read_metrics(directory))
+    figure = experiment.learning_curve_figure(tasks.get("pointmass"), experiment.read_metrics(directory))
     for axis in figure.axes:
         ticks = axis.get_xticks()
         assert len(ticks) and all(float(t).is_integer() for t in ticks), ticks

@@ -1,0 +1,60 @@
+"""The task protocol: what a user defines to run GPS on their own robot.
+
+A task bundles a system (``gpsjax.env.Environment``), a cost l(x, u), how initial
+conditions are drawn, and the metrics a person reads (e.g. final joint error in degrees).
+Tasks are handed to the library (``gpsjax.experiment.build_run(directory, task, ...)``),
+never looked up by it: the named tasks of this project live in ``tasks/`` (``tasks.get``),
+and a user's own task is just another ``Task``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Optional
+
+import numpy as np
+
+from gpsjax.cost import CostFn
+from gpsjax.env import Environment
+from gpsjax.types import LinearGaussianController
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """name: registry key; make_env(T) -> Environment (built once per process);
+    cost: l(x [dX], u [dU]) -> []; sample_conditions(rng, n) -> [n, dC] condition
+    parameters (training and unseen test conditions come from the same distribution with
+    different seeds); metrics(X [B, T, dX], U [B, T, dU]) -> {name: [B]} per-rollout
+    numbers; headline: the metric the progress bar and summary table lead with;
+    defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
+    initial_controllers(config, env, conditions) -> controllers [N, ...] or None for the
+    zero-gain start; render_scene: the scene scripts/render.py draws, if any;
+    render_target(mj_model, qpos [nq]) -> (ghost qpos [nq], body names or None): the goal,
+    which render.py draws as a transparent ghost over each frame (qpos is the frame's, so an
+    object task can keep the hand where it is and move only the object to its target; the
+    names pick the bodies whose geoms make the ghost, None: every body); cpu_compile_seconds:
+    the measured compile of one GPS iteration on a 2-core CPU, for train.py's notice."""
+
+    name: str
+    description: str
+    make_env: Callable[[], Environment]
+    cost: CostFn
+    sample_conditions: Callable[[np.random.Generator, int], np.ndarray]
+    metrics: Callable[[np.ndarray, np.ndarray], dict]
+    headline: str
+    defaults: dict
+    initial_controllers: Optional[Callable] = None
+    render_scene: Optional[str] = None  # scene name for sim.scene_path (rendering), if any
+    render_target: Optional[Callable] = None
+    cpu_compile_seconds: Optional[float] = None
+
+    def training_conditions(self, seed: int, n: int) -> np.ndarray:
+        return self.sample_conditions(np.random.default_rng([seed, 0]), n)
+
+    def test_conditions(self, seed: int, n: int) -> np.ndarray:
+        # A different stream from training: "unseen" conditions are never trained on.
+        return self.sample_conditions(np.random.default_rng([seed, 1]), n)
+
+    def validation_conditions(self, seed: int, n: int) -> np.ndarray:
+        # A third stream: for choosing the best iteration without looking at the test set.
+        return self.sample_conditions(np.random.default_rng([seed, 3]), n)

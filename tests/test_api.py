@@ -1,0 +1,79 @@
+"""The library's shape: gpsjax imports neither tasks/ nor scripts/ (tasks are handed to
+it), and tasks are looked up by name in tasks/ alone."""
+
+import ast
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def test_gpsjax_imports_neither_tasks_nor_scripts():
+    """Every gpsjax module imported in a fresh interpreter pulls in no tasks or scripts
+    module (the old loop: gpsjax.experiment -> tasks.finger -> gpsjax)."""
+    modules = sorted(f"gpsjax.{p.stem}" for p in (ROOT / "gpsjax").glob("*.py") if p.stem != "__init__")
+    code = ("import importlib, sys\n"
+            f"for name in {modules!r}: importlib.import_module(name)\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('tasks', 'scripts'))\n"
+            "print(','.join(bad))\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "", f"gpsjax imported {out.stdout.strip()}"
+
+
+def test_gpsjax_sources_import_neither_tasks_nor_scripts():
+    """Also the imports a fresh import does not run: inside functions, or by name through
+    importlib (as experiment.load_task once did)."""
+    found = []
+    for path in sorted((ROOT / "gpsjax").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            elif isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", "")) in (
+                    "import_module", "__import__"):
+                names = [ast.unparse(node.args[0]).strip("f'\"")] if node.args else []
+            found += [f"{path.name}: {n}" for n in names if n.split(".")[0] in ("tasks", "scripts")]
+    assert not found, found
+
+
+def test_task_registry_errors_are_one_line():
+    import tasks
+    from gpsjax.experiment import RunError
+
+    assert set(tasks.REGISTRY) >= {"finger", "pointmass"}
+    with pytest.raises(RunError, match=r"^unknown task 'juggling'; choose one of finger, pointmass$"):
+        tasks.get("juggling")
+    with pytest.raises(RunError, match=r"^task 'cuboid' is not implemented yet"):
+        tasks.get("cuboid")
+
+
+def test_runs_take_a_task_object(tmp_path):
+    """build_run takes a Task (a name is refused with a hint); load_run takes it back as
+    the Task itself or as a resolver, and refuses a Task of another name."""
+    import tasks
+    from gpsjax import checkpoint, experiment
+
+    pointmass = tasks.get("pointmass")
+    with pytest.raises(experiment.RunError, match="takes a gpsjax.task.Task.*tasks.get"):
+        experiment.build_run(str(tmp_path / "x"), "pointmass", 0, {}, 1)
+    sizes = dict(iterations=1, T=3, conditions=1, samples=2, policy_hidden=(4,), dynamics_buffer=4,
+                 policy_buffer=4)
+    run = experiment.build_run(str(tmp_path / "run"), pointmass, 0, sizes, 1)
+    experiment.prepare_directory(run, resume=False)
+    checkpoint.save(os.path.join(run.directory, experiment.CHECKPOINTS), 1, run.state)
+    for source in (pointmass, tasks.get):
+        assert experiment.load_run(run.directory, source).task is pointmass
+    import dataclasses
+
+    other = dataclasses.replace(pointmass, name="mine")
+    with pytest.raises(experiment.RunError, match="of task 'pointmass', not 'mine'"):
+        experiment.load_run(run.directory, other)
+
