@@ -13,6 +13,8 @@ Scenes live in ``models/`` (see docs/model.md). Order conventions, shared by eve
 from __future__ import annotations
 
 import contextlib
+import importlib.resources
+import importlib.util
 import pathlib
 import warnings
 from typing import Any, Callable, Optional, Sequence, Union
@@ -32,13 +34,28 @@ except ImportError:  # pragma: no cover - a future MJX layout
 from gpsjax import tactile
 from gpsjax.env import Environment
 
-MODELS_DIR = pathlib.Path(__file__).resolve().parent.parent / "models"
 SCENES = {
     "hand": "allegro_right.xml",
     "finger": "finger.xml",
     "cylinder": "cylinder.xml",
     "cuboid": "cuboid.xml",
 }
+
+
+def _models_dir() -> pathlib.Path:
+    """The scenes' directory: the installed package ``gpsjax.models`` (a wheel ships the
+    top-level models/ there, see pyproject.toml; an editable install maps it to models/),
+    else, for a checkout on sys.path, the source tree's models/ beside gpsjax/. (A file's
+    parent, since ``gpsjax.models`` has no __init__.py and resources gives a namespace
+    package's directory as a MultiplexedPath, not a path.)"""
+    if importlib.util.find_spec("gpsjax.models") is not None:
+        scene = importlib.resources.files("gpsjax.models").joinpath(SCENES["hand"])
+        if scene.is_file():
+            return pathlib.Path(str(scene)).parent
+    return pathlib.Path(__file__).resolve().parent.parent / "models"
+
+
+MODELS_DIR = _models_dir()
 FINGERS = ("thumb", "index", "middle", "small")
 ROLES = ("twist", "proximal", "middle", "distal")
 HAND_JOINTS = tuple(f"{f}_{r}" for f in FINGERS for r in ROLES)

@@ -77,3 +77,42 @@ def test_runs_take_a_task_object(tmp_path):
     with pytest.raises(experiment.RunError, match="of task 'pointmass', not 'mine'"):
         experiment.load_run(run.directory, other)
 
+
+def test_wheel_ships_the_models(tmp_path):
+    """A wheel built from the repo (pip, no build isolation, from a copy of the sources)
+    holds the scenes, and gpsjax imported from it outside the source tree loads every
+    scene (gpsjax.sim reads them with importlib.resources)."""
+    import shutil
+    import zipfile
+
+    from gpsjax import sim
+
+    source = tmp_path / "src"
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
+    for name in ("gpsjax", "tasks", "models"):
+        shutil.copytree(ROOT / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+                            "-w", str(tmp_path / "dist"), str(source)], capture_output=True, text=True, timeout=300)
+    assert built.returncode == 0, built.stderr[-2000:]
+    (wheel,) = (tmp_path / "dist").glob("gpsjax-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    scenes = sorted(p.name for p in (ROOT / "models").glob("*.xml"))
+    assert scenes and all(f"gpsjax/models/{s}" in names for s in scenes), names
+    assert "tasks/finger.py" in names and "gpsjax/task.py" in names
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)
+    code = ("import gpsjax, pathlib\n"
+            "from gpsjax import sim\n"
+            f"site = pathlib.Path({str(site)!r})\n"
+            "assert pathlib.Path(gpsjax.__file__).is_relative_to(site), gpsjax.__file__\n"
+            "assert sim.MODELS_DIR.is_relative_to(site), sim.MODELS_DIR\n"
+            "for name in sim.SCENES:\n"
+            "    mj_model, _ = sim.load_model(sim.scene_path(name))\n"
+            "    print(name, mj_model.nq)\n")
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(site)}
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                         env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert [line.split()[0] for line in out.stdout.split("\n") if line] == list(sim.SCENES)
