@@ -116,3 +116,21 @@ def test_wheel_ships_the_models(tmp_path):
                          env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     assert [line.split()[0] for line in out.stdout.split("\n") if line] == list(sim.SCENES)
+
+
+def test_public_api():
+    """``from gpsjax import gps_iteration`` and the rest of __all__ work, are the defining
+    modules' objects, and a bare ``import gpsjax`` loads none of them (nor JAX)."""
+    import gpsjax
+    from gpsjax import (Environment, GPSConfig, GPSProblem, GPSState, Task, evaluate, gps_iteration,  # noqa: F401
+                        init_gps_state)
+    from gpsjax import env, gps, task
+
+    assert gps_iteration is gps.gps_iteration and Task is task.Task and Environment is env.Environment
+    for name in gpsjax.__all__:
+        assert getattr(gpsjax, name) is not None, name
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        gpsjax.nothing  # noqa: B018
+    out = subprocess.run([sys.executable, "-c", "import sys, gpsjax; print('jax' in sys.modules)"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "False", out.stderr[-2000:]
