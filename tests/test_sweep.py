@@ -1,0 +1,57 @@
+"""scripts/sweep.py: the first-vs-last table it writes from runs' files, and its refusals."""
+
+import json
+import os
+
+import pytest
+
+from scripts import sweep
+
+
+def _fake_run(directory, rows, best_iteration):
+    os.makedirs(directory)
+    config = {"algorithm": "mdgps", "conditions": 4}
+    json.dump({"task": "pointmass", "seed": 3, "start": "zero", "config": config},
+              open(os.path.join(directory, "run.json"), "w"))
+    with open(os.path.join(directory, "metrics.jsonl"), "w") as handle:
+        for row in rows:
+            handle.write(json.dumps(row) + "\n")
+    json.dump({"iteration": best_iteration, "score": 0.5}, open(os.path.join(directory, "best.json"), "w"))
+
+
+def _row(i, error, fallbacks):
+    h = "final_distance"
+    return {"iteration": i, "seconds": 2.0, "trajopt_fallbacks": fallbacks, "invalid_samples": 0,
+            f"local_{h}": error, f"policy_train_{h}": 2 * error, f"policy_test_{h}": 3 * error,
+            "policy_test_cost": 10.0 * error}
+
+
+def test_summary_reports_first_and_last_iteration_and_summed_failures(tmp_path):
+    directory = str(tmp_path / "run")
+    _fake_run(directory, [_row(0, 1.0, 0), _row(1, 0.5, 2), _row(2, 0.25, 1)], best_iteration=1)
+    row = sweep.summarise(directory, "run", 0, 12.0)
+    assert (row["first_local"], row["last_local"]) == (1.0, 0.25)
+    assert (row["first_policy_test"], row["last_policy_test"]) == (3.0, 0.75)
+    assert (row["first_policy_test_cost"], row["last_policy_test_cost"]) == (10.0, 2.5)
+    assert row["failures"]["trajopt_fallbacks"] == 3 and row["failures"]["invalid_samples"] == 0
+    assert (row["best_iteration"], row["best_policy_test"]) == (2, 1.5)
+    assert (row["algorithm"], row["start"], row["seed"], row["iterations"]) == ("mdgps", "zero", 3, 3)
+    text = sweep.table([row])
+    assert "| run | mdgps | zero | 4 | 3 | 3 | 1 -> 0.25 | 2 -> 0.5 | 3 -> 0.75 | 10 -> 2.5 | 2 (1.5) |" in text
+    assert "trajopt_fallbacks 3" in text
+
+
+def test_a_run_that_wrote_nothing_still_gets_its_row(tmp_path):
+    row = sweep.summarise(str(tmp_path / "missing"), "missing", 1, 3.0)
+    assert row == {"run": "missing", "returncode": 1, "wall_seconds": 3.0}
+    assert "| missing |" in sweep.table([row])
+
+
+@pytest.mark.parametrize("argv", [["--output", "x"], ["--output", "x", "--run", "no-equals"],
+                                  ["--output", "x", "--run", "a=--seed 1", "--run", "a=--seed 2"],
+                                  ["--output", "x", "--run", "../up=--seed 1"]])
+def test_bad_runs_are_one_line_and_exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        sweep.main(argv)
+    assert exit_info.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
