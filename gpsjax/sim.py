@@ -1,4 +1,11 @@
-"""The Allegro hand in MuJoCo MJX behind the ``gpsjax.env.Environment`` interface.
+"""MuJoCo MJX behind the ``gpsjax.env.Environment`` interface: any MJCF model, and the
+Allegro hand's scenes with their conventions.
+
+For your own system: ``load_model(mjcf)`` (an MJCF string or file; its ctrlrange is kept
+unless ``torque_limit`` is given) and ``make_environment(mj_model, mjx_model)``, whose
+defaults are generic: state and observation [qpos, qvel], a condition that is qpos [nq]
+(or [qpos, qvel] [nq + nv]). ``examples/own_system.py`` runs GPS on a model of its own.
+The hand tasks pass the ``hand_*_fn`` functions below explicitly.
 
 Scenes live in ``models/`` (see docs/model.md). Order conventions, shared by every scene:
 
@@ -85,9 +92,9 @@ def scene_path(name: str) -> pathlib.Path:
 
 
 def load_model(
-    xml_path: Union[str, pathlib.Path],
+    mjcf: Union[str, pathlib.Path],
     *,
-    torque_limit: float = HARDWARE_TORQUE_LIMIT,
+    torque_limit: Optional[float] = None,
     armature: Union[float, Sequence[float]] = DEFAULT_ARMATURE,
     damping: Union[float, Sequence[float]] = DEFAULT_DAMPING,
     timestep: Optional[float] = None,
@@ -101,11 +108,14 @@ def load_model(
     max_contact_points: Optional[int] = None,
     max_geom_pairs: Optional[int] = None,
 ) -> tuple[mujoco.MjModel, mjx.Model]:
-    """Compiles an MJCF file with the hand parameters applied; returns (MjModel, mjx.Model).
+    """Compiles an MJCF model; returns (MjModel, mjx.Model).
 
-    torque_limit: every actuator's ctrlrange becomes [-limit, limit] (N m).
+    mjcf: a path to an MJCF file, or the MJCF text itself (a string starting with "<").
+    torque_limit: if given, every actuator's ctrlrange becomes [-limit, limit] (N m);
+        None keeps the model's own (the hand scenes' files hold +-0.7 N m, the hardware's).
     armature, damping: scalar or one value per ``HAND_JOINTS`` entry (actuator order),
-        applied to the hand joints only (object joints keep the file's values).
+        applied to the hand joints only (object joints, and any model without the hand's
+        joint names, keep the file's values).
     timestep, iterations, ls_iterations, solver ('newton'|'cg'), cone ('pyramidal'|
         'elliptic'), eulerdamp, warmstart (the solver's start from the last step's
         accelerations), integrator ('euler'|'implicitfast'): MjOption overrides;
@@ -116,16 +126,18 @@ def load_model(
         many pairs whose bounding spheres are closest are tested; None keeps the file's.
     Raises ValueError (one line) for a missing or malformed file or a bad parameter.
     """
-    path = pathlib.Path(xml_path)
-    if not path.is_file():
+    text = isinstance(mjcf, str) and mjcf.lstrip().startswith("<")
+    path = None if text else pathlib.Path(mjcf)
+    if path is not None and not path.is_file():
         raise ValueError(f"model file not found: {path}")
-    if not (np.isfinite(torque_limit) and torque_limit > 0):
+    what = "MJCF string" if text else f"model file {path}"
+    if torque_limit is not None and not (np.isfinite(torque_limit) and torque_limit > 0):
         raise ValueError(f"torque_limit must be a positive number, got {torque_limit}")
     try:
-        spec = mujoco.MjSpec.from_file(str(path))
+        spec = mujoco.MjSpec.from_string(mjcf) if text else mujoco.MjSpec.from_file(str(path))
     except Exception as err:  # mujoco raises ValueError with a multi-line message
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ValueError(f"malformed model file {path}: {first}") from None
+        raise ValueError(f"malformed {what}: {first}") from None
 
     arm = np.broadcast_to(np.asarray(armature, float), (len(HAND_JOINTS),))
     damp = np.broadcast_to(np.asarray(damping, float), (len(HAND_JOINTS),))
@@ -136,9 +148,10 @@ def load_model(
             k = HAND_JOINTS.index(joint.name)
             joint.armature = float(arm[k])
             joint.damping = np.array([float(damp[k]), 0.0, 0.0])  # (linear, higher-order terms)
-    for act in spec.actuators:
-        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        act.ctrlrange = np.array([-torque_limit, torque_limit])
+    if torque_limit is not None:
+        for act in spec.actuators:
+            act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+            act.ctrlrange = np.array([-torque_limit, torque_limit])
     for name, value in (("max_contact_points", max_contact_points),
                         ("max_geom_pairs", max_geom_pairs)):
         if value is None:
@@ -151,7 +164,7 @@ def load_model(
         mj_model = spec.compile()
     except Exception as err:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ValueError(f"model file {path} does not compile: {first}") from None
+        raise ValueError(f"{what} does not compile: {first}") from None
 
     opt = mj_model.opt
     if timestep is not None:
@@ -195,6 +208,14 @@ def hand_dof_index(model: mujoco.MjModel) -> np.ndarray:
 def torque_limit(model: mujoco.MjModel) -> float:
     """The symmetric torque limit the model was loaded with."""
     return float(np.max(model.actuator_ctrlrange[:, 1]))
+
+
+def _ctrl_bounds(model, xp=np):
+    """(lo [nu], hi [nu]): the ctrlrange of limited actuators, -inf/inf for the others
+    (MuJoCo leaves an unlimited actuator's ctrlrange at 0 0)."""
+    limited = xp.asarray(model.actuator_ctrllimited, bool)
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    return xp.where(limited, lo, -xp.inf), xp.where(limited, hi, xp.inf)
 
 
 def object_frame(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
@@ -366,11 +387,11 @@ def control_step(
     solver_loop: str = "auto",
     unroll_substeps: int = 1,
 ) -> SimState:
-    """One control step: ctrl [nu] clipped to the actuator ranges and held for
+    """One control step: ctrl [nu] clipped to the (limited) actuators' ranges and held for
     ``substeps`` physics steps (``physics_step`` with ``solver_loop``), then the taxels
     once. ``pre_substep(model, data) -> data`` runs before every physics step (e.g.
     ``hold_servo``); ``unroll_substeps`` is the unroll factor of the substep loop."""
-    lo, hi = mjx_model.actuator_ctrlrange[:, 0], mjx_model.actuator_ctrlrange[:, 1]
+    lo, hi = _ctrl_bounds(mjx_model, jnp)
     data = sim_state.data.replace(ctrl=jnp.clip(ctrl, lo, hi))
 
     def body(_, d):
@@ -407,6 +428,29 @@ def hold_servo(
 
 
 # --------------------------------------------------------------------------- defaults
+def joint_state_fn(mj_model: mujoco.MjModel) -> Callable[[Any, SimState], jax.Array]:
+    """state(params, s) -> [qpos (nq), qvel (nv)]: make_environment's generic default."""
+
+    def state(params, s):
+        return jnp.concatenate([s.data.qpos, s.data.qvel])
+
+    return state
+
+
+def joint_reset_fn(mj_model: mujoco.MjModel) -> Callable[[mjx.Model, jax.Array], SimState]:
+    """reset(params, condition) with condition = qpos [nq] (zero velocity) or [qpos, qvel]
+    [nq + nv]: make_environment's generic default."""
+    nq, nv = mj_model.nq, mj_model.nv
+
+    def reset(params, condition):
+        if condition.shape != (nq,) and condition.shape != (nq + nv,):
+            raise ValueError(f"a condition of this model is qpos [{nq}] or [qpos, qvel] [{nq + nv}], "
+                             f"got shape {tuple(condition.shape)}")
+        return set_joint_state(params, condition[:nq], condition[nq:] if condition.shape[0] > nq else None)
+
+    return reset
+
+
 def hand_state_fn(mj_model: mujoco.MjModel) -> Callable[[Any, SimState], jax.Array]:
     """state(params, s) -> [q(16), qdot(16)] of the hand joints in actuator order."""
     qidx, vidx = hand_qpos_index(mj_model), hand_dof_index(mj_model)
@@ -444,7 +488,7 @@ def make_environment(
     mj_model: mujoco.MjModel,
     mjx_model: mjx.Model,
     *,
-    reset: Callable[[Any, jax.Array], SimState],
+    reset: Optional[Callable[[Any, jax.Array], SimState]] = None,
     state: Optional[Callable[[Any, SimState], jax.Array]] = None,
     observe: Optional[Callable[[Any, SimState], jax.Array]] = None,
     substeps: int = 10,
@@ -456,26 +500,31 @@ def make_environment(
 ) -> Environment:
     """An Environment whose params are ``mjx_model``.
 
-    reset(params, condition) -> SimState (tasks; ``hand_reset_fn`` for joint angles);
-    state / observe default to ``hand_state_fn`` / ``hand_observe_fn``.
+    reset(params, condition) -> SimState; default ``joint_reset_fn`` (condition = qpos, or
+    qpos and qvel); the hand tasks pass ``hand_reset_fn`` (condition = hand joint angles).
+    state / observe default to ``joint_state_fn`` ([qpos, qvel]) / the state; the hand
+    tasks pass ``hand_state_fn`` / ``hand_observe_fn`` (with taxels).
     action_to_ctrl(params, s, u [dU]) -> ctrl [nu] maps a task's action to all motors
-    (default: u is ctrl, dU = nu); give dU with it. clip_action clips every action entry
+    (default: u is ctrl, dU = nu); give dU with it. clip_action clips an action to the
+    actuators' ctrlrange (unlimited ones: not at all), or with action_to_ctrl every entry
     to +-the model's torque limit; step applies ``control_step`` with ``substeps``,
     ``solver_loop`` and ``unroll_substeps``.
     """
     resolve_solver_loop(solver_loop)  # a bad name fails here, not at trace time
-    state = state or hand_state_fn(mj_model)
-    observe = observe or hand_observe_fn(mj_model)
+    reset = reset or joint_reset_fn(mj_model)
+    state = state or joint_state_fn(mj_model)
+    observe = observe or state
     if action_to_ctrl is None:
         dU = mj_model.nu
-        limit = np.asarray(mj_model.actuator_ctrlrange[:, 1], np.float32)
+        lo, hi = (np.asarray(b, np.float32) for b in _ctrl_bounds(mj_model))
     else:
         if dU is None:
             raise ValueError("make_environment: give dU with action_to_ctrl")
-        limit = np.float32(torque_limit(mj_model))
+        hi = np.float32(torque_limit(mj_model))
+        lo = -hi
 
     def clip_action(u):
-        return jnp.clip(u, -limit, limit)
+        return jnp.clip(u, lo, hi)
 
     def step(params, s, u):
         ctrl = u if action_to_ctrl is None else action_to_ctrl(params, s, u)

@@ -80,7 +80,8 @@ def make_env(mj_model, mjx_model, substeps, solver_loop="auto", unroll_substeps=
         mocap = cond[nq:].reshape(nmocap, 3) if nmocap else None
         return sim.set_joint_state(params, cond[:nq], mocap_pos=mocap)
 
-    return sim.make_environment(mj_model, mjx_model, reset=reset, substeps=substeps,
+    return sim.make_environment(mj_model, mjx_model, reset=reset, state=sim.hand_state_fn(mj_model),
+                                observe=sim.hand_observe_fn(mj_model), substeps=substeps,
                                 solver_loop=solver_loop, unroll_substeps=unroll_substeps)
 
 

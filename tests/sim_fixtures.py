@@ -56,8 +56,8 @@ def _reset(mj_model):
 @functools.lru_cache(maxsize=None)
 def environment(name: str, solver_loop: str = "auto"):
     mj_model, mjx_model = scene(name)
-    return sim.make_environment(mj_model, mjx_model, reset=_reset(mj_model), substeps=SUBSTEPS,
-                                solver_loop=solver_loop)
+    return sim.make_environment(mj_model, mjx_model, reset=_reset(mj_model), state=sim.hand_state_fn(mj_model),
+                                observe=sim.hand_observe_fn(mj_model), substeps=SUBSTEPS, solver_loop=solver_loop)
 
 
 @functools.lru_cache(maxsize=None)

@@ -1,0 +1,52 @@
+"""GPS on a system of one's own: the generic MuJoCo path (an MJCF string, its own
+ctrlrange, [qpos, qvel] state and a qpos condition) and examples/own_system.py end to end."""
+
+import importlib.util
+import pathlib
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpsjax import sim
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+SLIDER = """
+<mujoco><worldbody><body><joint name="x" type="slide" axis="1 0 0"/><geom size="0.1" mass="1"/></body>
+</worldbody><actuator><motor joint="x" ctrlrange="-2 3"/><motor joint="x" ctrllimited="false"/></actuator></mujoco>
+"""
+
+
+def test_generic_model_and_environment():
+    """An MJCF string loads with its ctrlrange kept (limited and unlimited actuators),
+    torque_limit still overrides on request, and make_environment's defaults need none
+    of the hand's joints."""
+    mj_model, mjx_model = sim.load_model(SLIDER)
+    np.testing.assert_allclose(mj_model.actuator_ctrlrange[0], [-2, 3])
+    assert not mj_model.actuator_ctrllimited[1]
+    assert sim.load_model(SLIDER, torque_limit=0.5)[0].actuator_ctrlrange.tolist() == [[-0.5, 0.5]] * 2
+    env = sim.make_environment(mj_model, mjx_model, substeps=1)
+    assert (env.dX, env.dU, env.dO) == (2, 2, 2)
+    np.testing.assert_allclose(env.clip_action(jnp.array([-9.0, 9.0])), [-2.0, 9.0])  # unlimited: not clipped
+    s = env.reset(env.params, jnp.array([0.25], jnp.float32))
+    np.testing.assert_allclose(env.state(env.params, s), [0.25, 0.0])
+    s = env.reset(env.params, jnp.array([0.25, -1.0], jnp.float32))  # [qpos, qvel]
+    np.testing.assert_allclose(env.observe(env.params, s), [0.25, -1.0])
+    # Eager control step: the ctrl written is clipped for the limited actuator only.
+    assert np.asarray(sim.control_step(mjx_model, s, jnp.array([5.0, 7.0]), 0).data.ctrl).tolist() == [3.0, 7.0]
+    with pytest.raises(ValueError, match=r"qpos \[1\] or \[qpos, qvel\] \[2\]"):
+        env.reset(env.params, jnp.zeros(3))
+    with pytest.raises(ValueError, match="^malformed MJCF string: "):
+        sim.load_model("<mujoco><worldbody>")
+
+
+def test_own_system_example_cost_falls(capsys):
+    """examples/own_system.py with tiny sizes: GPS lowers the cost on an arm of its own."""
+    spec = importlib.util.spec_from_file_location("own_system", ROOT / "examples" / "own_system.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    costs = example.main(["--iterations", "3", "--horizon", "10", "--samples", "4", "--policy-steps", "20"])
+    assert np.all(np.isfinite(costs)) and costs[-1] < 0.7 * costs[0], costs
+    out = capsys.readouterr().out
+    assert "iteration 3: mean sample cost" in out and "final joint error" in out
