@@ -55,3 +55,13 @@ def test_bad_runs_are_one_line_and_exit_2(argv, capsys):
         sweep.main(argv)
     assert exit_info.value.code == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_repeatability_names_every_differing_metric_but_seconds():
+    from scripts import repeatability
+
+    a = [{"iteration": 0, "seconds": 1.0, "eta": [1.0, 2.0]}, {"iteration": 1, "seconds": 1.0, "kl": 0.5}]
+    b = [{"iteration": 0, "seconds": 9.0, "eta": [1.0, 2.0000001]}, {"iteration": 1, "seconds": 2.0, "kl": 0.5}]
+    assert repeatability.differing_metrics(a, b) == ["iteration 0: eta"]
+    assert repeatability.differing_metrics(a, a[:1]) == ["2 rows against 1"]
+    assert repeatability.differing_metrics(a, [dict(r, seconds=0.0) for r in a]) == []
