@@ -182,9 +182,14 @@ class Run:
                 "config": self.config.to_dict()}
 
 
-# Where the local controllers start: "task" = the task's own start (finger: PD toward the
-# target), "zero" = the thesis' start, K = 0 and k = 0 (zero torque) with noise init_var I.
+# Where the local controllers start: "task" = the task's own start (Task.initial_controllers;
+# zero gains where it has none), "zero" = the thesis' start, K = 0 and k = 0 (zero torque)
+# with noise init_var I, or a name from the task's ``starts`` (finger: "pd").
 START_CHOICES = ("task", "zero")
+
+
+def start_choices(task: Task) -> tuple:
+    return START_CHOICES + tuple(task.starts)
 
 
 def build_run(directory: str, task: Task, seed: int, overrides: dict, test_conditions: int,
@@ -193,8 +198,9 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     own) in memory: config from the task's defaults and ``overrides``, conditions drawn
     with ``seed``, the initial GPS state. Nothing is written (prepare_directory does)."""
     task = _check_task(task, "build_run")
-    if start not in START_CHOICES:
-        raise RunError(f"unknown start {start!r}; choose one of {', '.join(START_CHOICES)}")
+    if start not in start_choices(task):
+        raise RunError(f"unknown start {start!r} for task {task.name}; choose one of "
+                       f"{', '.join(start_choices(task))}")
     config, iterations = make_config(task, overrides)
     if test_conditions < 1:
         raise RunError(f"test conditions must be positive, got {test_conditions}")
@@ -208,6 +214,8 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     controllers = None  # init_gps_state's default is the zero start
     if start == "task" and task.initial_controllers is not None:
         controllers = task.initial_controllers(config, env, conditions)
+    elif start in task.starts:
+        controllers = task.starts[start](config, env, conditions)
     state = init_gps_state(problem, config, jax.random.PRNGKey(seed), controllers)
     return Run(directory, task, config, iterations, seed, tests, problem, state, validation, start)
 

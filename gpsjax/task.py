@@ -10,7 +10,7 @@ and a user's own task is just another ``Task``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Optional
+from typing import Callable, Mapping, Optional
 
 import numpy as np
 
@@ -28,7 +28,8 @@ class Task:
     numbers; headline: the metric the progress bar and summary table lead with;
     defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
     initial_controllers(config, env, conditions) -> controllers [N, ...] or None for the
-    zero-gain start; render_scene: the scene scripts/render.py draws, if any;
+    zero-gain start; starts: further named initial controllers of that signature, chosen
+    with ``build_run(start=name)`` / ``train.py --start NAME``; render_scene: the scene scripts/render.py draws, if any;
     render_target(mj_model, qpos [nq]) -> (ghost qpos [nq], body names or None): the goal,
     which render.py draws as a transparent ghost over each frame (qpos is the frame's, so an
     object task can keep the hand where it is and move only the object to its target; the
@@ -44,6 +45,7 @@ class Task:
     headline: str
     defaults: dict
     initial_controllers: Optional[Callable] = None
+    starts: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
     render_scene: Optional[str] = None  # scene name for sim.scene_path (rendering), if any
     render_target: Optional[Callable] = None
     cpu_compile_seconds: Optional[float] = None

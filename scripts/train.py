@@ -62,10 +62,10 @@ def _main(argv, where: dict) -> int:
     parser.add_argument("--samples", type=positive_int, help="rollouts per condition M")
     parser.add_argument("--algorithm", choices=("badmm", "mdgps"))
     parser.add_argument("--horizon", type=positive_int, help="control steps T (thesis: 100)")
-    parser.add_argument("--start", choices=("task", "zero"),
-                        help="initial local controllers: task = the task's own (finger: PD toward the target; "
-                             "default), zero = the thesis' start K = 0, k = 0 with noise init_var I (the "
-                             "thesis' exactly: --start zero --set init_var=1e-4)")
+    parser.add_argument("--start", metavar="START",
+                        help="initial local controllers: task = the task's own (default), zero = the thesis' "
+                             "start K = 0, k = 0 with noise init_var I, or one of the task's named starts "
+                             "(finger: pd, a PD law toward the target)")
     parser.add_argument("--test-conditions", type=positive_int,
                         help="unseen conditions the policy is evaluated on every iteration (default 100)")
     parser.add_argument("--validation-conditions", type=non_negative_int,

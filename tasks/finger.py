@@ -113,6 +113,7 @@ TASK = Task(
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
                   init_var=1e-3, nu_min=5e-3),
     initial_controllers=pd_controllers,
+    starts={"pd": pd_controllers},
     render_scene="finger",
     render_target=render_target,
     cpu_compile_seconds=70.0,  # 2-core CPU: first iteration 99 s, later ones 28 s (README)

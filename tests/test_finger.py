@@ -65,19 +65,24 @@ def test_three_runs_and_a_resume_compile_each_program_once(finger_runs):
 
 
 def test_zero_start_is_the_thesis_start(tmp_path):
-    """--start zero gives the thesis' controllers (K = 0, k = 0, Sigma = init_var I), the
-    task's start is finger's PD law, and the choice is kept in run.json for resume."""
+    """--start zero gives the thesis' controllers (K = 0, k = 0, Sigma = init_var I),
+    --start pd finger's PD law, and the choice is kept in run.json for resume."""
     import tasks
     from gpsjax import experiment
 
     sizes = dict(T=8, samples=4, conditions=2, policy_hidden=(16,), dynamics_buffer=8, policy_buffer=8,
                  dynamics_clusters=2, policy_clusters=2, init_var=1e-4, iterations=1)
     zero = experiment.build_run(str(tmp_path / "z"), tasks.get("finger"), 0, dict(sizes), 2, 0, start="zero")
-    pd = experiment.build_run(str(tmp_path / "p"), tasks.get("finger"), 0, dict(sizes), 2, 0)
+    pd = experiment.build_run(str(tmp_path / "p"), tasks.get("finger"), 0, dict(sizes), 2, 0, start="pd")
     c = jax.device_get(zero.state.controllers)
     assert np.all(c.K == 0) and np.all(c.k == 0)
     np.testing.assert_allclose(c.cov, np.broadcast_to(1e-4 * np.eye(16), c.cov.shape), rtol=1e-6)
-    assert np.any(jax.device_get(pd.state.controllers.K) != 0)
-    assert zero.record["start"] == "zero" and pd.record["start"] == "task"
+    # The named PD start: u = KP (q* - q) - KD qdot, so K holds -KP on the angles.
+    from tasks import finger
+
+    K = jax.device_get(pd.state.controllers.K)
+    np.testing.assert_allclose(K[0, 0, :, :16], -finger.KP * np.eye(16))
+    np.testing.assert_allclose(K[0, 0, :, 16:], -finger.KD * np.eye(16))
+    assert zero.record["start"] == "zero" and pd.record["start"] == "pd"
     with pytest.raises(experiment.RunError, match="unknown start"):
         experiment.build_run(str(tmp_path / "x"), tasks.get("finger"), 0, dict(sizes), 2, 0, start="pd-ish")
