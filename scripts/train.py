@@ -17,10 +17,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
                          positive_float, positive_int, set_deterministic_gpu_ops)
 
-# --deterministic's default: XLA's deterministic GPU ops, so that two runs with one seed on
-# one GPU (and a resumed run and an uninterrupted one) give the same numbers. The one
-# place to change once its GPU cost is measured.
-DETERMINISTIC_DEFAULT = True
+# --deterministic's default. XLA's deterministic GPU ops make two runs with one seed on one
+# GPU (and a resumed run and an uninterrupted one) give the same numbers, but their cost on
+# MJX's scatter-heavy step is not measured yet (no GPU could be had when the flag was
+# added), and the speed figures in docs/ were measured without them: off until measured,
+# then on if cheap (scripts/repeatability.py measures both). The one place to change.
+DETERMINISTIC_DEFAULT = False
 
 
 # Which flag sets which field, to name it when it disagrees with --set or a stored run.

@@ -163,15 +163,15 @@ def test_deterministic_gpu_ops_reach_xla_flags(monkeypatch, capsys, tmp_path):
     assert set_deterministic_gpu_ops(True, env) == "--xla_dump_to=/tmp/x --xla_gpu_deterministic_ops=true"
     assert set_deterministic_gpu_ops(True, env) == env["XLA_FLAGS"] and env["XLA_FLAGS"].count("determin") == 1
     assert set_deterministic_gpu_ops(False, {}) == "--xla_gpu_deterministic_ops=false"
-    # train.py sets it from its flag (default on) before importing jax, i.e. before any
-    # later failure: a bad task still gets here.
-    for flags, expected in (([], "true"), (["--no-deterministic"], "false"), (["--deterministic"], "true")):
+    # train.py sets it from its flag (default off until its GPU cost is measured) before
+    # importing jax, i.e. before any later failure: a bad task still gets here.
+    for flags, expected in (([], "false"), (["--no-deterministic"], "false"), (["--deterministic"], "true")):
         monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
         with pytest.raises(SystemExit):
             train.main(["--task", "juggling", "--output", str(tmp_path / "x"), *flags])
         assert os.environ["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=1 "
                                            f"--xla_gpu_deterministic_ops={expected}")
-    assert train.DETERMINISTIC_DEFAULT is True
+    assert train.DETERMINISTIC_DEFAULT is False
     capsys.readouterr()
 
 
