@@ -60,3 +60,8 @@ class Task:
     def validation_conditions(self, seed: int, n: int) -> np.ndarray:
         # A third stream: for choosing the best iteration without looking at the test set.
         return self.sample_conditions(np.random.default_rng([seed, 3]), n)
+
+    def fresh_conditions(self, seed: int, n: int) -> np.ndarray:
+        # A fourth stream, for evaluate.py and render.py after training: with any seed,
+        # never a run's training, test or validation conditions.
+        return self.sample_conditions(np.random.default_rng([seed, 2]), n)

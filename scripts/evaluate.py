@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     except (experiment.RunError, CheckpointError) as error:
         parser.fail(str(error))
     # A stream no training or per-iteration test draw uses: fresh conditions.
-    conditions = run.task.sample_conditions(np.random.default_rng([args.seed, 2]), args.conditions)
+    conditions = run.task.fresh_conditions(args.seed, args.conditions)
     result = evaluate(run.problem, run.state, jnp.asarray(conditions))
     summary = experiment.evaluation_summary(run.task, result)
     iteration = int(run.state.iteration)

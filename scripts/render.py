@@ -442,7 +442,7 @@ def main(argv=None) -> int:
         parser.fail(str(error))
 
     env, T = run.problem.env, int(run.config.T)
-    conditions = run.task.sample_conditions(np.random.default_rng([args.seed, 3]), args.conditions)
+    conditions = run.task.fresh_conditions(args.seed, args.conditions)
     iteration = int(run.state.iteration)
     print(f"{task.name} run {args.run_dir} after {iteration} iterations: rolling out the global policy "
           f"(mean action) on {args.conditions} fresh unseen conditions (seed {args.seed}), T={T}", flush=True)

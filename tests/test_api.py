@@ -134,3 +134,20 @@ def test_public_api():
     out = subprocess.run([sys.executable, "-c", "import sys, gpsjax; print('jax' in sys.modules)"], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert out.stdout.strip() == "False", out.stderr[-2000:]
+
+
+def test_fresh_conditions_are_none_of_a_runs_streams():
+    """evaluate.py and render.py draw 'fresh unseen' conditions from a stream of their own:
+    for every seed pair, disjoint from a run's training, test and validation conditions
+    (render.py used to draw the validation stream)."""
+    import numpy as np
+
+    import tasks
+
+    task = tasks.get("pointmass")
+    for run_seed in range(3):
+        used = np.concatenate([task.training_conditions(run_seed, 8), task.test_conditions(run_seed, 8),
+                               task.validation_conditions(run_seed, 8)])
+        for seed in range(3):
+            fresh = task.fresh_conditions(seed, 8)
+            assert not np.any(np.all(np.isclose(fresh[:, None], used[None]), axis=-1))
