@@ -20,6 +20,15 @@ Two GPS settings differ from the thesis code (docs/results.md has runs with both
     iteration ~11. With it the policy stayed globally stable (0.15 deg unseen after 30
     iterations, seed 0, H100). One seed each: evidence, not proof.
 ``--set init_var=1e-4 --set nu_min=1e-6`` restores the thesis values.
+
+The PD start (also ``--start pd``) departs from the thesis, which started from zero gains:
+``--start zero`` does that. From zero gains with the thesis' 1e-4 the fingers stay on
+their joint limits (20 deg unseen after 30 iterations); with the exploration scaled to
+our torque range (init_var 5e-3: 10 % of +-0.7 N m, as the thesis' 0.01 of its 0.1 N m
+clip) the zero start learns (0.1-0.3 deg by iteration 4-10), and how long the policy
+stays general depends on the nu floor (docs/results.md, CPU runs of 2026-12-15: one
+seed 0.65 deg unseen after 30 iterations with nu_min 2e-2, another degrading from
+iteration 11). Not the default until several seeds agree.
 """
 
 from __future__ import annotations
