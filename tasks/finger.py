@@ -27,8 +27,8 @@ their joint limits (20 deg unseen after 30 iterations); with the exploration sca
 our torque range (init_var 5e-3: 10 % of +-0.7 N m, as the thesis' 0.01 of its 0.1 N m
 clip) the zero start learns (0.1-0.3 deg by iteration 4-10), and how long the policy
 stays general depends on the nu floor (docs/results.md, CPU runs of 2026-12-15: one
-seed 0.65 deg unseen after 30 iterations with nu_min 2e-2, another degrading from
-iteration 11). Not the default until several seeds agree.
+seed 0.65 deg unseen after 30 iterations with nu_min 2e-2, seed 1 degrading from
+iteration 12 to 8 deg). Not the default until several seeds agree.
 """
 
 from __future__ import annotations
