@@ -25,11 +25,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import OneLineParser  # noqa: E402
 
-# Counted failures summed over a run's iterations (a run that learned nothing shows here).
-FAILURE_COUNTERS = ("trajopt_fallbacks", "invalid_samples", "dynamics_fit_failures", "dynamics_prior_failures",
-                    "policy_prior_failures", "policy_dropped_samples", "policy_kl_nonfinite")
-
-
 def parse_run(text: str) -> tuple[str, list[str]]:
     name, sep, flags = text.partition("=")
     name = name.strip()
@@ -60,8 +55,12 @@ def summarise(directory: str, name: str, returncode: int, seconds: float) -> dic
         for key in ("local", "policy_train", "policy_test"):
             row[f"{label}_{key}"] = r.get(f"{key}_{headline}")
         row[f"{label}_policy_test_cost"] = r.get("policy_test_cost")
-    row["failures"] = {c: int(sum(r.get(c, 0) or 0 for r in rows)) for c in FAILURE_COUNTERS
-                       if any(c in r for r in rows)}
+    # The problem counters the progress line shows (experiment.problems), summed over the run.
+    failures = {}
+    for r in rows:
+        for key, count in experiment.problems(r).items():
+            failures[key] = failures.get(key, 0) + count
+    row["failures"] = failures
     best = experiment.read_best(directory) if os.path.exists(os.path.join(directory, experiment.BEST_RECORD)) else None
     if best is not None:
         matching = [r for r in rows if r["iteration"] == best["iteration"]]

@@ -33,7 +33,7 @@ def test_summary_reports_first_and_last_iteration_and_summed_failures(tmp_path):
     assert (row["first_local"], row["last_local"]) == (1.0, 0.25)
     assert (row["first_policy_test"], row["last_policy_test"]) == (3.0, 0.75)
     assert (row["first_policy_test_cost"], row["last_policy_test_cost"]) == (10.0, 2.5)
-    assert row["failures"]["trajopt_fallbacks"] == 3 and row["failures"]["invalid_samples"] == 0
+    assert row["failures"] == {"trajopt_fallbacks": 3}  # non-zero counters only, summed
     assert (row["best_iteration"], row["best_policy_test"]) == (2, 1.5)
     assert (row["algorithm"], row["start"], row["seed"], row["iterations"]) == ("mdgps", "zero", 3, 3)
     text = sweep.table([row])
