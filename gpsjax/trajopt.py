@@ -93,8 +93,8 @@ def augmented_cost(
         cv = cv + nu[:, None] * pol.cv
         cc = cc + nu * pol.cc
     anc = controller_log_prob_cost(anchor)
-    # eta > 0 by contract; the floor only keeps a bad caller from producing inf.
-    denom = jnp.maximum(eta + nu, jnp.finfo(cost.cc.dtype).tiny)
+    # eta > 0 by contract; entropy_weights' floor only keeps a bad caller from producing inf.
+    denom = entropy_weights(eta, nu, T, cost.cc.dtype)
     w_cost = 1.0 / denom
     w_anchor = eta / denom
     return QuadraticCost(
