@@ -220,13 +220,9 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     return Run(directory, task, config, iterations, seed, tests, problem, state, validation, start)
 
 
-def _is_run_directory(directory: str) -> bool:
-    return os.path.exists(os.path.join(directory, RUN_RECORD))
-
-
 def is_run_directory(directory: str) -> bool:
     """Whether ``directory`` holds a run (its run.json)."""
-    return _is_run_directory(directory)
+    return os.path.exists(os.path.join(directory, RUN_RECORD))
 
 
 def warn(message: str) -> None:
@@ -299,7 +295,7 @@ def prepare_directory(run: Run, resume: bool) -> int:
     directory = run.directory
     if os.path.exists(directory) and not os.path.isdir(directory):
         raise RunError(f"{directory} exists and is not a directory")
-    if _is_run_directory(directory):
+    if is_run_directory(directory):
         if not resume:
             raise RunError(f"{directory} already holds a run; pass --resume to continue it or choose "
                            f"another --output")
