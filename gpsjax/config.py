@@ -64,6 +64,10 @@ class GPSConfig:
     nu_increase: float = 1.05
     nu_decrease: float = 0.75
     nu_min: float = 1e-6
+    # Extra weight on the local controllers' action entropy in the C-step, so its solution
+    # keeps a covariance of at least about entropy_bonus * Q_uu^-1 when eta -> 0 (cbfinn's
+    # max_ent_traj; the thesis has none: 0). BADMM's nu_t already plays this part.
+    entropy_bonus: float = 0.0
     nu_max: float = 1e6
 
     def __post_init__(self):
@@ -120,7 +124,7 @@ TRACED_RANGES = {
     "regularization": (0, False), "eta_init": (0, True), "eta_min": (0, True), "eta_max": (0, True),
     "policy_lr": (0, True), "policy_init_var": (0, True), "nu_init": (0, True), "lagrange_rate": (0, False),
     "policy_kl_target": (0, True), "nu_increase": (1, False), "nu_decrease": (0, True),
-    "nu_min": (0, True), "nu_max": (0, True),
+    "nu_min": (0, True), "nu_max": (0, True), "entropy_bonus": (0, False),
 }
 
 

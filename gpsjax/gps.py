@@ -47,7 +47,7 @@ class GPSProblem:
 class PreviousIteration:
     """What the step-size rule needs from the last iteration (leading axis N)."""
 
-    controllers: LinearGaussianController
+    anchor: LinearGaussianController  # what the last C-step's KL bound was measured from
     dynamics: LinearGaussianDynamics
     cost: QuadraticCost
     available: jax.Array  # [] bool, False before the first iteration
@@ -137,7 +137,7 @@ def _init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
         policy=policy_state,
         dynamics_prior=dynamics_prior,
         policy_prior=policy_prior,
-        previous=PreviousIteration(controllers=controllers, dynamics=zero_dynamics, cost=zero_cost,
+        previous=PreviousIteration(anchor=controllers, dynamics=zero_dynamics, cost=zero_cost,
                                    available=jnp.zeros((), bool)),
     )
 
@@ -205,20 +205,30 @@ def _linearize_policy(problem: GPSProblem, state: GPSState, policy_state, prior,
     return linearization, prior, {"prior": info, "fit": fit_info}
 
 
-def _adapt_step_size(state: GPSState, dynamics, cost) -> jax.Array:
-    """Step-size multiplier from predicted versus actual improvement of the last C-step,
-    both measured under the Laplace (linear-Gaussian) approximation."""
+def _adapt_step_size(state: GPSState, anchor: LinearGaussianController, dynamics, cost) -> jax.Array:
+    """Step-size multiplier from the last C-step's predicted against its actual improvement,
+    both measured under the Laplace (linear-Gaussian) approximation.
+
+    Improvement is measured from the last C-step's anchor (the distribution its KL bound
+    was taken from): predicted is what the new controllers promised under the old
+    dynamics; actual is what this iteration's anchor achieves under the new ones. For
+    BADMM the anchor is the sampling controllers, so this is the controllers' own
+    improvement. For MDGPS it is the linearised global policy: the step grows only when
+    the policy, not just the local controllers, improved as predicted (cbfinn's MDGPS
+    rule). Measuring the local controllers instead let MDGPS's bound grow while the policy
+    lagged, until eta hit its floor and the covariances collapsed (docs/algorithm.md).
+    """
     config, previous = state.config, state.previous
 
-    def per_condition(prev_ctrl, prev_dyn, prev_cost, ctrl, dyn, cst, mult):
-        previous_obj = trajopt.estimate_cost(prev_ctrl, prev_dyn, prev_cost)
+    def per_condition(prev_anchor, prev_dyn, prev_cost, ctrl, new_anchor, dyn, cst, mult):
+        previous_obj = trajopt.estimate_cost(prev_anchor, prev_dyn, prev_cost)
         predicted_obj = trajopt.estimate_cost(ctrl, prev_dyn, prev_cost)
-        actual_obj = trajopt.estimate_cost(ctrl, dyn, cst)
+        actual_obj = trajopt.estimate_cost(new_anchor, dyn, cst)
         return trajopt.adapt_step_multiplier(mult, previous_obj - predicted_obj, previous_obj - actual_obj,
                                              config.min_step_mult, config.max_step_mult)
 
-    adapted = jax.vmap(per_condition)(previous.controllers, previous.dynamics, previous.cost,
-                                      state.controllers, dynamics, cost, state.step_mult)
+    adapted = jax.vmap(per_condition)(previous.anchor, previous.dynamics, previous.cost,
+                                      state.controllers, anchor, dynamics, cost, state.step_mult)
     return jnp.where(previous.available, adapted, state.step_mult)
 
 
@@ -232,7 +242,7 @@ def _c_step(state: GPSState, cost, dynamics, anchor, step_mult, nu=None, policy=
 
     def per_condition(c, d, a, target, eta0, n, p, lam):
         return trajopt.dual_search_eta(c, d, a, target, eta0, nu=n, policy=p, lagrange=lam,
-                                       eta_min=config.eta_min, eta_max=config.eta_max,
+                                       entropy_bonus=config.entropy_bonus, eta_min=config.eta_min, eta_max=config.eta_max,
                                        max_iterations=config.eta_iterations)
 
     axes = (0, 0, 0, 0, 0, None if nu is None else 0, None if policy is None else 0,
@@ -314,8 +324,18 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
     policy_linearization, policy_prior, policy_prior_info = _linearize_policy(
         problem, state, state.policy, state.policy_prior, samples, key=policy_prior_key)
 
-    # 5. Step size from the last C-step's predicted vs actual improvement.
-    step_mult = _adapt_step_size(state, dynamics, cost)
+    # 5. The C-step's anchor, and the step size from the last C-step's predicted vs
+    # actual improvement measured from its anchor.
+    if config.algorithm == "badmm":
+        anchor = state.controllers
+    else:
+        # MDGPS bounds the KL to the linearised global policy. Before the policy has been
+        # trained once its linearisation is meaningless: anchor at the sampling controllers
+        # instead (cbfinn trains the policy on them first; this is equivalent for the
+        # C-step and costs no extra S-step).
+        anchor = jax.tree.map(lambda a, b: jnp.where(state.iteration == 0, a, b), state.controllers,
+                              policy_linearization)
+    step_mult = _adapt_step_size(state, anchor, dynamics, cost)
 
     policy_state, nu, lagrange = state.policy, state.nu, state.lagrange
     if config.algorithm == "badmm":
@@ -325,7 +345,7 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
         for inner in range(config.inner_iterations):
             # Each inner C-step warm-starts from the previous inner one's eta.
             controllers, eta, kl, search_info, kl_target = _c_step(
-                state, cost, dynamics, state.controllers, step_mult, nu=nu, policy=policy_linearization,
+                state, cost, dynamics, anchor, step_mult, nu=nu, policy=policy_linearization,
                 lagrange=lagrange, eta_init=eta)
             policy_state, train_metrics = _s_step(problem, state, policy_state, controllers, samples, nu,
                                                   lagrange, jax.random.fold_in(train_key, inner))
@@ -333,12 +353,7 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
             policy_kl, gap = _policy_divergence(controllers, policy_linearization, dynamics)
             nu, lagrange = _dual_update(config, policy_kl, gap, nu, lagrange)
     else:
-        # MDGPS: the C-step bounds the KL to the linearised global policy. Before the policy
-        # has been trained once, its linearisation is meaningless: anchor at the sampling
-        # controllers instead (cbfinn trains the policy on them first; this is equivalent
-        # for the C-step and costs no extra S-step).
-        anchor = jax.tree.map(lambda a, b: jnp.where(state.iteration == 0, a, b), state.controllers,
-                              policy_linearization)
+        # 6-7. MDGPS: C-step with the KL bounded to the anchor, S-step with unit weights.
         controllers, eta, kl, search_info, kl_target = _c_step(state, cost, dynamics, anchor, step_mult)
         unit_nu = jnp.ones_like(nu)
         policy_state, train_metrics = _s_step(problem, state, policy_state, controllers, samples, unit_nu,
@@ -387,7 +402,7 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
         policy=policy_state,
         dynamics_prior=dynamics_prior,
         policy_prior=policy_prior,
-        previous=PreviousIteration(controllers=state.controllers, dynamics=dynamics, cost=cost,
+        previous=PreviousIteration(anchor=anchor, dynamics=dynamics, cost=cost,
                                    available=jnp.ones((), bool)),
     )
     return new_state, metrics

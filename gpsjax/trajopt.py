@@ -51,6 +51,7 @@ def augmented_cost(
     nu: Optional[jax.Array] = None,
     policy: Optional[LinearGaussianController] = None,
     lagrange: Optional[jax.Array] = None,
+    entropy_bonus: jax.Array = 0.0,
 ) -> QuadraticCost:
     """Per-step surrogate cost ``c~_t`` of the Lagrangian (14) for fixed eta.
 
@@ -72,6 +73,9 @@ def augmented_cost(
       nu: [T] policy-KL weights (BADMM); None means 0.
       policy: controller of the policy-KL term; required when ``nu`` is given.
       lagrange: [T, dU] multipliers of the expected-action constraint; None means 0.
+      entropy_bonus: [] weight b >= 0 of an extra action-entropy bonus -b H_t per step
+        (cbfinn's ``max_ent_traj``): it only adds to the entropy weight w_t, and keeps the
+        solution's covariance from shrinking to eta C_uu^-1 as eta -> 0 (MDGPS needs it).
 
     Returns:
       QuadraticCost with the shapes of ``cost``.
@@ -94,7 +98,7 @@ def augmented_cost(
         cc = cc + nu * pol.cc
     anc = controller_log_prob_cost(anchor)
     # eta > 0 by contract; entropy_weights' floor only keeps a bad caller from producing inf.
-    denom = entropy_weights(eta, nu, T, cost.cc.dtype)
+    denom = entropy_weights(eta, nu, T, cost.cc.dtype, entropy_bonus)
     w_cost = 1.0 / denom
     w_anchor = eta / denom
     return QuadraticCost(
@@ -104,8 +108,10 @@ def augmented_cost(
     )
 
 
-def entropy_weights(eta: jax.Array, nu: Optional[jax.Array], T: int, dtype=jnp.float32) -> jax.Array:
-    """w_t = eta + nu_t [T]: the weight of the step-t action entropy in the Lagrangian.
+def entropy_weights(eta: jax.Array, nu: Optional[jax.Array], T: int, dtype=jnp.float32,
+                    entropy_bonus: jax.Array = 0.0) -> jax.Array:
+    """w_t = eta + nu_t + b [T]: the weight of the step-t action entropy in the Lagrangian
+    (b the optional ``entropy_bonus``, 0 in the thesis).
 
     Expanding (14) with KL(zeta || pi) = -H_t - E[log pi] per step and
     eta KL(zeta || anchor) = -eta H - eta E[log anchor] gives
@@ -114,7 +120,7 @@ def entropy_weights(eta: jax.Array, nu: Optional[jax.Array], T: int, dtype=jnp.f
     is the same problem only if V_{t+1} is carried back scaled by w_{t+1} / w_t
     (``value_scales``)."""
     nu = jnp.zeros((T,), dtype) if nu is None else jnp.broadcast_to(jnp.asarray(nu, dtype), (T,))
-    return jnp.maximum(eta + nu, jnp.finfo(dtype).tiny)
+    return jnp.maximum(eta + nu + jnp.asarray(entropy_bonus, dtype), jnp.finfo(dtype).tiny)
 
 
 def value_scales(weights: jax.Array) -> jax.Array:
@@ -122,12 +128,13 @@ def value_scales(weights: jax.Array) -> jax.Array:
     return jnp.concatenate([weights[1:] / weights[:-1], jnp.ones((1,), weights.dtype)])
 
 
-def _solve_at_eta(log_eta, cost, dynamics, anchor, nu, policy, lagrange):
+def _solve_at_eta(log_eta, cost, dynamics, anchor, nu, policy, lagrange, entropy_bonus=0.0):
     """Controller, KL to the anchor and non-PD flag for the surrogate at exp(log_eta):
     the minimiser of the Lagrangian (14) over linear-Gaussian controllers."""
     eta = jnp.exp(log_eta)
-    surrogate = augmented_cost(cost, eta, anchor, nu=nu, policy=policy, lagrange=lagrange)
-    weights = entropy_weights(eta, nu, cost.cc.shape[0], cost.cc.dtype)
+    surrogate = augmented_cost(cost, eta, anchor, nu=nu, policy=policy, lagrange=lagrange,
+                               entropy_bonus=entropy_bonus)
+    weights = entropy_weights(eta, nu, cost.cc.shape[0], cost.cc.dtype, entropy_bonus)
     controller, non_pd = backward_pass(surrogate, dynamics, value_scale=value_scales(weights))
     traj = forward_pass(controller, dynamics)
     kl = jnp.sum(trajectory_kl(controller, anchor, traj))
@@ -144,6 +151,7 @@ def dual_search_eta(
     nu: Optional[jax.Array] = None,
     policy: Optional[LinearGaussianController] = None,
     lagrange: Optional[jax.Array] = None,
+    entropy_bonus: jax.Array = 0.0,
     eta_min: float = 1e-8,
     eta_max: float = 1e16,
     tolerance: float = 0.1,
@@ -176,7 +184,7 @@ def dual_search_eta(
       anchor: controller the KL step is measured from (see ``augmented_cost``).
       kl_target: [] total KL bound epsilon (cbfinn: ``base_kl_step * step_mult * T``).
       eta_init: [] warm start, clipped to ``[eta_min, eta_max]``.
-      nu, policy, lagrange: augmentation terms, see ``augmented_cost``.
+      nu, policy, lagrange, entropy_bonus: augmentation terms, see ``augmented_cost``.
       eta_min, eta_max, tolerance, max_iterations: search settings (Python numbers or
         traced scalars, so changing them does not recompile under jit).
 
@@ -201,7 +209,8 @@ def dual_search_eta(
     # Endpoints snap to the bounds within this margin, so "at eta_min" is testable.
     snap = jnp.asarray(1e-4, dtype)
 
-    solve = lambda le: _solve_at_eta(le, cost, dynamics, anchor, nu, policy, lagrange)
+    entropy_bonus = jnp.asarray(entropy_bonus, dtype)
+    solve = lambda le: _solve_at_eta(le, cost, dynamics, anchor, nu, policy, lagrange, entropy_bonus)
     ctrl_shape = jax.eval_shape(solve, log_eta0)[0]
     empty_ctrl = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), ctrl_shape)
     false = jnp.asarray(False)

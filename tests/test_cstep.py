@@ -92,12 +92,14 @@ def _with_other_actions(sys, mean, cov, t, other):
 
 def lagrangian(sys, K, k, S):
     mean, cov = _joint(sys, K, k, S)
-    total = 0.0
+    # An optional action-entropy bonus b sum_t H(u_t | x_t), H = 1/2 log|2 pi e S_t|.
+    total = -sys.get("bonus", 0.0) * sum(0.5 * np.linalg.slogdet(2 * np.pi * np.e * S[t])[1] for t in range(T))
     for t in range(T):
         m, C = _step_block(mean, cov, t)
         total += 0.5 * np.trace(sys["Cm"][t] @ C) + 0.5 * m @ sys["Cm"][t] @ m + m @ sys["cv"][t]
         total -= sys["lam"][t] @ m[DX:]
-        total += sys["nu"][t] * _gaussian_kl(m, C, *_with_other_actions(sys, mean, cov, t, sys["policy"]))
+        if sys["nu"] is not None:
+            total += sys["nu"][t] * _gaussian_kl(m, C, *_with_other_actions(sys, mean, cov, t, sys["policy"]))
     anchor_mean, anchor_cov = _joint(sys, *sys["anchor"])
     return total + sys["eta"] * _gaussian_kl(mean, cov, anchor_mean, anchor_cov)
 
@@ -127,9 +129,11 @@ def c_step(sys, value_scale=True):
     cost = QuadraticCost(Cm=f(sys["Cm"]), cv=f(sys["cv"]), cc=f(np.zeros(T)))
     anchor = LinearGaussianController.from_cov(*(f(a) for a in sys["anchor"]))
     policy = LinearGaussianController.from_cov(*(f(a) for a in sys["policy"]))
-    eta, nu, lam = f(sys["eta"]), f(sys["nu"]), f(sys["lam"])
+    eta, lam, bonus = f(sys["eta"]), f(sys["lam"]), f(sys.get("bonus", 0.0))
+    nu, policy = (None, None) if sys["nu"] is None else (f(sys["nu"]), policy)
     if value_scale:
-        controller, kl, non_pd = trajopt._solve_at_eta(jnp.log(eta), cost, dynamics, anchor, nu, policy, lam)
+        controller, kl, non_pd = trajopt._solve_at_eta(jnp.log(eta), cost, dynamics, anchor, nu, policy, lam,
+                                                       bonus)
     else:  # the pre-fix solve: every step divided by its own eta + nu_t, V_{t+1} unscaled
         surrogate = trajopt.augmented_cost(cost, eta, anchor, nu=nu, policy=policy, lagrange=lam)
         controller, non_pd = backward_pass(surrogate, dynamics)
@@ -162,3 +166,21 @@ def test_constant_nu_needs_no_scaling():
     sys = dict(_system(1), nu=np.full(T, 0.9))
     for a, b in zip(c_step(sys), c_step(sys, value_scale=False)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("eta", [0.7, 1e-6])
+def test_c_step_with_an_entropy_bonus_is_the_optimum_of_the_bonused_objective(eta):
+    """MDGPS' C-step (no nu term, KL to the anchor) with the entropy bonus b: the solve
+    reaches the brute-force optimum of E[sum l - lambda u] - b sum_t H_t + eta KL. At a
+    vanishing eta the covariance does not collapse to eta C_uu^-1 but stays at the
+    max-entropy LQR's b Q_uu^-1 scale."""
+    sys = dict(_system(0), nu=None, eta=eta, bonus=0.3)
+    (K_opt, k_opt, S_opt), best = brute_force_optimum(sys)
+    K, k, S = c_step(sys)
+    np.testing.assert_allclose(K, K_opt, rtol=2e-3, atol=2e-3)
+    np.testing.assert_allclose(k, k_opt, rtol=2e-3, atol=2e-3)
+    np.testing.assert_allclose(S, S_opt, rtol=2e-3, atol=1e-4)
+    assert lagrangian(sys, K, k, S) <= best + 1e-4 * abs(best) + 1e-5
+    if eta < 1e-3:
+        without = c_step(dict(sys, bonus=0.0))[2]
+        assert np.all(S > 1e3 * without)

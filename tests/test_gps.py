@@ -17,20 +17,24 @@ from systems import lqr_optimum, point_mass, point_mass_cost
 from tasks import pointmass
 
 ITERATIONS = 10
+# MDGPS runs with an entropy bonus: without one its covariances collapse (tested below).
+MDGPS_BONUS = 1e-3
 
 
-def _config(algorithm):
+def _config(algorithm, **changes):
     values = dict(pointmass.TASK.defaults)
     values.pop("iterations")
-    return GPSConfig(**values, algorithm=algorithm)
+    if algorithm == "mdgps":
+        values["entropy_bonus"] = MDGPS_BONUS
+    return GPSConfig(**values, algorithm=algorithm).replace(**changes)
 
 
 def _optimum(conditions, T):
     return np.array([lqr_optimum(np.concatenate([np.asarray(c), np.zeros(2)]), T)[0] for c in conditions])
 
 
-def _train(algorithm, conditions=None, iterations=ITERATIONS, on_iteration=None):
-    config = _config(algorithm)
+def _train(algorithm, conditions=None, iterations=ITERATIONS, on_iteration=None, **changes):
+    config = _config(algorithm, **changes)
     if conditions is None:
         conditions = pointmass.TASK.training_conditions(0, config.conditions)
     problem = GPSProblem(env=point_mass(), conditions=jnp.asarray(conditions), cost_fn=point_mass_cost)
@@ -55,12 +59,28 @@ def badmm_run():
     return run, gps_iteration._cache_size() - before
 
 
+def _policy_variance(state):
+    return float(jnp.mean(jnp.diagonal(state.policy.cov, axis1=-2, axis2=-1)))
+
+
+@pytest.fixture(scope="module")
+def mdgps_run():
+    variances = []
+
+    def record(i, state):
+        variances.append(_policy_variance(state))
+        return state
+
+    problem, state, history = _train("mdgps", on_iteration=record)
+    return problem, state, history, variances + [_policy_variance(state)]
+
+
 @pytest.mark.parametrize("algorithm", ["badmm", "mdgps"])
-def test_reaches_the_optimal_cost_and_generalises(algorithm, badmm_run, request):
+def test_reaches_the_optimal_cost_and_generalises(algorithm, badmm_run, mdgps_run):
     if algorithm == "badmm":
         (problem, state, history), _ = badmm_run
     else:
-        problem, state, history = _train("mdgps")
+        problem, state, history, _ = mdgps_run
     T = state.config.T
     optimum = _optimum(problem.conditions, T)
     unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 16))
@@ -155,3 +175,40 @@ def test_inner_iterations_warm_start_each_dual_search_from_the_last(monkeypatch)
     jax.eval_shape(gps._gps_iteration, problem, state, jax.random.PRNGKey(1))
     assert len(calls) == 2
     assert calls[1][0] is calls[0][1]
+
+
+def test_mdgps_without_an_entropy_bonus_collapses_the_policy_covariance(mdgps_run):
+    """The MDGPS failure seen on finger, on a system whose optimum is known: once the step
+    rule lets the KL bound grow, eta falls towards 0 and the C-step's covariance to
+    eta C_uu^-1; the policy's covariance (the harmonic mean of the controllers') follows
+    within a few iterations. The entropy bonus (entropy_bonus, traced: same program)
+    keeps it, and the run still reaches the optimum (test above)."""
+    *_, with_bonus = mdgps_run
+    without = []
+
+    def record(i, state):
+        without.append(_policy_variance(state))
+        return state
+
+    _train("mdgps", iterations=5, on_iteration=record, entropy_bonus=0.0)
+    initial = with_bonus[0]
+    assert min(without) < 1e-3 * initial
+    assert min(with_bonus) > 0.1 * initial
+
+
+def test_mdgps_step_size_follows_the_anchor_not_the_local_controllers(mdgps_run):
+    """MDGPS' step rule measures the actual improvement of the C-step's anchor (the
+    linearised global policy): if the policy improved as the C-step predicted the step
+    grows 5x; if it did not improve on the last anchor at all, the step halves, however
+    well the local controllers did."""
+    from gpsjax.gps import _adapt_step_size
+
+    problem, state, history, _ = mdgps_run
+    previous = state.previous
+    mult = np.asarray(state.step_mult)
+    as_predicted = _adapt_step_size(state, state.controllers, previous.dynamics, previous.cost)
+    not_better = _adapt_step_size(state, previous.anchor, previous.dynamics, previous.cost)
+    config = state.config
+    clip = lambda m: np.clip(m, float(config.min_step_mult), float(config.max_step_mult))
+    np.testing.assert_allclose(np.asarray(as_predicted), clip(5 * mult), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(not_better), clip(0.5 * mult), rtol=1e-5)
