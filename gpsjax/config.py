@@ -19,6 +19,7 @@ def static(default):
 
 
 ALGORITHMS = ("badmm", "mdgps")
+STEP_RULES = ("anchor", "controllers")
 
 
 @struct.dataclass
@@ -41,6 +42,10 @@ class GPSConfig:
     smooth_noise: bool = static(False)  # thesis code drew white noise
     noise_smoothing_sigma: float = static(1.0)
     diagonal_policy_cov: bool = static(True)  # thesis code: diagonal Sigma_pi
+    # What the step-size rule measures the actual improvement of: "anchor", the C-step's
+    # anchor (BADMM: the local controllers; MDGPS: the linearised global policy, cbfinn's
+    # rule), or "controllers", the local controllers for both algorithms.
+    step_rule: str = static("anchor")
 
     # --- traced: values that may change without recompiling ----------------------
     kl_step: float = 0.2  # epsilon per time step: target KL = kl_step * step_mult * T
@@ -82,6 +87,8 @@ class GPSConfig:
             problems.append(f"T must be at least 2, got {self.T}")
         if self.algorithm not in ALGORITHMS:
             problems.append(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        if self.step_rule not in STEP_RULES:
+            problems.append(f"step_rule must be one of {STEP_RULES}, got {self.step_rule!r}")
         for name, (low, strict) in TRACED_RANGES.items():
             value = getattr(self, name)
             if _is_concrete_number(value) and not _in_range(value, low, strict):

@@ -215,8 +215,9 @@ def _adapt_step_size(state: GPSState, anchor: LinearGaussianController, dynamics
     BADMM the anchor is the sampling controllers, so this is the controllers' own
     improvement. For MDGPS it is the linearised global policy: the step grows only when
     the policy, not just the local controllers, improved as predicted (cbfinn's MDGPS
-    rule). Measuring the local controllers instead let MDGPS's bound grow while the policy
-    lagged, until eta hit its floor and the covariances collapsed (docs/algorithm.md).
+    rule). Measuring the local controllers instead (``step_rule="controllers"``, the
+    caller passes them as ``anchor``) let MDGPS's bound grow while the policy lagged,
+    until eta hit its floor and the covariances collapsed (docs/algorithm.md).
     """
     config, previous = state.config, state.previous
 
@@ -335,7 +336,8 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
         # C-step and costs no extra S-step).
         anchor = jax.tree.map(lambda a, b: jnp.where(state.iteration == 0, a, b), state.controllers,
                               policy_linearization)
-    step_mult = _adapt_step_size(state, anchor, dynamics, cost)
+    measured = anchor if config.step_rule == "anchor" else state.controllers
+    step_mult = _adapt_step_size(state, measured, dynamics, cost)
 
     policy_state, nu, lagrange = state.policy, state.nu, state.lagrange
     if config.algorithm == "badmm":
