@@ -259,6 +259,30 @@ def read_taxels(mjx_model: mjx.Model, data: mjx.Data) -> jax.Array:
     return tactile.taxel_readings(mjx_model, data, _tips(mjx_model))
 
 
+def with_mocap_pose(mjx_model: mjx.Model, data: mjx.Data) -> mjx.Model:
+    """The model with each mocap body's ``body_pos`` / ``body_quat`` set to the data's
+    ``mocap_pos`` / ``mocap_quat`` (normalised); the model itself if it has no mocap body.
+
+    Why: MJX (mujoco-mjx 4.1.0 at least) computes the kinematic tree from ``body_pos`` and
+    only afterwards overwrites the mocap bodies' own poses with ``mocap_pos``, so the
+    *children* of a mocap body stay where the model file put them, whatever
+    ``mocap_pos`` says; MuJoCo C moves them with it. The cylinder hangs from a mocap base,
+    so without this every condition's cylinder sat at the file's default position in MJX.
+    Writing the mocap pose into the model first makes MJX's tree pass agree with C (the
+    mocap body's own pose is then set to the same value twice). ``physics_step`` and
+    ``set_joint_state`` apply it; call it before any other ``mjx`` function you use on
+    such a model. Under ``vmap`` over data the returned model is batched too."""
+    if not mjx_model.nmocap:
+        return mjx_model
+    bodies = np.flatnonzero(np.asarray(mjx_model.body_mocapid) >= 0)
+    slots = np.asarray(mjx_model.body_mocapid)[bodies]
+    quat = data.mocap_quat[slots]
+    quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
+    return mjx_model.replace(
+        body_pos=mjx_model.body_pos.at[bodies].set(data.mocap_pos[slots].astype(mjx_model.body_pos.dtype)),
+        body_quat=mjx_model.body_quat.at[bodies].set(quat.astype(mjx_model.body_quat.dtype)))
+
+
 def set_joint_state(
     mjx_model: mjx.Model,
     qpos: jax.Array,
@@ -281,7 +305,7 @@ def set_joint_state(
         data = data.replace(mocap_quat=jnp.asarray(mocap_quat, dtype).reshape(data.mocap_quat.shape))
     if ctrl is not None:
         data = data.replace(ctrl=jnp.asarray(ctrl, dtype))
-    data = mjx.forward(mjx_model, data)
+    data = mjx.forward(with_mocap_pose(mjx_model, data), data)
     return SimState(data=data, taxels=read_taxels(mjx_model, data))
 
 
@@ -369,12 +393,15 @@ def resolve_solver_loop(solver_loop: str, mjx_model: Optional[mjx.Model] = None)
 
 
 def physics_step(mjx_model: mjx.Model, data: mjx.Data, *, solver_loop: str = "auto") -> mjx.Data:
-    """One ``mjx.step``. solver_loop: 'while' (MJX's loop), 'unrolled'
-    (``unrolled_solver``) or 'auto' (``resolve_solver_loop``)."""
-    if resolve_solver_loop(solver_loop, mjx_model) == "while":
-        return mjx.step(mjx_model, data)
+    """One ``mjx.step`` (of ``with_mocap_pose(mjx_model, data)``, so that the children of
+    mocap bodies follow ``data.mocap_pos``). solver_loop: 'while' (MJX's loop),
+    'unrolled' (``unrolled_solver``) or 'auto' (``resolve_solver_loop``)."""
+    loop = resolve_solver_loop(solver_loop, mjx_model)
+    model = with_mocap_pose(mjx_model, data)
+    if loop == "while":
+        return mjx.step(model, data)
     with unrolled_solver(mjx_model.opt.iterations):
-        return mjx.step(mjx_model, data)
+        return mjx.step(model, data)
 
 
 def control_step(

@@ -86,6 +86,29 @@ def test_cylinder_rollout_finite():
         assert np.isfinite(out[key]).all(), key
 
 
+def test_moved_cylinder_matches_mujoco_c():
+    """A condition moves the cylinder through its mocap base: MJX must move the hinged
+    cylinder (the mocap body's child) with it, as MuJoCo C does (sim.with_mocap_pose).
+    Row 0 presses the index tip on the cylinder at its default place; row 1 moves the
+    cylinder 3 mm toward the tip, so it presses harder there (C says by how much)."""
+    from test_tactile import TIP_PRESS
+
+    mj_model, _ = sf.scene("cylinder")
+    centre = mj_model.body_pos[mj_model.body("cylinder_base").id]
+    conds = _conds(mj_model, TIP_PRESS, centre)
+    tip = sf.c_rollout(mj_model, conds[0], np.zeros((0, mj_model.nu)))[1].geom("index_tip").xpos
+    toward = (tip - centre) * np.array([1.0, 1.0, 0.0])
+    conds[1, mj_model.nq:] += 0.003 * toward / np.linalg.norm(toward)
+    us = np.zeros((sf.B, sf.T, mj_model.nu))
+    out = sf.rollout("cylinder")(conds, us)
+    refs = [sf.c_rollout(mj_model, conds[b], us[b])[0] for b in range(sf.B)]
+    assert refs[1]["taxels0"].sum() > 1.5 * refs[0]["taxels0"].sum() > 0  # the move matters
+    for b in range(sf.B):
+        np.testing.assert_allclose(out["taxels0"][b], refs[b]["taxels0"], atol=2e-4, rtol=2e-3)
+        assert np.abs(out["qpos"][b] - refs[b]["qpos"]).max() < QPOS_TOL
+        assert np.abs(out["qvel"][b] - refs[b]["qvel"]).max() < QVEL_TOL
+
+
 def test_environment_dims_and_state(finger_run):
     mj_model, _, _, out = finger_run
     env = sf.environment("finger")
