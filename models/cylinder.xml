@@ -120,7 +120,10 @@
         <geom name="cylinder" class="object" type="capsule" size="0.025 0.1" mass="0"/>
         <geom name="cylinder_visual" class="visual" type="cylinder" size="0.025 0.1"
               mass="0" rgba="0.8 0.5 0.2 0.4"/>
-        <site name="cylinder_mark" pos="0.025 0 0" size="0.003" rgba="1 0 0 1"/>
+        <!-- Visual stripe along the surface: shows the cylinder angle (and, in render.py's
+             ghost, the target angle); no collision, no mass (the inertial above rules). -->
+        <geom name="cylinder_stripe" class="visual" type="box" size="0.002 0.002 0.1"
+              pos="0.025 0 0" mass="0" rgba="0.9 0.1 0.1 1"/>
       </body>
     </body>
   </worldbody>

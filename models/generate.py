@@ -74,6 +74,7 @@ OBJECT_FRAME_QUAT = (0.0, 0.0, 0.0, 1.0)  # hand pose o Rx(-pi/2) = Rz(pi) in th
 
 CYL_RADIUS, CYL_LENGTH, CYL_MASS = 0.025, 0.2, 0.005
 CYL_INERTIA = (1.899e-5, 1.899e-5, 2.613e-6)  # thesis (pybullet-recomputed) values
+CYL_STRIPE_HALF = 0.002  # visual stripe on the cylinder surface (render only)
 CYL_FRICTIONLOSS = 1e-5  # thesis: velocity motor with target 0 and max 1e-5 N m
 CYL_CENTRE_OBJ = (0.1, -0.02, 0.025)  # obj frame; joint 0.125 above the base at z = -0.1
 CYL_RANGE_X, CYL_RANGE_Y = (0.095, 0.105), (-0.06, 0.02)  # thesis placement (obj frame)
@@ -304,7 +305,10 @@ def cylinder_world(hand_pos) -> str:
         <geom name="cylinder" class="object" type="capsule" size="{CYL_RADIUS} {half}" mass="0"/>
         <geom name="cylinder_visual" class="visual" type="cylinder" size="{CYL_RADIUS} {half}"
               mass="0" rgba="0.8 0.5 0.2 0.4"/>
-        <site name="cylinder_mark" pos="{CYL_RADIUS} 0 0" size="0.003" rgba="1 0 0 1"/>
+        <!-- Visual stripe along the surface: shows the cylinder angle (and, in render.py's
+             ghost, the target angle); no collision, no mass (the inertial above rules). -->
+        <geom name="cylinder_stripe" class="visual" type="box" size="{CYL_STRIPE_HALF} {CYL_STRIPE_HALF} {half}"
+              pos="{CYL_RADIUS} 0 0" mass="0" rgba="0.9 0.1 0.1 1"/>
       </body>
     </body>
 """
