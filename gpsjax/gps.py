@@ -152,26 +152,56 @@ def place_state(state: GPSState) -> GPSState:
 
 
 # --- phases ------------------------------------------------------------------------
+# Each phase takes the config and the arrays it works on (never the whole state) and
+# returns arrays or a small named struct; leading axis N (conditions) throughout.
 
 
-def _sample(problem: GPSProblem, state: GPSState, key) -> Samples:
-    """All N conditions x M samples of the current local controllers, one batched call."""
-    config = state.config
+@struct.dataclass
+class CStep:
+    """Result of the C-step for every condition."""
+
+    controllers: LinearGaussianController  # [N, T, ...] the new local controllers
+    eta: jax.Array  # [N] KL multiplier found by the dual search
+    kl: jax.Array  # [N] KL(new || anchor) of the new controllers
+    kl_target: jax.Array  # [N] the bound epsilon = kl_step * step_mult * T
+    search: trajopt.SearchInfo  # [N] how the dual search ended
+
+
+@struct.dataclass
+class SStep:
+    """Result of the S-step: the trained policy and what its training reported."""
+
+    policy: policy_lib.PolicyState
+    metrics: dict  # policy_lib.train's metrics (losses, skipped steps, dropped samples)
+
+
+@struct.dataclass
+class PolicyLinearization:
+    """The global policy linearised around the samples (3.4) and its prior's update."""
+
+    controller: LinearGaussianController  # [N, T, ...] pi(u|x) ~ N(K~ x + k~, S~)
+    prior: gmm.MixturePrior  # [N]
+    prior_info: Optional[dict]  # EM report of the prior update, None when not updated
+    fit_info: dict  # the linearisation fit's report
+
+
+def _sample(problem: GPSProblem, config: GPSConfig, controllers: LinearGaussianController, key) -> Samples:
+    """All N conditions x M samples of the local controllers, one batched call."""
     shape = (config.conditions, config.samples, config.T, problem.env.dU)
     noise = exploration_noise(key, shape, config.smooth_noise, config.noise_smoothing_sigma)
-    return rollout_controllers(problem.env, problem.conditions, state.controllers, noise)
+    return rollout_controllers(problem.env, problem.conditions, controllers, noise)
 
 
-def _fit_dynamics(state: GPSState, samples: Samples, key):
+def _fit_dynamics(config: GPSConfig, dynamics_prior: gmm.MixturePrior, samples: Samples, key):
     """GMM prior over (x_t, u_t, x_t+1) of current and buffered samples, then the per-step
-    linear-Gaussian fit under its NIW prior (thesis 3.4)."""
-    config = state.config
+    linear-Gaussian fit under its NIW prior (thesis 3.4).
+    -> (prior, dynamics, prior EM info, fit info)."""
     points = jax.vmap(dynamics_fit.dynamics_points)(samples.X, samples.U)
     keys = jax.random.split(key, config.conditions)
     prior, prior_info = jax.vmap(
         lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations,
                                                       config.dynamics_min_points_per_cluster))(
-        state.dynamics_prior, points, samples.valid, keys)
+        dynamics_prior, points, samples.valid, keys)
     dynamics, fit_info = jax.vmap(
         lambda X, U, v, p: dynamics_fit.fit_dynamics(
             X, U, v, p, config.dynamics_prior_strength, config.regularization))(
@@ -179,20 +209,20 @@ def _fit_dynamics(state: GPSState, samples: Samples, key):
     return prior, dynamics, prior_info, fit_info
 
 
-def _linearize_policy(problem: GPSProblem, state: GPSState, policy_state, prior, samples: Samples,
-                      key=None):
-    """pi(u|x) ~ N(K~ x + k~, S~) per step from (x_t, pi(o_t)) pairs of the samples (3.4).
+def _linearize_policy(problem: GPSProblem, config: GPSConfig, policy_state, prior, samples: Samples,
+                      key=None) -> PolicyLinearization:
+    """pi(u|x) ~ N(K~ x + k~, S~) per step from (x_t, pi(o_t)) pairs of the samples (3.4):
+    the policy acts on observations o_t, the linearisation is in the controllers' state x_t.
 
     With ``key`` the policy's GMM prior is first updated with these pairs (once per
     iteration); without it the existing prior is reused, as after an S-step.
     """
-    config = state.config
     network = policy_network(config, problem.env)
     U_policy = network.mean(policy_state, samples.O)  # [N, M, T, dU]
-    info = None
+    prior_info = None
     if key is not None:
         points = jnp.concatenate([samples.X, U_policy], axis=-1)
-        prior, info = jax.vmap(
+        prior, prior_info = jax.vmap(
             lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations,
                                                           config.policy_min_points_per_cluster))(
             prior, points, samples.valid, jax.random.split(key, config.conditions))
@@ -201,62 +231,61 @@ def _linearize_policy(problem: GPSProblem, state: GPSState, policy_state, prior,
             X, Up, v, p, config.policy_prior_strength, config.regularization))(
         samples.X, U_policy, samples.valid, prior)
     # The linearisation's noise is the fit residual plus the policy's own covariance.
-    linearization = LinearGaussianController.from_cov(K, k, residual_cov + policy_state.cov)
-    return linearization, prior, {"prior": info, "fit": fit_info}
+    controller = LinearGaussianController.from_cov(K, k, residual_cov + policy_state.cov)
+    return PolicyLinearization(controller=controller, prior=prior, prior_info=prior_info, fit_info=fit_info)
 
 
-def _adapt_step_size(state: GPSState, anchor: LinearGaussianController, dynamics, cost) -> jax.Array:
-    """Step-size multiplier from the last C-step's predicted against its actual improvement,
-    both measured under the Laplace (linear-Gaussian) approximation.
+def _adapt_step_size(config: GPSConfig, previous: PreviousIteration, controllers: LinearGaussianController,
+                     measured: LinearGaussianController, dynamics, cost, step_mult) -> jax.Array:
+    """Step-size multiplier [N] from the last C-step's predicted against its actual
+    improvement, both under the Laplace (linear-Gaussian) approximation.
 
     Improvement is measured from the last C-step's anchor (the distribution its KL bound
-    was taken from): predicted is what the new controllers promised under the old
-    dynamics; actual is what this iteration's anchor achieves under the new ones. For
-    BADMM the anchor is the sampling controllers, so this is the controllers' own
-    improvement. For MDGPS it is the linearised global policy: the step grows only when
-    the policy, not just the local controllers, improved as predicted (cbfinn's MDGPS
-    rule). Measuring the local controllers instead (``step_rule="controllers"``, the
-    caller passes them as ``anchor``) let MDGPS's bound grow while the policy lagged,
-    until eta hit its floor and the covariances collapsed (docs/algorithm.md).
+    was taken from): predicted is what ``controllers`` (the last C-step's result) promised
+    under the old dynamics; actual is what ``measured`` achieves under the new ones. With
+    ``step_rule="anchor"`` ``measured`` is this iteration's anchor: for BADMM the sampling
+    controllers, so this is the controllers' own improvement; for MDGPS the linearised
+    global policy, so the step grows only when the policy, not just the local
+    controllers, improved as predicted (cbfinn's MDGPS rule). Measuring the local
+    controllers instead (``step_rule="controllers"``) let MDGPS's bound grow while the
+    policy lagged, until eta hit its floor and the covariances collapsed
+    (docs/algorithm.md).
     """
-    config, previous = state.config, state.previous
 
-    def per_condition(prev_anchor, prev_dyn, prev_cost, ctrl, new_anchor, dyn, cst, mult):
+    def per_condition(prev_anchor, prev_dyn, prev_cost, ctrl, new, dyn, cst, mult):
         previous_obj = trajopt.estimate_cost(prev_anchor, prev_dyn, prev_cost)
         predicted_obj = trajopt.estimate_cost(ctrl, prev_dyn, prev_cost)
-        actual_obj = trajopt.estimate_cost(new_anchor, dyn, cst)
+        actual_obj = trajopt.estimate_cost(new, dyn, cst)
         return trajopt.adapt_step_multiplier(mult, previous_obj - predicted_obj, previous_obj - actual_obj,
                                              config.min_step_mult, config.max_step_mult)
 
     adapted = jax.vmap(per_condition)(previous.anchor, previous.dynamics, previous.cost,
-                                      state.controllers, anchor, dynamics, cost, state.step_mult)
-    return jnp.where(previous.available, adapted, state.step_mult)
+                                      controllers, measured, dynamics, cost, step_mult)
+    return jnp.where(previous.available, adapted, step_mult)
 
 
-def _c_step(state: GPSState, cost, dynamics, anchor, step_mult, nu=None, policy=None, lagrange=None,
-            eta_init=None):
+def _c_step(config: GPSConfig, cost, dynamics, anchor, step_mult, eta_init, nu=None, policy=None,
+            lagrange=None) -> CStep:
     """KL-bounded trajectory optimisation for every condition (eqs. 13-15); the dual
-    search starts from ``eta_init`` [N] (default: the last iteration's eta)."""
-    config = state.config
-    eta_init = state.eta if eta_init is None else eta_init
+    search starts from ``eta_init`` [N]."""
     kl_target = config.kl_step * step_mult * config.T
 
     def per_condition(c, d, a, target, eta0, n, p, lam):
         return trajopt.dual_search_eta(c, d, a, target, eta0, nu=n, policy=p, lagrange=lam,
-                                       entropy_bonus=config.entropy_bonus, eta_min=config.eta_min, eta_max=config.eta_max,
-                                       max_iterations=config.eta_iterations)
+                                       entropy_bonus=config.entropy_bonus, eta_min=config.eta_min,
+                                       eta_max=config.eta_max, max_iterations=config.eta_iterations)
 
     axes = (0, 0, 0, 0, 0, None if nu is None else 0, None if policy is None else 0,
             None if lagrange is None else 0)
-    return jax.vmap(per_condition, in_axes=axes)(cost, dynamics, anchor, kl_target, eta_init, nu, policy,
-                                                 lagrange) + (kl_target,)
+    controllers, eta, kl, search = jax.vmap(per_condition, in_axes=axes)(
+        cost, dynamics, anchor, kl_target, eta_init, nu, policy, lagrange)
+    return CStep(controllers=controllers, eta=eta, kl=kl, kl_target=kl_target, search=search)
 
 
-def _s_step(problem: GPSProblem, state: GPSState, policy_state, controllers: LinearGaussianController,
-            samples: Samples, nu, lagrange, key):
+def _s_step(problem: GPSProblem, config: GPSConfig, policy_state, controllers: LinearGaussianController,
+            samples: Samples, nu, lagrange, key) -> SStep:
     """Supervised policy update: targets K x + k shifted by the lambda term, weighted by
-    nu_t C^-1 (3.5.1); covariance in closed form (3.5.2)."""
-    config = state.config
+    nu_t C^-1 (3.5.1), regressed from the observations; covariance in closed form (3.5.2)."""
     network = policy_network(config, problem.env)
     # The Adam state holds its learning rate; config.policy_lr (traced) is the truth.
     policy_state = policy_lib.set_learning_rate(policy_state, config.policy_lr)
@@ -270,7 +299,7 @@ def _s_step(problem: GPSProblem, state: GPSState, policy_state, controllers: Lin
         network, policy_state, samples.O.reshape(S, -1), targets.reshape(S, dU),
         precision.reshape(S, dU, dU), weights.reshape(S), key, config.policy_steps, config.policy_batch)
     cov = policy_lib.policy_covariance(controllers.inv_cov, nu, diagonal=config.diagonal_policy_cov)
-    return policy_lib.set_covariance(policy_state, cov), train_metrics
+    return SStep(policy=policy_lib.set_covariance(policy_state, cov), metrics=train_metrics)
 
 
 def _expected_actions(controller: LinearGaussianController, state_mean):
@@ -306,12 +335,51 @@ def _dual_update(config: GPSConfig, policy_kl, gap, nu, lagrange):
     return jnp.clip(nu, config.nu_min, config.nu_max), lagrange
 
 
+def _iteration_metrics(state: GPSState, samples: Samples, sample_costs, c_step: CStep, s_step: SStep,
+                       step_mult, policy_kl, nu, dynamics_prior_info, dynamics_info,
+                       linearization: PolicyLinearization) -> dict:
+    """What one iteration reports: arrays, [N] per condition where it applies, every
+    failure counter included (docs/reliability.md lists them)."""
+    valid = samples.valid
+    search, train = c_step.search, s_step.metrics
+    controllers = c_step.controllers
+    return {
+        "iteration": state.iteration,
+        "sample_cost": jnp.sum(jnp.where(valid, sample_costs, 0.0), axis=1) / jnp.maximum(valid.sum(1), 1),
+        "invalid_samples": jnp.sum(~valid),
+        "eta": c_step.eta,
+        "kl": c_step.kl,
+        "kl_target": c_step.kl_target,
+        "step_mult": step_mult,
+        "eta_iterations": search.iterations,
+        "eta_converged": search.converged,
+        "pd_repairs": search.repairs,  # eta raised because Q_uu was not PD
+        "trajopt_fallbacks": jnp.sum(search.fallback),  # non-finite solve: kept the anchor
+        "policy_kl": policy_kl.sum(-1),  # [N]
+        # [N] RMS exploration std of the new controllers (action units): shows when the
+        # max-entropy temperature (eta + nu + entropy_bonus) has shrunk the sampling noise.
+        "controller_noise_std": jnp.sqrt(jnp.mean(jnp.diagonal(controllers.cov, axis1=-2, axis2=-1),
+                                                  axis=(-2, -1))),
+        "policy_kl_nonfinite": jnp.sum(~jnp.isfinite(policy_kl)),  # steps whose policy KL is NaN/inf
+        "nu_mean": nu.mean(-1),
+        "policy_loss_initial": train["initial_loss"],
+        "policy_loss": train["final_loss"],
+        "policy_skipped_steps": train["num_skipped_steps"],
+        "policy_dropped_samples": train["num_dropped"],
+        "dynamics_fit_failures": jnp.sum(dynamics_info["failed"]),
+        "dynamics_prior_failures": jnp.sum(dynamics_prior_info["failed"]),
+        # Policy GMM prior EM failures and failed linearisation fits of the sampled policy.
+        "policy_prior_failures": jnp.sum(linearization.prior_info["failed"]),
+        "policy_fit_failures": jnp.sum(linearization.fit_info["failed"]),
+    }
+
+
 def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
     config = state.config
     sample_key, dynamics_key, policy_prior_key, train_key = jax.random.split(key, 4)
 
     # 1. Sample the local controllers on every condition.
-    samples = _sample(problem, state, sample_key)
+    samples = _sample(problem, config, state.controllers, sample_key)
     sample_costs = trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)  # [N, M]
 
     # 2. Quadratic cost expansion along the samples (autodiff).
@@ -319,11 +387,12 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
                                                                             samples.valid)
 
     # 3. Dynamics with a GMM prior.
-    dynamics_prior, dynamics, dynamics_prior_info, dynamics_info = _fit_dynamics(state, samples, dynamics_key)
+    dynamics_prior, dynamics, dynamics_prior_info, dynamics_info = _fit_dynamics(
+        config, state.dynamics_prior, samples, dynamics_key)
 
     # 4. Linearise the global policy on the new samples.
-    policy_linearization, policy_prior, policy_prior_info = _linearize_policy(
-        problem, state, state.policy, state.policy_prior, samples, key=policy_prior_key)
+    linearization = _linearize_policy(problem, config, state.policy, state.policy_prior, samples,
+                                      key=policy_prior_key)
 
     # 5. The C-step's anchor, and the step size from the last C-step's predicted vs
     # actual improvement measured from its anchor.
@@ -335,75 +404,50 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
         # instead (cbfinn trains the policy on them first; this is equivalent for the
         # C-step and costs no extra S-step).
         anchor = jax.tree.map(lambda a, b: jnp.where(state.iteration == 0, a, b), state.controllers,
-                              policy_linearization)
+                              linearization.controller)
     measured = anchor if config.step_rule == "anchor" else state.controllers
-    step_mult = _adapt_step_size(state, measured, dynamics, cost)
+    step_mult = _adapt_step_size(config, state.previous, state.controllers, measured, dynamics, cost,
+                                 state.step_mult)
 
-    policy_state, nu, lagrange = state.policy, state.nu, state.lagrange
+    policy_state, nu, lagrange, eta = state.policy, state.nu, state.lagrange, state.eta
     if config.algorithm == "badmm":
         # 6-8. BADMM: C-step anchored at the sampling controllers with the policy KL term,
         # S-step, dual update; inner_iterations times without new samples.
-        eta = state.eta
+        policy_controller = linearization.controller
         for inner in range(config.inner_iterations):
             # Each inner C-step warm-starts from the previous inner one's eta.
-            controllers, eta, kl, search_info, kl_target = _c_step(
-                state, cost, dynamics, anchor, step_mult, nu=nu, policy=policy_linearization,
-                lagrange=lagrange, eta_init=eta)
-            policy_state, train_metrics = _s_step(problem, state, policy_state, controllers, samples, nu,
-                                                  lagrange, jax.random.fold_in(train_key, inner))
-            policy_linearization, _, _ = _linearize_policy(problem, state, policy_state, policy_prior, samples)
-            policy_kl, gap = _policy_divergence(controllers, policy_linearization, dynamics)
+            c_step = _c_step(config, cost, dynamics, anchor, step_mult, eta, nu=nu, policy=policy_controller,
+                             lagrange=lagrange)
+            eta = c_step.eta
+            s_step = _s_step(problem, config, policy_state, c_step.controllers, samples, nu, lagrange,
+                             jax.random.fold_in(train_key, inner))
+            policy_state = s_step.policy
+            policy_controller = _linearize_policy(problem, config, policy_state, linearization.prior,
+                                                  samples).controller
+            policy_kl, gap = _policy_divergence(c_step.controllers, policy_controller, dynamics)
             nu, lagrange = _dual_update(config, policy_kl, gap, nu, lagrange)
     else:
         # 6-7. MDGPS: C-step with the KL bounded to the anchor, S-step with unit weights.
-        controllers, eta, kl, search_info, kl_target = _c_step(state, cost, dynamics, anchor, step_mult)
-        unit_nu = jnp.ones_like(nu)
-        policy_state, train_metrics = _s_step(problem, state, policy_state, controllers, samples, unit_nu,
-                                              jnp.zeros_like(lagrange), train_key)
-        policy_linearization, _, _ = _linearize_policy(problem, state, policy_state, policy_prior, samples)
-        policy_kl, _ = _policy_divergence(controllers, policy_linearization, dynamics)
+        c_step = _c_step(config, cost, dynamics, anchor, step_mult, eta)
+        s_step = _s_step(problem, config, policy_state, c_step.controllers, samples, jnp.ones_like(nu),
+                         jnp.zeros_like(lagrange), train_key)
+        policy_state = s_step.policy
+        policy_controller = _linearize_policy(problem, config, policy_state, linearization.prior,
+                                              samples).controller
+        policy_kl, _ = _policy_divergence(c_step.controllers, policy_controller, dynamics)
 
-    valid = samples.valid
-    mean_cost = jnp.sum(jnp.where(valid, sample_costs, 0.0), axis=1) / jnp.maximum(valid.sum(1), 1)
-    metrics = {
-        "iteration": state.iteration,
-        "sample_cost": mean_cost,  # [N] mean over valid samples
-        "invalid_samples": jnp.sum(~valid),
-        "eta": eta,
-        "kl": kl,
-        "kl_target": kl_target,
-        "step_mult": step_mult,
-        "eta_iterations": search_info["iterations"],
-        "eta_converged": search_info["converged"],
-        "pd_repairs": search_info["repairs"],  # eta raised because Q_uu was not PD
-        "trajopt_fallbacks": jnp.sum(search_info["fallback"]),  # non-finite solve: kept the anchor
-        "policy_kl": policy_kl.sum(-1),  # [N]
-        # [N] RMS exploration std of the new controllers (action units): shows when the
-        # max-entropy temperature eta + nu has shrunk the sampling noise.
-        "controller_noise_std": jnp.sqrt(jnp.mean(jnp.diagonal(controllers.cov, axis1=-2, axis2=-1),
-                                                  axis=(-2, -1))),
-        "policy_kl_nonfinite": jnp.sum(~jnp.isfinite(policy_kl)),  # steps whose policy KL is NaN/inf
-        "nu_mean": nu.mean(-1),
-        "policy_loss_initial": train_metrics["initial_loss"],
-        "policy_loss": train_metrics["final_loss"],
-        "policy_skipped_steps": train_metrics["num_skipped_steps"],
-        "policy_dropped_samples": train_metrics["num_dropped"],
-        "dynamics_fit_failures": jnp.sum(dynamics_info["failed"]),
-        "dynamics_prior_failures": jnp.sum(dynamics_prior_info["failed"]),
-        # Policy GMM prior EM failures and failed linearisation fits of the sampled policy.
-        "policy_prior_failures": jnp.sum(policy_prior_info["prior"]["failed"]),
-        "policy_fit_failures": jnp.sum(policy_prior_info["fit"]["failed"]),
-    }
+    metrics = _iteration_metrics(state, samples, sample_costs, c_step, s_step, step_mult, policy_kl, nu,
+                                 dynamics_prior_info, dynamics_info, linearization)
     new_state = state.replace(
         iteration=state.iteration + 1,
-        controllers=controllers,
-        eta=eta,
+        controllers=c_step.controllers,
+        eta=c_step.eta,
         step_mult=step_mult,
         nu=nu,
         lagrange=lagrange,
         policy=policy_state,
         dynamics_prior=dynamics_prior,
-        policy_prior=policy_prior,
+        policy_prior=linearization.prior,
         previous=PreviousIteration(anchor=anchor, dynamics=dynamics, cost=cost,
                                    available=jnp.ones((), bool)),
     )

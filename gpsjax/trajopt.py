@@ -14,6 +14,7 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from gpsjax.lqr import (
     backward_pass,
@@ -34,10 +35,24 @@ __all__ = [
     "augmented_cost",
     "dual_search_eta",
     "entropy_weights",
+    "SearchInfo",
     "estimate_cost",
 ]
 
 _LOG10 = math.log(10.0)
+
+
+@struct.dataclass
+class SearchInfo:
+    """How one dual search ended (each field [] per condition; [N] under vmap)."""
+
+    iterations: jax.Array  # int32 evaluations of the backward pass
+    repairs: jax.Array  # int32 evaluations whose Q_uu was not PD (eta raised)
+    converged: jax.Array  # bool: |KL - target| within tolerance
+    inactive: jax.Array  # bool: KL below target already at eta_min (accepted)
+    saturated: jax.Array  # bool: KL above target even at eta_max
+    non_pd: jax.Array  # bool: the returned controller came from a non-PD pass
+    fallback: jax.Array  # bool: nothing finite was found; the anchor was returned
 
 
 def _tree_where(cond: jax.Array, on_true, on_false):
@@ -190,9 +205,7 @@ def dual_search_eta(
 
     Returns:
       ``(controller, eta, kl, info)``; eta [], kl [] the KL of the returned controller;
-      info: dict of arrays ``iterations`` (int32), ``repairs`` (int32, non-PD
-      evaluations), ``converged``, ``inactive``, ``saturated``, ``non_pd`` (the returned
-      controller came from a non-PD pass), ``fallback`` (bool).
+      info: a ``SearchInfo``.
     """
     # Everything in the inputs' common dtype, so the loop carry keeps one (a float32 cost
     # may meet a float64 anchor under jax_enable_x64).
@@ -292,7 +305,7 @@ def dual_search_eta(
     controller = _tree_where(finite, controller, anchor)
     eta = jnp.where(finite, jnp.exp(log_eta), jnp.asarray(eta_max, dtype))
     kl = jnp.where(finite, kl, zero)
-    info = dict(
+    info = SearchInfo(
         iterations=s["it"],
         repairs=s["repairs"],
         converged=s["converged"],

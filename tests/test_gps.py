@@ -163,9 +163,9 @@ def test_inner_iterations_warm_start_each_dual_search_from_the_last(monkeypatch)
     calls = []
     real_c_step = gps._c_step
 
-    def spy(*args, eta_init=None, **kwargs):
-        out = real_c_step(*args, eta_init=eta_init, **kwargs)
-        calls.append((eta_init, out[1]))
+    def spy(config, cost, dynamics, anchor, step_mult, eta_init, **kwargs):
+        out = real_c_step(config, cost, dynamics, anchor, step_mult, eta_init, **kwargs)
+        calls.append((eta_init, out.eta))
         return out
 
     monkeypatch.setattr(gps, "_c_step", spy)
@@ -206,9 +206,10 @@ def test_mdgps_step_size_follows_the_anchor_not_the_local_controllers(mdgps_run)
     problem, state, history, _ = mdgps_run
     previous = state.previous
     mult = np.asarray(state.step_mult)
-    as_predicted = _adapt_step_size(state, state.controllers, previous.dynamics, previous.cost)
-    not_better = _adapt_step_size(state, previous.anchor, previous.dynamics, previous.cost)
     config = state.config
+    adapt = lambda measured: _adapt_step_size(config, previous, state.controllers, measured, previous.dynamics,
+                                              previous.cost, state.step_mult)
+    as_predicted, not_better = adapt(state.controllers), adapt(previous.anchor)
     clip = lambda m: np.clip(m, float(config.min_step_mult), float(config.max_step_mult))
     np.testing.assert_allclose(np.asarray(as_predicted), clip(5 * mult), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(not_better), clip(0.5 * mult), rtol=1e-5)

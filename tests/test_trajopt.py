@@ -122,7 +122,7 @@ def test_dual_search_meets_kl_target_and_cost_falls_with_target():
     costs, etas = [], []
     for target in (0.05, 0.5, 5.0):
         ctrl, eta, kl, info = search(cost, dyn, anchor, target, 1.0)
-        assert bool(info["converged"]) and not bool(info["inactive"] | info["saturated"])
+        assert bool(info.converged) and not bool(info.inactive | info.saturated)
         assert abs(float(kl) - target) <= 0.1 * target
         # The reported KL is the KL of the returned controller, which is the LQR
         # solution of the surrogate at the returned eta.
@@ -135,7 +135,7 @@ def test_dual_search_meets_kl_target_and_cost_falls_with_target():
         etas.append(float(eta))
         # Warm-starting from the answer needs a single evaluation.
         _, eta_w, _, info_w = search(cost, dyn, anchor, target, eta)
-        assert int(info_w["iterations"]) == 1 and float(eta_w) == pytest.approx(float(eta))
+        assert int(info_w.iterations) == 1 and float(eta_w) == pytest.approx(float(eta))
     assert anchor_cost > costs[0] > costs[1] > costs[2]
     assert etas[0] > etas[1] > etas[2]
 
@@ -143,18 +143,18 @@ def test_dual_search_meets_kl_target_and_cost_falls_with_target():
 def test_dual_search_inactive_constraint_accepts_eta_min():
     cost, dyn, anchor = make_problem(2)
     ctrl, eta, kl, info = search(cost, dyn, anchor, 1e6, 1.0)
-    assert bool(info["inactive"]) and not bool(info["converged"])
+    assert bool(info.inactive) and not bool(info.converged)
     assert float(eta) == pytest.approx(1e-8, rel=1e-3)
     assert 0 < float(kl) < 1e6
     ctrl5, _, _, info5 = search(cost, dyn, anchor, 5.0, 1.0)
-    assert bool(info5["converged"])
+    assert bool(info5.converged)
     assert float(expected_total(ctrl, dyn, cost)) < float(expected_total(ctrl5, dyn, cost))
 
 
 def test_dual_search_saturates_at_eta_max():
     cost, dyn, anchor = make_problem(3)
     ctrl, eta, kl, info = search(cost, dyn, anchor, 1e-6, 1.0, eta_max=10.0)
-    assert bool(info["saturated"]) and not bool(info["converged"])
+    assert bool(info.saturated) and not bool(info.converged)
     assert float(eta) == pytest.approx(10.0, rel=1e-3)
     assert float(kl) > 1e-6
     assert np.all(np.isfinite(ctrl.K))
@@ -175,8 +175,8 @@ def test_dual_search_repairs_indefinite_cost():
     for leaf in jax.tree.leaves(ctrl):
         assert np.all(np.isfinite(leaf))
     assert np.all(np.linalg.eigvalsh(np.asarray(ctrl.cov)) > 0)
-    assert int(info["repairs"]) > 0
-    assert bool(info["converged"]) and not bool(info["non_pd"] | info["fallback"])
+    assert int(info.repairs) > 0
+    assert bool(info.converged) and not bool(info.non_pd | info.fallback)
     assert abs(float(kl) - target) <= 0.1 * target
     _, non_pd = backward(plain_augmented(cost, eta, anchor), dyn)
     assert not bool(non_pd)
@@ -186,7 +186,7 @@ def test_dual_search_falls_back_to_anchor_on_nonfinite_dynamics():
     cost, dyn, anchor = make_problem(5)
     dyn = dyn.replace(Fm=dyn.Fm.at[3, 0, 0].set(jnp.nan))
     ctrl, eta, kl, info = search(cost, dyn, anchor, 0.5, 1.0)
-    assert bool(info["fallback"])
+    assert bool(info.fallback)
     np.testing.assert_array_equal(ctrl.K, anchor.K)
     np.testing.assert_array_equal(ctrl.cov, anchor.cov)
     assert np.isfinite(float(eta)) and float(kl) == 0.0
@@ -207,7 +207,7 @@ def test_vmap_over_conditions_matches_per_condition_calls():
         single = search(cost, dyn, anchor, targets[i], eta_inits[i])
         for got, want in zip(jax.tree.leaves(jax.tree.map(lambda a: a[i], batched)), jax.tree.leaves(single)):
             np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
-        assert bool(single[3]["converged"])
+        assert bool(single[3].converged)
         ctrl, non_pd = backward(cost, dyn)
         np.testing.assert_allclose(ctrl_b.K[i], ctrl.K, rtol=1e-5, atol=1e-6)
         assert bool(non_pd_b[i]) == bool(non_pd)
