@@ -132,13 +132,6 @@ def _normalized_log_weights(mass_fraction: jax.Array, active: jax.Array, min_wei
     return jnp.where(active, jnp.log(frac / _safe(jnp.sum(frac))), -jnp.inf)
 
 
-def gmm_log_density(gmm: GaussianMixture, points: jax.Array) -> jax.Array:
-    """log p(x) under the mixture. points: [P, D] -> [P]; -inf for a non-finite row."""
-    points, _, valid = _sanitize(points, jnp.ones(points.shape[:1], points.dtype))
-    log_p, _ = _e_step(gmm, points, valid)
-    return jnp.where(valid, log_p, -jnp.inf)
-
-
 # --------------------------------------------------------------------------- init / EM
 
 
@@ -437,12 +430,10 @@ def mixture_prior_init(
     horizon: int,
     dim: int,
     num_clusters: int,
-    key: jax.Array | None = None,
     dtype=jnp.float32,
 ) -> MixturePrior:
     """An empty prior: buffer [buffer_size, horizon, dim], K = num_clusters (static maximum;
-    thesis: 50). ``key`` is accepted for API symmetry; the placeholders are deterministic."""
-    del key
+    thesis: 50); the placeholders are deterministic (EM seeds itself on the first update)."""
     gmm = GaussianMixture(
         log_weights=jnp.full((num_clusters,), -math.log(num_clusters), dtype),
         means=jnp.zeros((num_clusters, dim), dtype),

@@ -106,17 +106,16 @@ def _init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
     env = problem.env
     N, T, dX, dU = config.conditions, config.T, env.dX, env.dU
     controllers = init_controllers(config, dX, dU) if controllers is None else controllers
-    policy_key, dynamics_key, policy_prior_key = jax.random.split(key, 3)
+    # The first of three keys, as when the two priors drew keys too (same seed, same policy).
+    policy_key = jax.random.split(key, 3)[0]
     network = policy_network(config, env)
     policy_state = network.init(policy_key, env.dO, config.policy_lr, config.policy_init_var)
 
     transition_dim = dX + dU + dX
-    dynamics_prior = jax.vmap(lambda k: gmm.mixture_prior_init(
-        config.dynamics_buffer, T - 1, transition_dim, config.dynamics_clusters, k))(
-        jax.random.split(dynamics_key, N))
-    policy_prior = jax.vmap(lambda k: gmm.mixture_prior_init(
-        config.policy_buffer, T, dX + dU, config.policy_clusters, k))(
-        jax.random.split(policy_prior_key, N))
+    stack = lambda prior: jax.tree.map(lambda a: jnp.broadcast_to(a, (N,) + a.shape), prior)
+    dynamics_prior = stack(gmm.mixture_prior_init(config.dynamics_buffer, T - 1, transition_dim,
+                                                  config.dynamics_clusters))
+    policy_prior = stack(gmm.mixture_prior_init(config.policy_buffer, T, dX + dU, config.policy_clusters))
 
     zero_dynamics = LinearGaussianDynamics(
         Fm=jnp.zeros((N, T, dX, dX + dU)), fv=jnp.zeros((N, T, dX)),

@@ -43,19 +43,6 @@ class LinearGaussianController:
         inv_cov = symmetrize(linalg.cho_solve(chol, eye))
         return cls(K=K, k=k, cov=cov, chol=chol, inv_cov=inv_cov)
 
-    @classmethod
-    def from_inv_cov(cls, K: jax.Array, k: jax.Array, inv_cov: jax.Array) -> "LinearGaussianController":
-        """Builds the controller from a precision [..., dU, dU] (as the LQR pass yields Q_uu)."""
-        inv_cov = symmetrize(inv_cov)
-        chol_inv = linalg.cholesky(inv_cov)
-        eye = jnp.broadcast_to(jnp.eye(inv_cov.shape[-1], dtype=inv_cov.dtype), inv_cov.shape)
-        cov = symmetrize(linalg.cho_solve(chol_inv, eye))
-        return cls(K=K, k=k, cov=cov, chol=linalg.cholesky(cov), inv_cov=inv_cov)
-
-    def mean_action(self, t: jax.Array, x: jax.Array) -> jax.Array:
-        """u_t mean for state x [dX] at time index t."""
-        return self.K[t] @ x + self.k[t]
-
 
 @struct.dataclass
 class LinearGaussianDynamics:

@@ -213,7 +213,7 @@ _eval = jax.jit(G.mixture_prior_eval)
 def test_mixture_prior_ring_buffer_and_refit():
     rng = np.random.default_rng(5)
     b, t, d, k = 3, 4, 2, 4
-    prior = G.mixture_prior_init(b, t, d, k, jax.random.PRNGKey(0))
+    prior = G.mixture_prior_init(b, t, d, k)
     # Before any fit the prior is null.
     niw0 = _eval(prior, np.zeros((2, d), np.float32), np.ones(2, np.float32), 100.0)
     assert float(niw0.m) == 0.0 and float(niw0.n0) == 0.0 and np.all(np.asarray(niw0.Phi) == 0)
