@@ -116,14 +116,17 @@
         <joint name="cylinder_hinge" type="hinge" axis="0 0 1" frictionloss="1e-05"/>
         <inertial pos="0 0 0" mass="0.005" diaginertia="1.899e-05 1.899e-05 2.613e-06"/>
         <!-- Collision capsule: the cylinder's radius and straight length; MJX collides
-             capsules analytically (a true cylinder needs the slow SDF path). -->
-        <geom name="cylinder" class="object" type="capsule" size="0.025 0.1" mass="0"/>
+             capsules analytically (a true cylinder needs the slow SDF path). Group 3, hidden
+             in renders: the translucent visual cylinder shows the shape and both stripes. -->
+        <geom name="cylinder" class="object" type="capsule" size="0.025 0.1" mass="0" group="3"/>
         <geom name="cylinder_visual" class="visual" type="cylinder" size="0.025 0.1"
               mass="0" rgba="0.8 0.5 0.2 0.4"/>
-        <!-- Visual stripe along the surface: shows the cylinder angle (and, in render.py's
-             ghost, the target angle); no collision, no mass (the inertial above rules). -->
-        <geom name="cylinder_stripe" class="visual" type="box" size="0.002 0.002 0.1"
-              pos="0.025 0 0" mass="0" rgba="0.9 0.1 0.1 1"/>
+        <!-- Visual stripe along the surface, a body of its own (welded): shows the cylinder
+             angle, and alone makes render.py's target ghost; no collision, no mass. -->
+        <body name="cylinder_stripe">
+          <geom name="cylinder_stripe" class="visual" type="box" size="0.002 0.002 0.1"
+                pos="0.025 0 0" mass="0" rgba="0.9 0.1 0.1 1"/>
+        </body>
       </body>
     </body>
   </worldbody>

@@ -301,14 +301,17 @@ def cylinder_world(hand_pos) -> str:
         <joint name="cylinder_hinge" type="hinge" axis="0 0 1" frictionloss="{CYL_FRICTIONLOSS}"/>
         <inertial pos="0 0 0" mass="{CYL_MASS}" diaginertia="{fmt(CYL_INERTIA)}"/>
         <!-- Collision capsule: the cylinder's radius and straight length; MJX collides
-             capsules analytically (a true cylinder needs the slow SDF path). -->
-        <geom name="cylinder" class="object" type="capsule" size="{CYL_RADIUS} {half}" mass="0"/>
+             capsules analytically (a true cylinder needs the slow SDF path). Group 3, hidden
+             in renders: the translucent visual cylinder shows the shape and both stripes. -->
+        <geom name="cylinder" class="object" type="capsule" size="{CYL_RADIUS} {half}" mass="0" group="3"/>
         <geom name="cylinder_visual" class="visual" type="cylinder" size="{CYL_RADIUS} {half}"
               mass="0" rgba="0.8 0.5 0.2 0.4"/>
-        <!-- Visual stripe along the surface: shows the cylinder angle (and, in render.py's
-             ghost, the target angle); no collision, no mass (the inertial above rules). -->
-        <geom name="cylinder_stripe" class="visual" type="box" size="{CYL_STRIPE_HALF} {CYL_STRIPE_HALF} {half}"
-              pos="{CYL_RADIUS} 0 0" mass="0" rgba="0.9 0.1 0.1 1"/>
+        <!-- Visual stripe along the surface, a body of its own (welded): shows the cylinder
+             angle, and alone makes render.py's target ghost; no collision, no mass. -->
+        <body name="cylinder_stripe">
+          <geom name="cylinder_stripe" class="visual" type="box" size="{CYL_STRIPE_HALF} {CYL_STRIPE_HALF} {half}"
+                pos="{CYL_RADIUS} 0 0" mass="0" rgba="0.9 0.1 0.1 1"/>
+        </body>
       </body>
     </body>
 """
