@@ -6,7 +6,8 @@ conditions, records the MJX state at every control step, and renders it offscree
 MuJoCo on the task's scene: one clip per condition, concatenated, T + 1 frames each (the
 initial state, then the state after every action). The scene is lit for pictures (a sky
 gradient, key lights, lighter links: ``lit_model``) and the task's goal, where it defines
-one (Task.render_target; finger: the target joint angles), is a translucent green ghost. Writes RUN_DIR/policy.mp4 when
+one (Task.render_target; finger: the target joint angles; cylinder: its red stripe turned by
+180 deg), is a translucent green ghost. Writes RUN_DIR/policy.mp4 when
 imageio-ffmpeg is installed, else RUN_DIR/policy.gif (imageio + pillow); an existing file
 is never replaced unless --overwrite. Playback defaults to real time, capped at 50 frames
 per second (the finger task's 10 ms control steps then play at half speed).

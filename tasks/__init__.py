@@ -2,7 +2,7 @@
 imports this package (tasks are handed to it as ``gpsjax.Task`` objects).
 
 ``tasks.get(name)`` returns a registered task's ``Task``; ``REGISTRY`` maps each name to
-the module whose ``TASK`` it is, imported only when asked for (finger loads an MJX model).
+the module whose ``TASK`` it is, imported only when asked for (finger and cylinder load an MJX model).
 A task of your own needs no entry here: build a ``gpsjax.Task`` and pass it to
 ``gpsjax.experiment.build_run``.
 """
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import importlib
 
-REGISTRY = {"finger": "tasks.finger", "pointmass": "tasks.pointmass"}
-PLANNED = ("cylinder", "cuboid")  # thesis 4.3 and 4.4: scenes in models/, no task yet
+REGISTRY = {"finger": "tasks.finger", "cylinder": "tasks.cylinder", "pointmass": "tasks.pointmass"}
+PLANNED = ("cuboid",)  # thesis 4.4: scene in models/, no task yet
 NAMES = tuple(REGISTRY)
 
 

@@ -49,7 +49,7 @@ def test_task_registry_errors_are_one_line():
     from gpsjax.experiment import RunError
 
     assert set(tasks.REGISTRY) >= {"finger", "pointmass"}
-    with pytest.raises(RunError, match=r"^unknown task 'juggling'; choose one of finger, pointmass$"):
+    with pytest.raises(RunError, match=r"^unknown task 'juggling'; choose one of finger, cylinder, pointmass$"):
         tasks.get("juggling")
     with pytest.raises(RunError, match=r"^task 'cuboid' is not implemented yet"):
         tasks.get("cuboid")

@@ -1,0 +1,309 @@
+"""Rolling a fixed cylinder (thesis 4.3): thumb and index roll it by 180 deg either way.
+
+Scene ``models/cylinder.xml``: the cylinder (r 0.025 m, length 0.2 m, 0.005 kg, the thesis'
+inertia) turns on an unlimited hinge about world z (frictionloss 1e-5 N m: the thesis'
+weak velocity motor) under a mocap base that a condition places; gravity off.
+
+Controls (6): torques on the proximal, middle and distal joints of thumb and index
+(``CONTROLLED``), clipped to +-0.7 N m. Every other joint (the two twists, middle and
+small finger) is held by the thesis' weak position servo (``sim.hold_servo``: 0.05 N m at
+most, toward the settle targets, which are 0 for all of them); it is part of the
+environment, not of the learned policy.
+
+State of the local controllers (14): the 6 controlled angles, their 6 velocities, the
+cylinder angle (unwrapped: the hinge's qpos) and its angular velocity. Policy input (60,
+thesis 4.3): the 12 joint values, the 2 x 23 taxels of the thumb and index tips and the
+cylinder's position on the plane (object frame x, y; constant within a rollout), never the
+cylinder angle. So dO != dX: the library feeds the policy ``samples.O`` in the rollout,
+the S-step, the policy linearisation and the evaluation, and the controllers, the
+dynamics and the cost ``samples.X`` (tests/test_cylinder.py checks both).
+
+A condition (10) is the initial angles of thumb and index (actuator order, twist first)
+and the cylinder's object-frame (x, y); the other fingers start and stay at 0.
+Reset, as the thesis code: joints to the initial angles at zero velocity, the cylinder
+placed; a settle phase with every joint servoed (0.05 N m) toward the thesis' targets
+(thumb (0, 1.3, 0.35, 1.0), index (0, 0.7, 0.9, 0.8): past the cylinder surface, so the
+fingers close on it); then the cylinder angle is set to 0, every velocity to 0, and torque
+control starts from rest: x0 is the state after the settle. Initial angles ~ N(mean,
+0.01 I) with the thesis' means (thumb (0, 1.3, -0.3, 0.9), index (0, 0.3, 0.7, 0.6));
+placement uniform in the thesis code's training range (x 0.095-0.105, y -0.06-0.02), and
+in its narrower policy-only range (x 0.097-0.103, y -0.05-0) for the unseen, validation
+and fresh conditions (the thesis tested its policy on those).
+
+Cost (the thesis code's ``tar`` variant, half the thesis' action term as everywhere in
+its code):
+    l(x, u) = 1/2 ||u||^2 + min over theta* in {pi, -pi} of sqrt(0.01 + (theta - theta*)^2).
+The thesis text writes the squared angle error; we use the code's form because the
+thesis' numbers (17.73 deg local, 21.98 / 49.71 deg global seen / unseen after 50
+iterations) were produced with it. It is a smooth absolute value: about |theta - theta*|
+away from the target (a constant pull, where the square would pull 2 pi at the start and
+reward hard flicks) and 0.1 + 5 (theta - theta*)^2 near it (curvature 10, so the LQR's
+cost Hessian is well defined at the goal). Headline metric: the final absolute angle
+error to the nearer target, in degrees (thesis Fig. 13); theta is unwrapped as in the
+cost, so a cylinder spun more than a whole turn past reads above 180 deg.
+
+Differences from the thesis code, and why:
+  * Settle length ``SETTLE_STEPS`` = 30 control steps (thesis 15). Our joints carry
+    Drake's damping 0.015 N m s/rad, which caps a finger under the 0.05 N m servo at about
+    3 rad/s: after 15 steps neither tip has reached the cylinder even on the thesis' own
+    c0 (thumb 1.9 mm, index 2 cm away; MuJoCo C), after about 23 both press on it, and
+    from 30 on the share of training draws with both tips in contact no longer grows (60
+    draws: 0 % after 15 steps, 32 % after 30 and after 40).
+  * Both tips touch after the settle only where the cylinder sits between them: at the
+    settle targets the thumb tip is at object y 0.017 and the index tip at -0.035, so
+    with the code's 8 cm placement range in y (the thesis text says 6 x 1 cm) a cylinder
+    with y below about -0.02 is touched by the index alone and one with y above about 0 by
+    the thumb alone. That is the thesis code's kinematics and range, kept; the tests check
+    contact of both tips on c0, the thesis code's first condition.
+  * Velocities (and the cylinder angle) are zeroed after the settle ("torque control from
+    rest"); the thesis code switched the motors without touching the state.
+  * Torques are clipped to +-0.7 N m, the hardware limit (thesis code: min(u, 0.1), the
+    negative side unbounded), as for finger (docs/model.md).
+  * Initial angles are clipped 0.01 rad inside the joint ranges: the thesis' thumb middle
+    mean -0.3 lies below its -0.189 limit, and a start beyond a limit would begin with a
+    large constraint impulse.
+  * Tactile: our 23 taxels per tip (tactile.py: the thesis code's 20 plus apex and sides),
+    read from the last physics step of each control step; the thesis code's observation
+    lost the cylinder position (58 inputs, facts sheet §3), ours has it (60, as the thesis).
+  * The servo is a saturated PD (kp 5, kd 0.05, +-0.05 N m), our stand-in for pybullet's
+    velocity motor with a 0.05 N m force limit.
+  * Contact model, friction and solver are the scene's (docs/model.md): MuJoCo soft
+    contacts on a collision capsule of the cylinder's radius, Bullet's friction products
+    (tip 1.2, link 0.75), Newton 2 x 4 iterations. The settle costs 30 control steps of
+    physics per rollout (30 % on top of T = 100).
+  * MJX does not move the children of a mocap body (the hinged cylinder under its base);
+    ``sim.with_mocap_pose`` makes it, so that a condition's placement takes effect as in
+    MuJoCo C (tests/test_sim.py, tests/test_cylinder.py compare the two).
+
+GPS settings that differ from the thesis code (the finger task's, carried over untested
+on the cylinder; the GPU runs are to show the thesis values beside them):
+  * init_var = 1e-3 (thesis 1e-4): exploration std 0.03 N m against our +-0.7 N m range.
+  * nu_min = 5e-3 (thesis: no floor): keeps BADMM's policy-KL term tying the local
+    controllers to the policy (finger lost its generality without it).
+``--set init_var=1e-4 --set nu_min=1e-6`` restores the thesis values.
+
+Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) is the
+default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
+on the cylinder as in the settle), for comparison, not measured yet.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from gpsjax import sim, tactile
+from gpsjax.task import Task
+
+TORQUE_LIMIT = sim.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
+SUBSTEPS = 10  # 1 ms physics, 10 ms control (thesis)
+SETTLE_STEPS = 30  # control steps of the settle (thesis 15; see the module docstring)
+CONTROLLED = ("thumb_proximal", "thumb_middle", "thumb_distal", "index_proximal", "index_middle", "index_distal")
+CONTROLLED_INDEX = np.array([sim.HAND_JOINTS.index(name) for name in CONTROLLED])  # actuator order
+USED_FINGERS = 8  # thumb and index, (twist, proximal, middle, distal) each: the condition's angles
+# Thesis code (facts sheet §4), actuator order: thumb, index (twist, proximal, middle, distal).
+INITIAL_MEAN = np.array([0.0, 1.3, -0.3, 0.9, 0.0, 0.3, 0.7, 0.6])
+SETTLE_TARGET = np.concatenate([[0.0, 1.3, 0.35, 1.0, 0.0, 0.7, 0.9, 0.8], np.zeros(8)])  # [16]
+INITIAL_VARIANCE = 0.01  # the code's "sigma" is a variance
+LIMIT_MARGIN = 0.01
+TRAIN_RANGE = ((0.095, 0.105), (-0.06, 0.02))  # object-frame x, y of the cylinder axis
+POLICY_RANGE = ((0.097, 0.103), (-0.05, 0.0))  # the thesis code's policy-only conditions
+TARGETS = (np.pi, -np.pi)
+ANGLE_SMOOTHING = 0.01  # the 0.01 in sqrt(0.01 + (theta - theta*)^2)
+# The "press" start: u = KP (q_settle - q) - KD qdot on the controlled joints (finger's gains).
+KP = 1.0
+KD = 0.05
+# Layout of x and o.
+ANGLE = 12  # x[ANGLE] = cylinder angle, x[ANGLE + 1] its velocity
+OBS_TAXELS = slice(12, 58)  # o: thumb taxels 12-34, index taxels 35-57
+OBS_POSITION = slice(58, 60)  # o: cylinder (x, y) in the object frame
+
+
+@functools.lru_cache(maxsize=None)
+def _model():
+    return sim.load_model(sim.scene_path("cylinder"), torque_limit=TORQUE_LIMIT)
+
+
+def joint_ranges() -> np.ndarray:
+    """[16, 2] hand joint ranges in actuator order."""
+    mj_model, _ = _model()
+    return np.array([mj_model.joint(name).range for name in sim.HAND_JOINTS])
+
+
+def cylinder_height() -> float:
+    """Object-frame z of the cylinder's centre (the mocap base's default position)."""
+    mj_model, _ = _model()
+    origin, rotation = sim.object_frame(mj_model)
+    return float((rotation.T @ (mj_model.body("cylinder_base").pos - origin))[2])
+
+
+def _layout(mj_model):
+    """Index arrays the environment functions close over."""
+    qidx, vidx = sim.hand_qpos_index(mj_model), sim.hand_dof_index(mj_model)
+    hinge = mj_model.joint("cylinder_hinge")
+    origin, rotation = sim.object_frame(mj_model)
+    return dict(qidx=qidx, vidx=vidx, q_used=qidx[:USED_FINGERS], q_ctrl=qidx[CONTROLLED_INDEX],
+                v_ctrl=vidx[CONTROLLED_INDEX], hinge_q=int(hinge.qposadr[0]), hinge_v=int(hinge.dofadr[0]),
+                origin=np.asarray(origin, np.float32), rotation=np.asarray(rotation, np.float32))
+
+
+def reset_fn(mj_model, settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
+    """reset(params, condition [10]) -> SimState after the settle (see the module docstring)."""
+    lay = _layout(mj_model)
+    qpos0 = np.array(mj_model.qpos0, np.float32)
+    z = cylinder_height()
+    settle = sim.hold_servo(mj_model, np.ones(16, bool), SETTLE_TARGET)
+
+    def reset(params, condition):
+        qpos = jnp.asarray(qpos0, condition.dtype).at[lay["q_used"]].set(condition[:USED_FINGERS])
+        centre = jnp.concatenate([condition[USED_FINGERS:USED_FINGERS + 2], jnp.full((1,), z, condition.dtype)])
+        mocap = jnp.asarray(lay["origin"]) + jnp.asarray(lay["rotation"]) @ centre
+        start = sim.set_joint_state(params, qpos, mocap_pos=mocap[None])
+
+        def physics(_, data):
+            return sim.physics_step(params, settle(params, data), solver_loop=solver_loop)
+
+        data = jax.lax.fori_loop(0, settle_steps * SUBSTEPS, physics, start.data)
+        # Torque control from rest, the cylinder at angle 0. The taxels (and the contacts
+        # they come from) are the settle's last step's: zeroing velocities and turning the
+        # axisymmetric cylinder move no geometry.
+        taxels = sim.read_taxels(params, data)
+        data = data.replace(qpos=data.qpos.at[lay["hinge_q"]].set(0.0), qvel=jnp.zeros_like(data.qvel))
+        return sim.SimState(data=data, taxels=taxels)
+
+    return reset
+
+
+def state_fn(mj_model):
+    """x [14] = [q (6 controlled), qdot (6), cylinder angle, cylinder angular velocity]."""
+    lay = _layout(mj_model)
+
+    def state(params, s):
+        d = s.data
+        return jnp.concatenate([d.qpos[lay["q_ctrl"]], d.qvel[lay["v_ctrl"]],
+                                d.qpos[lay["hinge_q"]][None], d.qvel[lay["hinge_v"]][None]])
+
+    return state
+
+
+def observe_fn(mj_model):
+    """o [60] = [q (6), qdot (6), thumb taxels (23), index taxels (23), cylinder (x, y)]."""
+    lay = _layout(mj_model)
+    n = 2 * tactile.TAXELS_PER_TIP  # TIP_GEOMS starts with thumb, index
+
+    def observe(params, s):
+        d = s.data
+        position = jnp.asarray(lay["rotation"]).T @ (d.mocap_pos[0] - jnp.asarray(lay["origin"]))
+        return jnp.concatenate([d.qpos[lay["q_ctrl"]], d.qvel[lay["v_ctrl"]], s.taxels[:n], position[:2]])
+
+    return observe
+
+
+def action_to_ctrl(params, s, u):
+    """The 6 torques into their actuators; the held ones are overwritten by the servo."""
+    return jnp.zeros((len(sim.HAND_JOINTS),), u.dtype).at[CONTROLLED_INDEX].set(u)
+
+
+def make_env(settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
+    mj_model, mjx_model = _model()
+    held = np.ones(16, bool)
+    held[CONTROLLED_INDEX] = False
+    return sim.make_environment(mj_model, mjx_model, reset=reset_fn(mj_model, settle_steps, solver_loop),
+                                state=state_fn(mj_model), observe=observe_fn(mj_model), substeps=SUBSTEPS,
+                                action_to_ctrl=action_to_ctrl, dU=len(CONTROLLED),
+                                pre_substep=sim.hold_servo(mj_model, held, SETTLE_TARGET), solver_loop=solver_loop)
+
+
+def angle_cost(theta):
+    """min over theta* = +-pi of sqrt(0.01 + (theta - theta*)^2)."""
+    return jnp.minimum(*(jnp.sqrt(ANGLE_SMOOTHING + (theta - target) ** 2) for target in TARGETS))
+
+
+def cost(x, u):
+    return 0.5 * jnp.sum(u ** 2) + angle_cost(x[ANGLE])
+
+
+def angle_error(theta: np.ndarray) -> np.ndarray:
+    """|theta - nearer of +-pi| in rad."""
+    theta = np.asarray(theta, np.float64)
+    return np.minimum(np.abs(theta - np.pi), np.abs(theta + np.pi))
+
+
+def sample_conditions(rng: np.random.Generator, n: int, placement=TRAIN_RANGE) -> np.ndarray:
+    """[n, 10]: thumb and index angles ~ N(mean, 0.01 I) clipped inside the ranges, then the
+    cylinder's (x, y) ~ U(placement)."""
+    ranges = joint_ranges()[:USED_FINGERS]
+    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * rng.standard_normal((n, USED_FINGERS))
+    angles = np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+    (x0, x1), (y0, y1) = placement
+    position = np.stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)], axis=-1)
+    return np.concatenate([angles, position], axis=-1).astype(np.float32)
+
+
+def sample_policy_conditions(rng: np.random.Generator, n: int) -> np.ndarray:
+    return sample_conditions(rng, n, POLICY_RANGE)
+
+
+def metrics(X: np.ndarray, U: np.ndarray) -> dict:
+    """Final absolute angle error to the nearer of +-180 deg (thesis Fig. 13; unwrapped
+    theta, as the cost) and how far the cylinder turned, in degrees."""
+    theta = np.asarray(X[:, -1, ANGLE])
+    return {"final_angle_error_deg": np.degrees(angle_error(theta)),
+            "final_abs_angle_deg": np.degrees(np.abs(theta))}
+
+
+def press_controllers(config, env, conditions):
+    """u = KP (q_settle - q) - KD qdot on the 6 controlled joints, zero on the cylinder."""
+    from gpsjax.gps import init_controllers
+
+    K = np.zeros((len(CONTROLLED), env.dX))
+    K[:, :6] = -KP * np.eye(6)
+    K[:, 6:12] = -KD * np.eye(6)
+    k = KP * SETTLE_TARGET[CONTROLLED_INDEX]
+    return init_controllers(config, env.dX, env.dU, jnp.asarray(K, jnp.float32), jnp.asarray(k, jnp.float32))
+
+
+def render_target(mj_model, qpos: np.ndarray):
+    """The ghost: the cylinder's stripe turned to the nearer target (+-180 deg, the same
+    place on the cylinder), the hand where it is."""
+    hinge = int(mj_model.joint("cylinder_hinge").qposadr[0])
+    goal = np.array(qpos, np.float64)
+    goal[hinge] = np.pi if goal[hinge] >= 0 else -np.pi
+    return goal, ("cylinder_stripe",)
+
+
+class CylinderTask(Task):
+    """The thesis drew the policy's unseen conditions from a narrower placement range than
+    the training ones: unseen, validation and fresh conditions use it."""
+
+    def test_conditions(self, seed: int, n: int) -> np.ndarray:
+        return sample_policy_conditions(np.random.default_rng([seed, 1]), n)
+
+    def validation_conditions(self, seed: int, n: int) -> np.ndarray:
+        return sample_policy_conditions(np.random.default_rng([seed, 3]), n)
+
+    def fresh_conditions(self, seed: int, n: int) -> np.ndarray:
+        return sample_policy_conditions(np.random.default_rng([seed, 2]), n)
+
+
+TASK = CylinderTask(
+    name="cylinder",
+    description="rolling a fixed cylinder by 180 deg (thesis 4.3)",
+    make_env=make_env,
+    cost=cost,
+    sample_conditions=sample_conditions,
+    metrics=metrics,
+    headline="final_angle_error_deg",
+    defaults=dict(iterations=50, T=100, conditions=4, samples=30, algorithm="badmm",
+                  dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
+                  init_var=1e-3, nu_min=5e-3),
+    starts={"press": press_controllers},
+    render_scene="cylinder",
+    render_target=render_target,
+    # 2-core CPU with other jobs loading it (load ~7): first iteration 212 s (T = 20), later 13 s
+    cpu_compile_seconds=210.0,
+)
