@@ -53,8 +53,11 @@ Differences from the thesis code, and why:
     settle targets the thumb tip is at object y 0.017 and the index tip at -0.035, so
     with the code's 8 cm placement range in y (the thesis text says 6 x 1 cm) a cylinder
     with y below about -0.02 is touched by the index alone and one with y above about 0 by
-    the thumb alone. That is the thesis code's kinematics and range, kept; the tests check
-    contact of both tips on c0, the thesis code's first condition.
+    the thumb alone. After the 30-step settle (MuJoCo C, 100 draws each) both tips touch
+    in 32 % of training draws (thumb only 27 %, index only 41 %) and 36 % of policy-range
+    draws (index only 62 %); of the thesis code's four training placements, at the mean
+    angles, only c0 has both, c1-c3 the index alone. That is the thesis code's kinematics
+    and range, kept; the tests check contact of both tips on c0.
   * Velocities (and the cylinder angle) are zeroed after the settle ("torque control from
     rest"); the thesis code switched the motors without touching the state.
   * Torques are clipped to +-0.7 N m, the hardware limit (thesis code: min(u, 0.1), the

@@ -370,7 +370,9 @@ def test_policy_sees_the_observation_and_controllers_the_state(cylinder_runs):
     controllers act on 14; in the evaluation of the checkpoint (noise-free rollouts) each
     policy action is the policy's mean of that step's observation o, whose layout is the
     task's ([x[:12], taxels, the condition's (x, y)]: never the cylinder angle), and each
-    local action is K x + k of that step's state."""
+    local action is K x + k of that step's state. The S-step and the policy linearisation
+    cannot have fed the policy x instead: a [.., 14] input to its 60-input first layer
+    would not have traced."""
     straight, _, _ = cylinder_runs
     e = dict(np.load(os.path.join(os.path.dirname(straight), "evaluation.npz")))
     assert tuple(e["kernels"][0]) == (60, 16) and e["kernels"][-1][-1] == 6
