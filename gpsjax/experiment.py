@@ -147,9 +147,13 @@ def environment(task):
 
 
 def make_config(task, overrides: dict) -> tuple[GPSConfig, int]:
-    """The task's thesis defaults with ``overrides`` (None values ignored) -> (config, iterations)."""
+    """The task's defaults, then its defaults for the chosen algorithm, then ``overrides``
+    (None values ignored) -> (config, iterations)."""
+    overrides = {k: v for k, v in overrides.items() if v is not None}
     values = dict(task.defaults)
-    values.update({k: v for k, v in overrides.items() if v is not None})
+    algorithm = overrides.get("algorithm", values.get("algorithm", GPSConfig.algorithm))
+    values.update(getattr(task, "algorithm_defaults", {}).get(algorithm, {}))
+    values.update(overrides)
     iterations = int(values.pop("iterations"))
     if iterations < 1:
         raise RunError(f"iterations must be positive, got {iterations}")

@@ -27,6 +27,7 @@ class Task:
     different seeds); metrics(X [B, T, dX], U [B, T, dU]) -> {name: [B]} per-rollout
     numbers; headline: the metric the progress bar and summary table lead with;
     defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
+    algorithm_defaults: {algorithm: fields} applied over ``defaults`` for that algorithm;
     initial_controllers(config, env, conditions) -> controllers [N, ...] or None for the
     zero-gain start; starts: further named initial controllers of that signature, chosen
     with ``build_run(start=name)`` / ``train.py --start NAME``; render_scene: the scene scripts/render.py draws, if any;
@@ -44,6 +45,9 @@ class Task:
     metrics: Callable[[np.ndarray, np.ndarray], dict]
     headline: str
     defaults: dict
+    # Further defaults per algorithm, over ``defaults`` when that algorithm runs (e.g. the
+    # MDGPS settings a task needs); explicit overrides still win.
+    algorithm_defaults: Mapping[str, dict] = dataclasses.field(default_factory=dict)
     initial_controllers: Optional[Callable] = None
     starts: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
     render_scene: Optional[str] = None  # scene name for sim.scene_path (rendering), if any

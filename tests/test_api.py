@@ -151,3 +151,18 @@ def test_fresh_conditions_are_none_of_a_runs_streams():
         for seed in range(3):
             fresh = task.fresh_conditions(seed, 8)
             assert not np.any(np.all(np.isclose(fresh[:, None], used[None]), axis=-1))
+
+
+def test_algorithm_defaults_apply_only_to_their_algorithm_and_overrides_win():
+    import dataclasses
+
+    from gpsjax import experiment
+    from tasks import pointmass
+
+    task = dataclasses.replace(pointmass.TASK, algorithm_defaults={"mdgps": {"entropy_bonus": 0.25, "kl_step": 3.0}})
+    badmm, _ = experiment.make_config(task, {})
+    mdgps, _ = experiment.make_config(task, {"algorithm": "mdgps"})
+    chosen, _ = experiment.make_config(task, {"algorithm": "mdgps", "kl_step": 0.5, "entropy_bonus": None})
+    assert badmm.entropy_bonus == 0.0 and badmm.kl_step == pointmass.TASK.defaults["kl_step"]
+    assert (mdgps.entropy_bonus, mdgps.kl_step) == (0.25, 3.0)
+    assert (chosen.entropy_bonus, chosen.kl_step) == (0.25, 0.5)
