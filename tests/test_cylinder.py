@@ -20,6 +20,9 @@ import sim_fixtures as sf
 from gpsjax import sim, tactile
 from tasks import cylinder
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 T = 3
 QPOS_TOL = 2e-5  # rad (as tests/test_sim.py: float32 MJX vs float64 C); the settle measured 2e-6
 QVEL_TOL = 2e-3  # rad/s

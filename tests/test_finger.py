@@ -14,6 +14,9 @@ from gpsjax.gps import evaluate, gps_iteration
 from runs import metric_rows
 from scripts import train
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 # The thesis' exploration noise (init_var 1e-4, no nu floor), not the finger defaults: at
 # these sizes (T = 8, M = 4) the defaults' 10x noise makes the 4-iteration cost drift up
 # (seen at T = 8 to 100), while with the thesis noise it falls.

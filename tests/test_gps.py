@@ -16,6 +16,9 @@ from gpsjax.gps import GPSProblem, evaluate, gps_iteration, init_gps_state, plac
 from systems import lqr_optimum, point_mass, point_mass_cost
 from tasks import pointmass
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 ITERATIONS = 10
 # MDGPS runs with an entropy bonus: without one its covariances collapse (tested below).
 MDGPS_BONUS = 1e-3

@@ -23,6 +23,9 @@ from gpsjax.config import GPSConfig
 from gpsjax.gps import GPSProblem, gps_iteration, init_gps_state
 from systems import point_mass, point_mass_cost
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -10,6 +10,9 @@ import pytest
 
 from gpsjax import sim
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 SLIDER = """

@@ -26,6 +26,9 @@ from runs import metric_rows
 from scripts import evaluate as evaluate_script
 from scripts import train
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

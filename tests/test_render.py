@@ -14,6 +14,9 @@ import tasks
 from gpsjax import checkpoint, experiment, sim
 from scripts import render, train
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 
 def _gl_backend():
     """The backend render.py would use, or None (without touching this process's GL)."""

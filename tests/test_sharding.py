@@ -7,6 +7,10 @@ import os
 import subprocess
 import sys
 import textwrap
+import pytest
+
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -14,6 +14,9 @@ import pytest
 import sim_fixtures as sf
 from gpsjax import sim
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 QPOS_TOL = 2e-5  # rad or m
 QVEL_TOL = 2e-3  # rad/s or m/s
 

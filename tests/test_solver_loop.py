@@ -13,6 +13,9 @@ import pytest
 import sim_fixtures as sf
 from gpsjax import sim
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 QPOS_TOL, QVEL_TOL = 2e-5, 2e-3  # as tests/test_sim.py (float32 MJX vs float64 C)
 
 

@@ -8,6 +8,9 @@ import pytest
 import sim_fixtures as sf
 from gpsjax import sim, tactile
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 # cylinder scene: the index fingertip's palmar side pressed ~0.8 mm into the cylinder
 TIP_PRESS = np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.4067, 1.2957, 0.1] + [0.0] * 8)
 INDEX = slice(23, 46)

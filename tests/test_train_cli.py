@@ -16,6 +16,9 @@ from runs import metric_rows
 from scripts import evaluate as evaluate_script
 from scripts import train
 
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
 
 def _train(*args):
     return train.main(["--task", "pointmass", "--test-conditions", "8", "--no-progress", *args])

@@ -9,6 +9,10 @@ code that builds arrays without a dtype.
 import os
 import subprocess
 import sys
+import pytest
+
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NUMERIC = ["tests/test_gmm.py", "tests/test_lqr.py", "tests/test_cstep.py", "tests/test_trajopt.py",
