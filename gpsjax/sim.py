@@ -19,11 +19,9 @@ Scenes live in ``models/`` (see docs/model.md). Order conventions, shared by eve
 
 from __future__ import annotations
 
-import contextlib
 import importlib.resources
 import importlib.util
 import pathlib
-import warnings
 from typing import Any, Callable, Optional, Sequence, Union
 
 import jax
@@ -33,13 +31,9 @@ import numpy as np
 from flax import struct
 from gpsjax._quiet import mjx  # MJX without its Warp probe messages
 
-try:  # the module whose loops ``unrolled_solver`` rewrites; see there
-    from mujoco.mjx._src import solver as _mjx_solver
-except ImportError:  # pragma: no cover - a future MJX layout
-    _mjx_solver = None
-
 from gpsjax import tactile
 from gpsjax.env import Environment
+from gpsjax.mjx_solver_patch import unrolled_solver  # noqa: F401  (re-exported: sim.unrolled_solver)
 
 SCENES = {
     "hand": "allegro_right.xml",
@@ -311,69 +305,6 @@ def set_joint_state(
 
 # --------------------------------------------------------------------------- stepping
 SOLVER_LOOPS = ("auto", "while", "unrolled")
-
-
-class _UnrolledLax:
-    """``jax.lax`` as MJX's solver module sees it inside ``unrolled_solver``: the solver's
-    ``while_loop`` becomes ``iterations`` unrolled guarded copies of its body and the line
-    search's ``scan`` is unrolled; every other name is jax.lax's own."""
-
-    def __init__(self, iterations: int):
-        self._iterations = iterations
-
-    def __getattr__(self, name):
-        return getattr(jax.lax, name)
-
-    def while_loop(self, cond_fun, body_fun, init_val):
-        # Exact when the loop's own condition caps it at `iterations` (MJX's does:
-        # solver_niter >= opt.iterations ends it): a finished solve keeps its value.
-        val = init_val
-        for _ in range(self._iterations):
-            go = cond_fun(val)
-            nxt = body_fun(val)
-            val = jax.tree_util.tree_map(lambda a, b: jnp.where(go, a, b), nxt, val)
-        return val
-
-    def scan(self, f, init, xs=None, length=None, **kwargs):
-        kwargs["unroll"] = True
-        return jax.lax.scan(f, init, xs, length=length, **kwargs)
-
-
-class _JaxForMjxSolver:
-    def __init__(self, iterations: int):
-        self.lax = _UnrolledLax(iterations)
-
-    def __getattr__(self, name):
-        return getattr(jax, name)
-
-
-@contextlib.contextmanager
-def unrolled_solver(iterations: int):
-    """While tracing inside this block, MJX's constraint solver runs as straight-line code:
-    its ``while_loop`` over at most ``iterations`` Newton/CG iterations is unrolled into
-    guarded copies (a finished solve is kept by ``where``), its line-search ``scan`` too.
-
-    Why: at small batches a physics step is latency bound, and a ``while_loop`` with a
-    data-dependent predicate ends every iteration with a device-to-host copy of that
-    predicate and splits the step into separate launches (docs/performance.md measures
-    the effect). The result is the loop's: a finished solve is never updated again, and
-    under ``vmap`` a batched ``while_loop`` also runs the body for every lane until all are
-    done, selecting per lane, so no work is added where every solve uses its full
-    iterations (the contact scenes; the hand alone often needs none). Done by swapping
-    the ``jax`` name of MJX's solver module for the duration of the trace, since MJX has no
-    option for it; tracing is single-threaded per call, and the name is restored after.
-    """
-    if _mjx_solver is None or not hasattr(_mjx_solver, "jax"):
-        warnings.warn("unrolled_solver: this MJX has no mujoco.mjx._src.solver.jax; "
-                      "using its while loop", RuntimeWarning, stacklevel=2)
-        yield
-        return
-    saved = _mjx_solver.jax
-    _mjx_solver.jax = _JaxForMjxSolver(int(iterations))
-    try:
-        yield
-    finally:
-        _mjx_solver.jax = saved
 
 
 def resolve_solver_loop(solver_loop: str, mjx_model: Optional[mjx.Model] = None) -> str:

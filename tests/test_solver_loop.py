@@ -97,3 +97,17 @@ def test_bench_sim_bad_input_exits_2(argv, message, capsys):
     assert err.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and message in lines[0]
+
+
+def test_untested_mjx_falls_back_to_its_own_loop_with_a_warning(monkeypatch):
+    """On an MJX the patch was not tested with, unrolled_solver leaves MJX's solver alone
+    (its while loop stays in the traced step) and says so once per trace."""
+    from gpsjax import mjx_solver_patch
+
+    assert mjx_solver_patch.patch_problem() is None  # the installed MJX is a tested one
+    monkeypatch.setattr(mjx_solver_patch, "_mjx_version", lambda: "9.9.0")
+    assert "9.9.0" in mjx_solver_patch.patch_problem()
+    saved = mjx_solver_patch._mjx_solver.jax
+    with pytest.warns(RuntimeWarning, match="9.9.0.*own while loop"):
+        with sim.unrolled_solver(4):
+            assert mjx_solver_patch._mjx_solver.jax is saved
