@@ -21,6 +21,13 @@ Two GPS settings differ from the thesis code (docs/results.md has runs with both
     iterations, seed 0, H100). One seed each: evidence, not proof.
 ``--set init_var=1e-4 --set nu_min=1e-6`` restores the thesis values.
 
+With ``--algorithm mdgps`` two more defaults apply (``algorithm_defaults``): an entropy
+bonus 5e-3 in the C-step and eta_min 5e-3, MDGPS' counterparts of BADMM's nu_t and its
+floor (the KL to the policy has no other weight than eta there). Without them MDGPS
+diverged (covariance collapse, NaN policy KLs); with them it holds the PD start (0.56 deg
+unseen after 10 iterations, seed 0, CPU) and from the zero start learns to 0.09 deg by
+iteration 8 before losing generality (docs/results.md, 2026-12-17).
+
 The PD start (also ``--start pd``) departs from the thesis, which started from zero gains:
 ``--start zero`` does that. From zero gains with the thesis' 1e-4 the fingers stay on
 their joint limits (20 deg unseen after 30 iterations); with the exploration scaled to
@@ -121,6 +128,9 @@ TASK = Task(
     defaults=dict(iterations=30, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
                   init_var=1e-3, nu_min=5e-3),
+    # MDGPS (no nu_t) needs its own temperature and policy-KL floors: without them it
+    # diverged from the PD start (policy loss 7e30, NaN KLs; docs/results.md).
+    algorithm_defaults={"mdgps": dict(entropy_bonus=5e-3, eta_min=5e-3)},
     initial_controllers=pd_controllers,
     starts={"pd": pd_controllers},
     render_scene="finger",
