@@ -141,15 +141,20 @@ def c_step(sys, value_scale=True):
     return tuple(np.asarray(a, np.float64) for a in (controller.K, controller.k, controller.cov))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_c_step_controller_is_the_lagrangian_optimum_with_time_varying_nu(seed):
-    sys = _system(seed)
+def assert_c_step_is_optimal(sys):
+    """gpsjax's controller equals the brute-force minimiser and reaches its objective."""
     (K_opt, k_opt, S_opt), best = brute_force_optimum(sys)
     K, k, S = c_step(sys)
     np.testing.assert_allclose(K, K_opt, rtol=2e-3, atol=2e-3)
     np.testing.assert_allclose(k, k_opt, rtol=2e-3, atol=2e-3)
     np.testing.assert_allclose(S, S_opt, rtol=2e-3, atol=1e-4)
     assert lagrangian(sys, K, k, S) <= best + 1e-4 * abs(best) + 1e-5
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_c_step_controller_is_the_lagrangian_optimum_with_time_varying_nu(seed):
+    sys = _system(seed)
+    assert_c_step_is_optimal(sys)
 
 
 def test_unscaled_value_function_misses_the_optimum():
@@ -175,12 +180,7 @@ def test_c_step_with_an_entropy_bonus_is_the_optimum_of_the_bonused_objective(et
     vanishing eta the covariance does not collapse to eta C_uu^-1 but stays at the
     max-entropy LQR's b Q_uu^-1 scale."""
     sys = dict(_system(0), nu=None, eta=eta, bonus=0.3)
-    (K_opt, k_opt, S_opt), best = brute_force_optimum(sys)
-    K, k, S = c_step(sys)
-    np.testing.assert_allclose(K, K_opt, rtol=2e-3, atol=2e-3)
-    np.testing.assert_allclose(k, k_opt, rtol=2e-3, atol=2e-3)
-    np.testing.assert_allclose(S, S_opt, rtol=2e-3, atol=1e-4)
-    assert lagrangian(sys, K, k, S) <= best + 1e-4 * abs(best) + 1e-5
+    assert_c_step_is_optimal(sys)
     if eta < 1e-3:
-        without = c_step(dict(sys, bonus=0.0))[2]
-        assert np.all(S > 1e3 * without)
+        with_bonus, without = c_step(sys)[2], c_step(dict(sys, bonus=0.0))[2]
+        assert np.all(with_bonus > 1e3 * without)
