@@ -89,9 +89,39 @@ def init_controllers(config: GPSConfig, dX: int, dU: int, K: Optional[jax.Array]
     return LinearGaussianController.from_cov(K, k, cov)
 
 
+def check_problem(problem: GPSProblem) -> None:
+    """Raises a one-line ValueError where the problem's pieces do not fit together: the
+    conditions must be a float array [N, dC]; reset, step, state and observe must give
+    the Environment's declared dX and dO; the cost must map (x [dX], u [dU]) to a scalar.
+    Shapes only (``jax.eval_shape``): nothing is compiled or run."""
+    env, conditions = problem.env, problem.conditions
+    if conditions.ndim != 2 or not jnp.issubdtype(conditions.dtype, jnp.floating):
+        raise ValueError(f"conditions must be a float array [N, dC], got {conditions.dtype} {tuple(conditions.shape)}")
+
+    def shapes(condition):
+        sim_state = env.reset(env.params, condition)
+        x, o = env.state(env.params, sim_state), env.observe(env.params, sim_state)
+        u = jnp.zeros((env.dU,), x.dtype)
+        stepped = env.state(env.params, env.step(env.params, sim_state, env.clip_action(u)))
+        return x, o, stepped, problem.cost_fn(x, u)
+
+    try:
+        x, o, stepped, cost = jax.eval_shape(shapes, conditions[0])
+    except Exception as error:  # a user's function failed to trace: name where
+        first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        raise ValueError(f"the environment or cost failed on a condition: {type(error).__name__}: {first}") from None
+    for name, got, want in (("state", x.shape, (env.dX,)), ("state after a step", stepped.shape, (env.dX,)),
+                            ("observation", o.shape, (env.dO,))):
+        if tuple(got) != want:
+            raise ValueError(f"the environment's {name} has shape {tuple(got)}, but it declares {want}")
+    if tuple(cost.shape) != ():
+        raise ValueError(f"cost_fn(x, u) must return a scalar, got shape {tuple(cost.shape)}")
+
+
 def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
                    controllers: Optional[LinearGaussianController] = None) -> GPSState:
-    """A fresh GPS state for ``problem``."""
+    """A fresh GPS state for ``problem`` (checked first: ``check_problem``)."""
+    check_problem(problem)
     if problem.conditions.shape[0] != config.conditions:
         raise ValueError(f"config.conditions={config.conditions} but the problem has "
                          f"{problem.conditions.shape[0]} training conditions")

@@ -53,3 +53,35 @@ def test_own_system_example_cost_falls(capsys):
     assert np.all(np.isfinite(costs)) and costs[-1] < 0.7 * costs[0], costs
     out = capsys.readouterr().out
     assert "iteration 3: mean sample cost" in out and "final joint error" in out
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(dX=5), "state has shape (4,), but it declares (5,)"),
+    (dict(dO=3), "observation has shape (6,), but it declares (3,)"),
+    ("vector cost", "must return a scalar"),
+    ("int conditions", "float array"),
+    ("broken step", "failed on a condition"),
+])
+def test_mismatched_problems_are_one_line_errors(change, message):
+    """init_gps_state checks the pieces before anything compiles (shapes only)."""
+    import jax
+    import jax.numpy as jnp
+
+    from gpsjax.config import GPSConfig
+    from gpsjax.gps import GPSProblem, init_gps_state
+    from tasks import pointmass
+
+    env, cost, conditions = pointmass.make_env(), pointmass.cost, jnp.zeros((2, 2))
+    if isinstance(change, dict):
+        env = env.replace(**change)
+    elif change == "vector cost":
+        cost = lambda x, u: x
+    elif change == "int conditions":
+        conditions = jnp.zeros((2, 2), jnp.int32)
+    else:
+        env = env.replace(step=lambda params, x, u: params["A"] @ x + params["B"] @ jnp.ones(3))
+    config = GPSConfig(T=3, conditions=2, samples=2, policy_hidden=(4,), policy_steps=1, policy_batch=2,
+                       dynamics_buffer=2, policy_buffer=2, dynamics_clusters=1, policy_clusters=1)
+    with pytest.raises(ValueError) as error:
+        init_gps_state(GPSProblem(env=env, conditions=conditions, cost_fn=cost), config, jax.random.PRNGKey(0))
+    assert message in str(error.value) and "\n" not in str(error.value)
