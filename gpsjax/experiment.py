@@ -1,29 +1,22 @@
-"""The impure shell around ``gps_iteration``: runs, their files, evaluation and plots.
+"""The impure shell around ``gps_iteration``: building and loading runs, and the loop
+that trains them, writing each iteration's files.
 
-A run directory holds
-  run.json        what produced it (task, seed, config, iteration count), written first
-  metrics.jsonl   one JSON object per finished iteration
-  learning_curve.png  cost and the task's headline metric per iteration (thesis Fig. 11)
-  checkpoints/    orbax checkpoints of the full GPS state, one per iteration
-  best/           the checkpoint of the iteration whose policy did best on the validation
-                  conditions (held out from training and from the unseen test set): a
-                  verified copy of that step of checkpoints/
-  best.json       which iteration best/ holds and its validation score, written after it;
-                  the one record of the choice (summary, plot and evaluate --best read it)
-Every checkpoint is sealed with checksums (gpsjax.checkpoint). A resumed run repairs
-whatever a kill at any point left behind (unfinished saves, a partial metrics line, a
-best/ or best.json one step behind), so the files always agree with each other and with
-an uninterrupted run.
+Its jobs are split over modules, all re-exported here so that ``gpsjax.experiment.X``
+keeps working for every name the scripts and tests use:
+  gpsjax.run_config  the task, config and start of a run (override parsing, task
+                     resolution), Run (a run in memory) and RunError
+  gpsjax.run_files   the run directory and its files (run.json, metrics.jsonl,
+                     checkpoints/, best/), resume and its repairs; its docstring lists
+                     what a run directory holds
+  gpsjax.report      problem counters, the learning-curve plot, the summary table
+This module keeps ``build_run``, ``load_run``, ``iterate`` (the loop) with
+``record_iteration`` and ``evaluation_summary``, and the compile cache.
 The scripts in scripts/ are thin command lines over these functions.
 
 Tasks are handed in (``build_run(directory, task, ...)`` takes a ``gpsjax.task.Task``):
 this module never looks one up by name. run.json keeps the task's name, so ``load_run``
 and ``resume_settings`` take the task back from their caller, as a ``Task`` or as a
 resolver name -> Task (the scripts pass ``tasks.get``, the registry of ``tasks/``).
-
-Override parsing, task resolution, ``Run`` and ``RunError`` live in gpsjax.run_config,
-the run directory's files, resume and best/ in gpsjax.run_files; both are re-exported
-here, so ``gpsjax.experiment.X`` keeps working.
 """
 
 from __future__ import annotations
@@ -54,6 +47,8 @@ from gpsjax.run_files import (BEST, BEST_RECORD, CHECKPOINTS, METRICS, PLOT, RUN
                               best_choice, best_row, is_run_directory, prepare_directory, read_best,
                               read_metrics, reconcile_best, repair_metrics, resume_settings, resume_step,
                               save_best, validation_score, warn)
+from gpsjax.report import (CURVES, PROBLEM_COUNTERS, learning_curve_figure, plot_learning_curve,  # noqa: F401
+                           problem_status, problem_summary, problems, summary_table)
 
 
 DEFAULT_COMPILE_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "gpsjax", "xla")
@@ -221,153 +216,6 @@ def interrupts_deferred():
             signal.signal(signal.SIGINT, previous)
             if caught:
                 raise KeyboardInterrupt
-
-
-# Counters that are zero when every part of an iteration did its job; a non-zero one
-# means that part was skipped or patched over (the run goes on, but may learn nothing),
-# so the progress line and the summary show them instead of leaving them to
-# metrics.jsonl. One place: (metrics key, short label for the progress line, words for the
-# summary). A key a row lacks (an older run, a counter added later) is skipped, and any
-# other key ending in _failures or _fallbacks is shown under its own name.
-PROBLEM_COUNTERS = (
-    ("invalid_samples", "invalid", "invalid (diverged) training samples"),
-    ("trajopt_fallbacks", "fallbacks", "dual-search fallbacks (controller kept)"),
-    ("dynamics_fit_failures", "fit_fail", "dynamics-fit failures"),
-    ("dynamics_prior_failures", "dyn_prior_fail", "dynamics-prior failures"),
-    ("policy_prior_failures", "pol_prior_fail", "policy-prior failures"),
-    ("policy_dropped_samples", "dropped", "dropped policy samples"),
-    ("policy_kl_nonfinite", "kl_nan", "time steps with a non-finite policy KL"),
-    ("policy_loss", "loss_nan", "non-finite policy loss"),  # counted 1 when NaN/inf
-    ("local_invalid", "eval_local_invalid", "diverged local-controller evaluations"),
-    ("policy_train_invalid", "eval_seen_invalid", "diverged policy rollouts, seen conditions"),
-    ("policy_test_invalid", "eval_unseen_invalid", "diverged policy rollouts, unseen conditions"),
-    ("policy_validation_invalid", "eval_val_invalid", "diverged policy rollouts, validation conditions"),
-)
-_NON_FINITE_COUNTED = ("policy_loss",)  # a value, not a count: 1 when non-finite
-
-
-def problems(row: dict) -> dict:
-    """{metrics key: count} of the row's non-zero problem counters (PROBLEM_COUNTERS, in
-    that order, then unlisted *_failures / *_fallbacks keys); empty for a healthy iteration.
-    Per-condition lists are summed."""
-    known = [key for key, _, _ in PROBLEM_COUNTERS]
-    extra = sorted(k for k in row if k.endswith(("_failures", "_fallbacks")) and k not in known)
-    found = {}
-    for key in known + extra:
-        if key not in row or row[key] is None:
-            continue
-        values = np.asarray(row[key], dtype=float)
-        if key in _NON_FINITE_COUNTED:
-            count = float(np.sum(~np.isfinite(values)))
-        else:
-            # A NaN counter still says something went wrong: count it as one.
-            count = float(np.sum(np.where(np.isfinite(values), values, 1.0)))
-        if count:
-            found[key] = int(count) if count == int(count) else count
-    return found
-
-
-def problem_status(row: dict) -> str:
-    """The progress line's short form of problems(row): "fallbacks=3 dropped=12", or ""."""
-    labels = {key: short for key, short, _ in PROBLEM_COUNTERS}
-    return " ".join(f"{labels.get(k, k)}={v}" for k, v in problems(row).items())
-
-
-def problem_summary(rows: list[dict]) -> list[str]:
-    """Summary lines: per counter, its total over the rows, in how many iterations it was
-    non-zero and the last one; a single line saying so when every counter stayed zero."""
-    words = {key: text for key, _, text in PROBLEM_COUNTERS}
-    totals, seen, last = {}, {}, {}
-    for row in rows:
-        for key, count in problems(row).items():
-            totals[key] = totals.get(key, 0) + count
-            seen[key] = seen.get(key, 0) + 1
-            last[key] = row["iteration"] + 1
-    if not totals:
-        return ["problem counters: all zero (no fallbacks, fit failures, dropped samples or NaN losses)"]
-    lines = [f"WARNING: problems in {len({r['iteration'] for r in rows if problems(r)})} of {len(rows)} "
-             f"iterations (details per iteration in {METRICS}):"]
-    for key, total in totals.items():
-        amount = "" if key in _NON_FINITE_COUNTED else f"{total:g} "
-        lines.append(f"  {amount}{words.get(key, key)}: in {seen[key]} iteration(s), last in iteration {last[key]}")
-    return lines
-
-
-CURVES = (("local", "local controllers"), ("policy_train", "global policy, seen"),
-          ("policy_test", "global policy, unseen"))
-
-
-def plot_learning_curve(directory: str, task) -> str:
-    """Cost and headline metric per iteration for the three evaluations (thesis Fig. 11)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = read_metrics(directory)
-    path = os.path.join(directory, PLOT)
-    if not rows:
-        return path
-    figure = learning_curve_figure(task, rows, best_row(rows, directory))
-    figure.savefig(path + ".tmp.png", dpi=110)
-    plt.close(figure)
-    os.replace(path + ".tmp.png", path)
-    return path
-
-
-def learning_curve_figure(task, rows: list[dict], best: Optional[dict] = None):
-    """The matplotlib figure plot_learning_curve saves (``best``: the best_row to mark)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import MaxNLocator
-
-    iterations = [r["iteration"] + 1 for r in rows]
-    figure, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for key, label in CURVES:
-        axes[0].plot(iterations, [r[f"{key}_cost"] for r in rows], marker=".", label=label)
-        axes[1].plot(iterations, [r[f"{key}_{task.headline}"] for r in rows], marker=".", label=label)
-    if best is not None:
-        axes[1].plot(iterations, [r.get(f"policy_validation_{task.headline}", np.nan) for r in rows],
-                     linestyle=":", color="gray", label="global policy, validation")
-        for axis in axes:
-            axis.axvline(best["iteration"] + 1, color="gray", alpha=0.4, linewidth=1)
-    axes[0].set_ylabel("cost (mean action rollouts)")
-    axes[0].set_yscale("log" if all(r[f"{k}_cost"] > 0 for r in rows for k, _ in CURVES) else "linear")
-    axes[1].set_ylabel(task.headline.replace("_", " "))
-    # Errors span sub-degree to tens of degrees: a log axis keeps both readable.
-    headline_values = [r[f"{k}_{task.headline}"] for r in rows for k, _ in CURVES]
-    axes[1].set_yscale("log" if all(v > 0 for v in headline_values) else "linear")
-    for axis in axes:
-        axis.set_xlabel("iteration")
-        axis.xaxis.set_major_locator(MaxNLocator(integer=True))  # no 1.5th iteration
-        axis.grid(alpha=0.3)
-    axes[1].legend()
-    figure.suptitle(f"{task.name}: {task.description}")
-    figure.tight_layout()
-    return figure
-
-
-def summary_table(task, rows: list[dict], directory: Optional[str] = None) -> str:
-    """A plain-text table of the last iteration's results, the problem counters over all
-    rows (so a run whose every update fell back does not read like one that learned), and
-    the best validation iteration when ``directory`` (the run's) has one."""
-    if not rows:
-        return "(no iterations)"
-    last = rows[-1]
-    lines = [f"after iteration {last['iteration'] + 1}, {sum(r['seconds'] for r in rows):.1f} s in total",
-             f"{'':24s} {'cost':>12s} {task.headline:>22s}"]
-    for key, label in CURVES:
-        lines.append(f"{label:24s} {last[f'{key}_cost']:12.4g} {last[f'{key}_{task.headline}']:22.4g}")
-    lines.extend(problem_summary(rows))
-    best = best_row(rows, directory)
-    if best is not None:
-        lines.append(f"best validation iteration {best['iteration'] + 1} (saved in {BEST}/): "
-                     f"validation {best[f'policy_validation_{task.headline}']:.4g}, "
-                     f"unseen {best[f'policy_test_{task.headline}']:.4g}, "
-                     f"seen {best[f'policy_train_{task.headline}']:.4g}")
-    return "\n".join(lines)
 
 
 def load_run(directory: str, tasks: TaskSource, best: bool = False) -> Run:

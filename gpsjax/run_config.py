@@ -6,7 +6,7 @@ names it, taken back through a resolver name -> Task (the scripts pass ``tasks.g
 this module never looks a task up by name itself. The config is the task's defaults,
 then its defaults for the chosen algorithm, then the overrides of ``--set FIELD=VALUE``
 and named flags. ``RunError``, the one-line error of every run module, lives here, at
-the bottom of their layering (run_config <- run_files <- experiment).
+the bottom of their layering (run_config <- run_files <- report <- experiment).
 """
 
 from __future__ import annotations

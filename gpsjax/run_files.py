@@ -3,7 +3,8 @@
 A run directory holds
   run.json        what produced it (task, seed, config, iteration count), written first
   metrics.jsonl   one JSON object per finished iteration
-  learning_curve.png  cost and the task's headline metric per iteration (thesis Fig. 11)
+  learning_curve.png  cost and the task's headline metric per iteration (thesis Fig. 11;
+                  gpsjax.report draws it)
   checkpoints/    orbax checkpoints of the full GPS state, one per iteration
   best/           the checkpoint of the iteration whose policy did best on the validation
                   conditions (held out from training and from the unseen test set): a
