@@ -249,7 +249,22 @@ def test_unreadable_metrics_line_is_named(straight, copy, capsys):
 
 # --- Ctrl-C -----------------------------------------------------------------------------
 
-def test_interrupts_are_deferred_to_the_end_of_the_block():
+@pytest.fixture
+def default_sigint():
+    """Python's own Ctrl-C handler for the test: a suite started in the background
+    (`pytest &`, nohup) inherits SIGINT ignored, and then neither this process nor a
+    child would ever see one."""
+    saved = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, saved)
+
+
+def _sigint_by_default():
+    # In the child, before exec: SIG_DFL again, so its Python installs its Ctrl-C handler.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def test_interrupts_are_deferred_to_the_end_of_the_block(default_sigint):
     reached = []
     with pytest.raises(KeyboardInterrupt):
         with experiment.interrupts_deferred():
@@ -260,14 +275,15 @@ def test_interrupts_are_deferred_to_the_end_of_the_block():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
-def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path):
+def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, default_sigint):
     directory = str(tmp_path / "interrupted")
     command = [sys.executable, os.path.join(ROOT, "scripts", "train.py"), "--task", "pointmass", "--horizon", "5",
                "--samples", "2", "--conditions", "2", "--iterations", "60", "--test-conditions", "2",
                "--validation-conditions", "1", "--set", "policy_steps=5", "--no-progress", "--output", directory,
                "--compile-cache", ""]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+                               preexec_fn=_sigint_by_default)
     try:
         for line in process.stdout:
             if line.startswith("iteration 2:"):
