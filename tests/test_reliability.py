@@ -259,11 +259,6 @@ def default_sigint():
     signal.signal(signal.SIGINT, saved)
 
 
-def _sigint_by_default():
-    # In the child, before exec: SIG_DFL again, so its Python installs its Ctrl-C handler.
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def test_interrupts_are_deferred_to_the_end_of_the_block(default_sigint):
     reached = []
     with pytest.raises(KeyboardInterrupt):
@@ -282,8 +277,10 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
                "--validation-conditions", "1", "--set", "policy_steps=5", "--no-progress", "--output", directory,
                "--compile-cache", ""]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
-                               preexec_fn=_sigint_by_default)
+    # With default_sigint's handler here the child starts with SIGINT at SIG_DFL (exec
+    # resets a handled signal, only an ignored one stays ignored), so its Python installs
+    # its own Ctrl-C handler; no preexec_fn, which would fork this multithreaded process.
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     try:
         for line in process.stdout:
             if line.startswith("iteration 2:"):
