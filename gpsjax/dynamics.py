@@ -1,9 +1,9 @@
 """Linear-Gaussian fits under a GMM-derived Normal-Inverse-Wishart prior (thesis 3.4).
 
 Per time step, a joint Gaussian over [input; output] is fitted to that step's samples as
-the MAP estimate under the NIW prior of ``gmm.mixture_prior_eval`` and then conditioned
-on the input block. With inputs (x_t, u_t) and output x_{t+1} this is the dynamics
-estimate d_t(x' | x, u); with input x_t and output E[pi_theta(u | o_t)] it is the
+the MAP estimate under a given NIW prior (one per step; ``prior.step_priors`` makes them
+from the GMM prior) and then conditioned on the input block. With inputs (x_t, u_t) and
+output x_{t+1} this is the dynamics estimate d_t(x' | x, u); with input x_t and output E[pi_theta(u | o_t)] it is the
 linearisation of the global policy pi_theta(u | x) used in the KL terms of thesis (12).
 Follows cbfinn/gps ``gauss_fit_joint_prior``, ``DynamicsLRPrior`` and ``PolicyPriorGMM``.
 
@@ -18,8 +18,6 @@ import jax
 import jax.numpy as jnp
 
 from gpsjax import linalg
-
-from gpsjax.gmm import MixturePrior, mixture_prior_eval
 from gpsjax.types import LinearGaussianDynamics, NormalInverseWishart, symmetrize
 
 
@@ -45,7 +43,6 @@ def conditional_gaussian_fit(
     prior: NormalInverseWishart,
     dim_in: int,
     regularization: float = 1e-6,
-    map_mean: bool = False,
     relative_regularization: float = 1e-6,
 ):
     """Linear-Gaussian fit y ~ N(F z + f, cov) of points [z; y] under an NIW prior.
@@ -54,10 +51,9 @@ def conditional_gaussian_fit(
       sigma = (n emp + Phi + n m / (n + m) (mu_hat - mu0)(mu_hat - mu0)^T) / (n + n0),
     with mu_hat, emp the weighted mean and (1/sum w normalised) covariance of the valid
     points and n their effective count (sum w)^2 / sum w^2 (= Q for equal weights, as
-    cbfinn's dwts = 1/N). The mean is mu_hat (cbfinn) unless ``map_mean``, which uses
-    the NIW posterior mean (m mu0 + n mu_hat) / (m + n) (the thesis code used
-    (m mu0 + n0 mu_hat) / (m + n0), facts sheet §6; not reproduced). The input block
-    gets regularization + relative_regularization * sigma_zz[i, i] on its diagonal: a
+    cbfinn's dwts = 1/N). The mean is mu_hat, as cbfinn's (the thesis code shrank it
+    toward the prior as (m mu0 + n0 mu_hat) / (m + n0), facts sheet §6; not reproduced).
+    The input block gets regularization + relative_regularization * sigma_zz[i, i] on its diagonal: a
     ridge. This is not the reference's regulariser: cbfinn's ``sig_reg[it, it] = reg``
     assigns the scalar to every entry of the [x, u] block (numpy slice assignment), a
     rank-one all-ones term that lifts only the direction (1, ..., 1) and leaves a
@@ -72,7 +68,7 @@ def conditional_gaussian_fit(
     Args:
       points: [Q, D] rows [z (dim_in); y (D - dim_in)]; weights: [Q] (0 = invalid,
         such rows may hold NaN).
-      prior: NIW over D (``gmm.mixture_prior_eval``); n0 should be >= 0.
+      prior: NIW over D (``prior.niw``); n0 should be >= 0.
       dim_in: static size of z.
     Returns:
       F [D-dim_in, dim_in], f [D-dim_in], cov [D-dim_in, D-dim_in] (symmetric, PSD up to
@@ -98,7 +94,7 @@ def conditional_gaussian_fit(
     shrink = n * m / _safe(n + m)
     sigma = (n * emp + prior.Phi + shrink * jnp.outer(dev, dev)) / _safe(n + n0)
     sigma = symmetrize(sigma)
-    mu = jnp.where(map_mean, (m * prior.mu0 + n * mu_hat) / _safe(m + n), mu_hat)
+    mu = mu_hat
 
     sig_zz = sigma[:dim_in, :dim_in]
     sig_zz = sig_zz + jnp.diag(regularization + relative_regularization * jnp.diagonal(sig_zz))
@@ -122,58 +118,46 @@ def conditional_gaussian_fit(
     return F, f, cov, {"failed": ~ok, "num_samples": n}
 
 
-def _per_step_fit(points, weights, prior, strength, dim_in, regularization, map_mean):
-    """points: [M, S, D] -> per-step fits stacked over S."""
-
-    def one(pts):
-        niw = mixture_prior_eval(prior, pts, weights, strength)
-        return conditional_gaussian_fit(pts, weights, niw, dim_in, regularization, map_mean)
-
-    return jax.vmap(one, in_axes=1)(points)
+def _per_step_fit(points, weights, step_priors, dim_in, regularization):
+    """points: [M, S, D], step_priors: NIW [S] -> per-step fits stacked over S."""
+    fit = lambda pts, niw: conditional_gaussian_fit(pts, weights, niw, dim_in, regularization)
+    return jax.vmap(fit, in_axes=(1, 0))(points, step_priors)
 
 
 def fit_dynamics(
     X: jax.Array,
     U: jax.Array,
     valid: jax.Array,
-    prior: MixturePrior,
-    strength: jax.Array | float,
+    step_priors: NormalInverseWishart,
     regularization: float = 1e-6,
     min_initial_var: float = 1e-6,
-    x0_prior_strength: jax.Array | float = 0.0,
-    map_mean: bool = False,
 ):
     """Time-varying linear-Gaussian dynamics x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, cov_t).
 
     Each step t < T-1 is fitted by ``conditional_gaussian_fit`` on that step's points
-    (x_t, u_t, x_{t+1}) with the NIW prior ``mixture_prior_eval(prior, points_t, valid,
-    strength)``; ``prior`` must be a dynamics prior (buffer of ``dynamics_points``).
-    The unused last step T-1 is a copy of step T-2 (finite, so downstream sums stay
-    finite).
+    (x_t, u_t, x_{t+1}) under ``step_priors[t]`` (``prior.step_priors`` of a dynamics
+    prior on ``dynamics_points(X, U)``; a null prior gives plain regression). The unused
+    last step T-1 is a copy of step T-2 (finite, so downstream sums stay finite).
 
     x0_mean / x0_cov: weighted mean and diag(max(var, min_initial_var)) of X[:, 0]
     (cbfinn ``_update_dynamics``; diagonal because M samples rarely determine a full
-    dX x dX covariance). With ``x0_prior_strength`` s > 0 the cbfinn initial-state prior
-    is added: from the buffered x_0 (mean mu0, variance v), m = n0 = dX s,
-    Phi = m diag(v), and x0_cov += (Phi + N m / (N + m) d d^T) / (N + n0),
-    d = x0_mean - mu0. (cbfinn's code adds Phi outside the division, by operator
-    precedence; the intended normalised form is used.) Default 0: no x0 prior.
+    dX x dX covariance). cbfinn's optional prior on x_0 from buffered samples is not
+    used: every condition starts from one known state, so the samples' x_0 agree.
 
     Args:
       X: [M, T, dX] states; U: [M, T, dU] applied actions (the last is unused);
-      valid: [M] bool sample mask (invalid samples may hold NaN).
-      strength: [] dynamics prior strength (thesis 100, cbfinn 1).
+      valid: [M] bool sample mask (invalid samples may hold NaN);
+      step_priors: NIW with a leading [T-1] axis, over D = dX + dU + dX.
     Returns:
       (LinearGaussianDynamics(Fm [T, dX, dX+dU], fv [T, dX], cov [T, dX, dX],
       x0_mean [dX], x0_cov [dX, dX]), info {``failed`` [] bool, ``failed_steps``
       [T-1] bool, ``num_samples`` []}).
     """
-    m_samples, t_steps, dx = X.shape
+    dx = X.shape[-1]
     du = U.shape[-1]
     dtype = X.dtype
     w = valid.astype(dtype)
-    points = dynamics_points(X, U)
-    Fm, fv, cov, info = _per_step_fit(points, w, prior, strength, dx + du, regularization, map_mean)
+    Fm, fv, cov, info = _per_step_fit(dynamics_points(X, U), w, step_priors, dx + du, regularization)
     Fm = jnp.concatenate([Fm, Fm[-1:]], axis=0)
     fv = jnp.concatenate([fv, fv[-1:]], axis=0)
     cov = jnp.concatenate([cov, cov[-1:]], axis=0)
@@ -186,20 +170,6 @@ def fit_dynamics(
     x0_mean = w0 @ x0 / _safe(n)
     var = w0 @ (jnp.where(ok0[:, None], x0 - x0_mean, 0.0) ** 2) / _safe(n)
     x0_cov = jnp.diag(jnp.maximum(var, min_initial_var))
-
-    # Initial-state prior from the buffered trajectories' first points.
-    bx0 = prior.buffer[:, 0, :dx]
-    bok = prior.buffer_valid & jnp.all(jnp.isfinite(bx0), axis=-1)
-    bw = jnp.where(bok, 1.0, 0.0).astype(dtype)
-    bx0 = jnp.where(bok[:, None], bx0, 0.0)
-    nb = jnp.sum(bw)
-    mu0 = bw @ bx0 / _safe(nb)
-    vb = bw @ (jnp.where(bok[:, None], bx0 - mu0, 0.0) ** 2) / _safe(nb)
-    s = jnp.where(nb > 0, jnp.asarray(x0_prior_strength, dtype), 0.0)
-    pm = dx * s
-    dev = x0_mean - mu0
-    extra = (pm * jnp.diag(vb) + n * pm / _safe(n + pm) * jnp.outer(dev, dev)) / _safe(n + pm)
-    x0_cov = symmetrize(x0_cov + jnp.where(s > 0, extra, 0.0))
 
     dyn = LinearGaussianDynamics(Fm=Fm, fv=fv, cov=cov, x0_mean=x0_mean, x0_cov=x0_cov)
     failed_steps = info["failed"]
@@ -214,14 +184,13 @@ def fit_policy_linearization(
     X: jax.Array,
     U_policy: jax.Array,
     valid: jax.Array,
-    prior: MixturePrior,
-    strength: jax.Array | float,
+    step_priors: NormalInverseWishart,
     regularization: float = 1e-6,
-    map_mean: bool = False,
 ):
     """Per-step linearisation pi_theta(u | x) ~ N(K_t x + k_t, cov_t) (thesis 3.4;
     cbfinn ``PolicyPriorGMM.fit``), from points (x_t, pi(o_t)) of the current samples
-    with the NIW prior of ``prior`` (a policy prior: buffer of ``policy_points``).
+    under ``step_priors`` (``prior.step_priors`` of a policy prior on
+    ``policy_points(X, U_policy)``).
 
     ``cov`` is only the fit residual (how far the policy mean is from linear in x,
     ~0 for a linear policy); the caller adds the policy's own covariance Sigma_pi, as
@@ -230,14 +199,14 @@ def fit_policy_linearization(
 
     Args:
       X: [M, T, dX]; U_policy: [M, T, dU] policy mean actions at the sampled o_t;
-      valid: [M] bool; strength: [] policy prior strength (thesis 1, cbfinn 1e-4).
+      valid: [M] bool; step_priors: NIW with a leading [T] axis, over D = dX + dU.
     Returns:
       K [T, dU, dX], k [T, dU], cov [T, dU, dU], info {``failed`` [] bool,
       ``failed_steps`` [T] bool, ``num_samples`` [T]}.
     """
     dx = X.shape[-1]
     w = valid.astype(X.dtype)
-    K, k, cov, info = _per_step_fit(policy_points(X, U_policy), w, prior, strength, dx, regularization, map_mean)
+    K, k, cov, info = _per_step_fit(policy_points(X, U_policy), w, step_priors, dx, regularization)
     return K, k, cov, {
         "failed": jnp.any(info["failed"]),
         "failed_steps": info["failed"],

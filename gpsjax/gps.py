@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gpsjax import dynamics as dynamics_fit
-from gpsjax import gmm, lqr, policy as policy_lib, trajopt
+from gpsjax import lqr, policy as policy_lib, prior as prior_lib, trajopt
 from gpsjax.config import GPSConfig
 from gpsjax.cost import CostFn, quadratic_expansion, trajectory_costs
 from gpsjax.env import Environment
@@ -65,8 +65,8 @@ class GPSState:
     nu: jax.Array  # [N, T] BADMM policy weights nu_t
     lagrange: jax.Array  # [N, T, dU] BADMM multipliers lambda_t
     policy: policy_lib.PolicyState
-    dynamics_prior: gmm.MixturePrior  # [N] one GMM prior per condition
-    policy_prior: gmm.MixturePrior  # [N]
+    dynamics_prior: prior_lib.MixturePrior  # [N] one GMM prior per condition
+    policy_prior: prior_lib.MixturePrior  # [N]
     previous: PreviousIteration
 
 
@@ -143,9 +143,9 @@ def _init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
 
     transition_dim = dX + dU + dX
     stack = lambda prior: jax.tree.map(lambda a: jnp.broadcast_to(a, (N,) + a.shape), prior)
-    dynamics_prior = stack(gmm.mixture_prior_init(config.dynamics_buffer, T - 1, transition_dim,
+    dynamics_prior = stack(prior_lib.init(config.dynamics_buffer, T - 1, transition_dim,
                                                   config.dynamics_clusters))
-    policy_prior = stack(gmm.mixture_prior_init(config.policy_buffer, T, dX + dU, config.policy_clusters))
+    policy_prior = stack(prior_lib.init(config.policy_buffer, T, dX + dU, config.policy_clusters))
 
     zero_dynamics = LinearGaussianDynamics(
         Fm=jnp.zeros((N, T, dX, dX + dU)), fv=jnp.zeros((N, T, dX)),
@@ -209,7 +209,7 @@ class PolicyLinearization:
     """The global policy linearised around the samples (3.4) and its prior's update."""
 
     controller: LinearGaussianController  # [N, T, ...] pi(u|x) ~ N(K~ x + k~, S~)
-    prior: gmm.MixturePrior  # [N]
+    prior: prior_lib.MixturePrior  # [N]
     prior_info: Optional[dict]  # EM report of the prior update, None when not updated
     fit_info: dict  # the linearisation fit's report
 
@@ -221,20 +221,21 @@ def _sample(problem: GPSProblem, config: GPSConfig, controllers: LinearGaussianC
     return rollout_controllers(problem.env, problem.conditions, controllers, noise)
 
 
-def _fit_dynamics(config: GPSConfig, dynamics_prior: gmm.MixturePrior, samples: Samples, key):
+def _fit_dynamics(config: GPSConfig, dynamics_prior: prior_lib.MixturePrior, samples: Samples, key):
     """GMM prior over (x_t, u_t, x_t+1) of current and buffered samples, then the per-step
     linear-Gaussian fit under its NIW prior (thesis 3.4).
     -> (prior, dynamics, prior EM info, fit info)."""
     points = jax.vmap(dynamics_fit.dynamics_points)(samples.X, samples.U)
     keys = jax.random.split(key, config.conditions)
     prior, prior_info = jax.vmap(
-        lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations,
-                                                      config.dynamics_min_points_per_cluster))(
+        lambda p, pts, v, k: prior_lib.update(p, pts, v, k, config.em_iterations,
+                                              config.dynamics_min_points_per_cluster))(
         dynamics_prior, points, samples.valid, keys)
+    step_priors = jax.vmap(prior_lib.step_priors, in_axes=(0, 0, 0, None))(
+        prior, points, samples.valid.astype(points.dtype), config.dynamics_prior_strength)
     dynamics, fit_info = jax.vmap(
-        lambda X, U, v, p: dynamics_fit.fit_dynamics(
-            X, U, v, p, config.dynamics_prior_strength, config.regularization))(
-        samples.X, samples.U, samples.valid, prior)
+        lambda X, U, v, niw: dynamics_fit.fit_dynamics(X, U, v, niw, config.regularization))(
+        samples.X, samples.U, samples.valid, step_priors)
     return prior, dynamics, prior_info, fit_info
 
 
@@ -249,16 +250,17 @@ def _linearize_policy(problem: GPSProblem, config: GPSConfig, policy_state, prio
     network = policy_network(config, problem.env)
     U_policy = network.mean(policy_state, samples.O)  # [N, M, T, dU]
     prior_info = None
+    points = dynamics_fit.policy_points(samples.X, U_policy)
     if key is not None:
-        points = jnp.concatenate([samples.X, U_policy], axis=-1)
         prior, prior_info = jax.vmap(
-            lambda p, pts, v, k: gmm.mixture_prior_update(p, pts, v, k, config.em_iterations,
-                                                          config.policy_min_points_per_cluster))(
+            lambda p, pts, v, k: prior_lib.update(p, pts, v, k, config.em_iterations,
+                                                  config.policy_min_points_per_cluster))(
             prior, points, samples.valid, jax.random.split(key, config.conditions))
+    step_priors = jax.vmap(prior_lib.step_priors, in_axes=(0, 0, 0, None))(
+        prior, points, samples.valid.astype(points.dtype), config.policy_prior_strength)
     K, k, residual_cov, fit_info = jax.vmap(
-        lambda X, Up, v, p: dynamics_fit.fit_policy_linearization(
-            X, Up, v, p, config.policy_prior_strength, config.regularization))(
-        samples.X, U_policy, samples.valid, prior)
+        lambda X, Up, v, niw: dynamics_fit.fit_policy_linearization(X, Up, v, niw, config.regularization))(
+        samples.X, U_policy, samples.valid, step_priors)
     # The linearisation's noise is the fit residual plus the policy's own covariance.
     controller = LinearGaussianController.from_cov(K, k, residual_cov + policy_state.cov)
     return PolicyLinearization(controller=controller, prior=prior, prior_info=prior_info, fit_info=fit_info)

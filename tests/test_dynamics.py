@@ -7,16 +7,27 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpsjax import dynamics as Dy
-from gpsjax import gmm as G
+from gpsjax import prior as P
 from gpsjax.types import NormalInverseWishart
 
 DX, DU, T = 3, 2, 6
 NULL_NIW = NormalInverseWishart(mu0=jnp.zeros(6), Phi=jnp.zeros((6, 6)), m=jnp.zeros(()), n0=jnp.zeros(()))
 
 _cond_fit = jax.jit(functools.partial(Dy.conditional_gaussian_fit, dim_in=4))
-_fit_dynamics = jax.jit(Dy.fit_dynamics)
-_fit_policy = jax.jit(Dy.fit_policy_linearization)
-_update = jax.jit(G.mixture_prior_update, static_argnames=("em_iterations",))
+_update = jax.jit(P.update, static_argnames=("em_iterations",))
+
+
+@jax.jit
+def _fit_dynamics(X, U, valid, prior, strength):
+    """What GPS does per condition: the prior's per-step NIW priors, then the fit."""
+    step_priors = P.step_priors(prior, Dy.dynamics_points(X, U), valid.astype(X.dtype), strength)
+    return Dy.fit_dynamics(X, U, valid, step_priors)
+
+
+@jax.jit
+def _fit_policy(X, U_policy, valid, prior, strength):
+    step_priors = P.step_priors(prior, Dy.policy_points(X, U_policy), valid.astype(X.dtype), strength)
+    return Dy.fit_policy_linearization(X, U_policy, valid, step_priors)
 
 
 def _system(rng, variation):
@@ -41,7 +52,7 @@ def _rollouts(rng, system, m):
 
 def _dynamics_prior(rng, system, trajectories=60, key=0):
     X, U = _rollouts(rng, system, trajectories)
-    prior = G.mixture_prior_init(trajectories, T - 1, 2 * DX + DU, 4)
+    prior = P.init(trajectories, T - 1, 2 * DX + DU, 4)
     prior, info = _update(
         prior, Dy.dynamics_points(X, U), np.ones(trajectories, bool), jax.random.PRNGKey(key),
         em_iterations=10, min_points_per_cluster=100.0,
@@ -181,7 +192,7 @@ def test_fit_dynamics_vmaps_over_conditions():
     valid = np.array([[True, True, True], [True, False, True]])
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *priors)
     X, U = np.stack([d[0] for d in data]), np.stack([d[1] for d in data])
-    batched, binfo = jax.jit(jax.vmap(Dy.fit_dynamics, in_axes=(0, 0, 0, 0, None)))(X, U, valid, stacked, 5.0)
+    batched, binfo = jax.jit(jax.vmap(_fit_dynamics, in_axes=(0, 0, 0, 0, None)))(X, U, valid, stacked, 5.0)
     for i in range(2):
         single, sinfo = _fit_dynamics(X[i], U[i], valid[i], priors[i], 5.0)
         for a, b in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(batched)):
@@ -198,7 +209,7 @@ def test_fit_policy_linearization_recovers_teacher():
     K_true, k_true = rng.normal(size=(T, DU, DX)), rng.normal(size=(T, DU))
     X = rng.normal(size=(10, T, DX)).astype(np.float32)
     U = (np.einsum("tux,mtx->mtu", K_true, X) + k_true).astype(np.float32)
-    empty = G.mixture_prior_init(8, T, DX + DU, 2)
+    empty = P.init(8, T, DX + DU, 2)
     K, k, cov, info = _fit_policy(X, U, np.ones(10, bool), empty, 1.0)
     assert not info["failed"]
     np.testing.assert_allclose(K, K_true, atol=1e-3)
