@@ -3,7 +3,9 @@
 One call rolls out N conditions x M samples of T control steps: ``vmap`` over conditions
 and over samples, ``lax.scan`` over time, ``env.step`` inside (for MJX, ``substeps``
 physics steps). Exploration noise is drawn up front so the compiled program is a pure
-function of (controller, noise).
+function of (controller, noise). This is the one rollout loop: GPS's sampling and
+evaluation, ``scripts/render.py`` (which keeps the simulator state through ``record``) and
+``scripts/bench_sim.py`` all run it.
 """
 
 from __future__ import annotations
@@ -39,20 +41,28 @@ def exploration_noise(key: jax.Array, shape: tuple, smooth: bool = False, sigma:
     return jnp.moveaxis(smoothed.reshape(shape[:-2] + (shape[-1], T)), -1, -2)
 
 
-def _rollout_one(env: Environment, condition: jax.Array, act: ActionFn, noise: jax.Array):
-    """One rollout. noise: [T, dU] -> X [T, dX], U [T, dU], O [T, dO]."""
+RecordFn = Callable[[Any], Any]  # sim_state -> pytree kept per step (e.g. qpos for video)
+
+
+def _rollout_one(env: Environment, condition: jax.Array, act: ActionFn, noise: jax.Array,
+                 record: RecordFn | None = None):
+    """One rollout. noise: [T, dU] -> X [T, dX], U [T, dU], O [T, dO] and, with ``record``,
+    its output on the initial state and after every control step, stacked to [T + 1, ...]."""
 
     def control_step(sim_state, inputs):
         t, eps = inputs
         x = env.state(env.params, sim_state)
         o = env.observe(env.params, sim_state)
         u = env.clip_action(act(t, x, o, eps))  # record what is applied, not what was asked
-        return env.step(env.params, sim_state, u), (x, u, o)
+        recorded = () if record is None else record(sim_state)
+        return env.step(env.params, sim_state, u), (x, u, o, recorded)
 
     T = noise.shape[0]
     initial = env.reset(env.params, condition)
-    _, (X, U, O) = jax.lax.scan(control_step, initial, (jnp.arange(T), noise))
-    return X, U, O
+    final, (X, U, O, recorded) = jax.lax.scan(control_step, initial, (jnp.arange(T), noise))
+    if record is not None:
+        recorded = jax.tree.map(lambda steps, last: jnp.concatenate([steps, last[None]]), recorded, record(final))
+    return X, U, O, recorded
 
 
 def _finite_or_zero(X, U, O) -> tuple:
@@ -64,22 +74,27 @@ def _finite_or_zero(X, U, O) -> tuple:
 
 
 def rollout(env: Environment, conditions: jax.Array, act: Callable[[int], ActionFn] | Any,
-            noise: jax.Array, act_args: Any = None) -> Samples:
+            noise: jax.Array, act_args: Any = None, record: RecordFn | None = None):
     """Rolls out every condition x sample.
 
     conditions: [N, dC] condition parameters for ``env.reset``; noise: [N, M, T, dU];
     act(args_n, t, x, o, eps) -> u with ``act_args`` a pytree with leading axis N (for
     example the per-condition controllers), or None for an action rule shared by all.
-    Returns Samples with X [N, M, T, dX], U [N, M, T, dU], O [N, M, T, dO], valid [N, M].
+    Returns Samples with X [N, M, T, dX], U [N, M, T, dU], O [N, M, T, dO], valid [N, M];
+    a rollout with any non-finite value is invalid and zeroed. With ``record``
+    (sim_state -> pytree) returns (Samples, recorded): record's output on the initial
+    state and after each of the T steps, leaves [N, M, T + 1, ...], left as simulated
+    (a viewer may want to see a rollout diverge).
     """
 
     def per_condition(condition, args_n, noise_n):
         bound = lambda t, x, o, eps: act(args_n, t, x, o, eps)
-        return jax.vmap(lambda eps: _rollout_one(env, condition, bound, eps))(noise_n)
+        return jax.vmap(lambda eps: _rollout_one(env, condition, bound, eps, record))(noise_n)
 
     args_axis = None if act_args is None else 0
-    X, U, O = jax.vmap(per_condition, in_axes=(0, args_axis, 0))(conditions, act_args, noise)
-    return _finite_or_zero(X, U, O)
+    X, U, O, recorded = jax.vmap(per_condition, in_axes=(0, args_axis, 0))(conditions, act_args, noise)
+    samples = _finite_or_zero(X, U, O)
+    return samples if record is None else (samples, recorded)
 
 
 def linear_gaussian_action(controller: LinearGaussianController, t, x, o, eps):
@@ -95,11 +110,12 @@ def rollout_controllers(env: Environment, conditions: jax.Array, controllers: Li
 
 
 def rollout_policy(env: Environment, conditions: jax.Array, policy_mean: Callable[[jax.Array], jax.Array],
-                   noise: jax.Array, policy_chol: jax.Array | None = None) -> Samples:
+                   noise: jax.Array, policy_chol: jax.Array | None = None, record: RecordFn | None = None):
     """Samples of a global policy u = mean(o) + chol eps, for all conditions [N, dC].
 
     policy_mean: o [dO] -> u [dU] (a closure over the policy parameters);
-    policy_chol: [dU, dU] or None for the mean action (noise is then ignored).
+    policy_chol: [dU, dU] or None for the mean action (noise is then ignored);
+    record: as in ``rollout``.
     """
 
     def act(_, t, x, o, eps):
@@ -107,4 +123,4 @@ def rollout_policy(env: Environment, conditions: jax.Array, policy_mean: Callabl
         u = policy_mean(o)
         return u if policy_chol is None else u + policy_chol @ eps
 
-    return rollout(env, conditions, act, noise, None)
+    return rollout(env, conditions, act, noise, None, record)

@@ -34,6 +34,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from gpsjax import sim  # noqa: E402
+from gpsjax.rollout import rollout  # noqa: E402
 from scripts.cli import OneLineParser, positive_int  # noqa: E402
 
 # Starting hand poses (actuator order), near the thesis's initial means; the PD gains of
@@ -85,28 +86,24 @@ def make_env(mj_model, mjx_model, substeps, solver_loop="auto", unroll_substeps=
                                 solver_loop=solver_loop, unroll_substeps=unroll_substeps)
 
 
-def mjx_rollout_fn(env, T):
-    def one(params, cond, K, k, noise):
-        s0 = env.reset(params, cond)
+def mjx_rollout_fn(env):
+    """The rollout GPS samples with (``gpsjax.rollout.rollout``: B conditions x 1 sample)
+    under the benchmark's law u_t = K_t x_t + k_t + noise_t, one K, k for the batch.
+    (params, conds [B, dC], K [T, dU, dX], k [T, dU], noise [B, T, dU]) -> X, U, O, valid."""
 
-        def body(s, inp):
-            t, n = inp
-            x = env.state(params, s)
-            o = env.observe(params, s)
-            u = env.clip_action(K[t] @ x + k[t] + n)
-            return env.step(params, s, u), (x, u, o)
+    def batch(params, conds, K, k, noise):
+        act = lambda _, t, x, o, eps: K[t] @ x + k[t] + eps
+        samples = rollout(env.replace(params=params), conds, act, noise[:, None])
+        return samples.X[:, 0], samples.U[:, 0], samples.O[:, 0], samples.valid[:, 0]
 
-        _, (X, U, O) = jax.lax.scan(body, s0, (jnp.arange(T), noise))
-        return X, U, O
-
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, None, None, 0)))
+    return jax.jit(batch)
 
 
 def compile_mjx(mj_model, mjx_model, conds_b, K, k, noise, substeps, compiler_options=None,
                 solver_loop="auto", unroll_substeps=1):
     """(compiled rollout, its arguments, compile seconds), warmed up by one call."""
     env = make_env(mj_model, mjx_model, substeps, solver_loop, unroll_substeps)
-    fn = mjx_rollout_fn(env, K.shape[0])
+    fn = mjx_rollout_fn(env)
     args = (mjx_model, jnp.asarray(conds_b, jnp.float32), jnp.asarray(K, jnp.float32),
             jnp.asarray(k, jnp.float32), jnp.asarray(noise, jnp.float32))
     t0 = time.perf_counter()
@@ -123,9 +120,9 @@ def bench_mjx(mj_model, mjx_model, conds_b, K, k, noise, substeps, reps, compile
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        X, U, O = jax.block_until_ready(compiled(*args))
+        X, U, O, valid = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
-    finite = bool(np.isfinite(np.asarray(X)).all() and np.isfinite(np.asarray(O)).all())
+    finite = bool(np.asarray(valid).all())
     return min(times), compile_s, finite, np.asarray(X)
 
 

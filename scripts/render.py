@@ -307,34 +307,29 @@ def write_video(path: str, frames, fps: float, overwrite: bool = False) -> int:
 
 # --------------------------------------------------------------------------- rollout
 def record_policy(env, network, policy, conditions, T: int):
-    """Mean-action rollouts of the global policy on conditions [K, dC], as gpsjax.rollout
-    does them, keeping the simulator state: a dict of arrays with leading axes [K, T + 1]
-    (qpos, mocap_pos, mocap_quat, time: the initial state, then after each action) and
-    [K, T] (X, U: state and applied action before each step, for the task's metrics)."""
+    """Mean-action rollouts of the global policy on conditions [K, dC] (``gpsjax.rollout``,
+    the loop GPS evaluates with), keeping the simulator state: a dict of arrays with
+    leading axes [K, T + 1] (qpos, mocap_pos, mocap_quat, time: the initial state, then
+    after each action), [K, T] (X, U: state and applied action before each step, for the
+    task's metrics; zero where the rollout went non-finite) and [K] (valid)."""
     import jax
     import jax.numpy as jnp
+
+    from gpsjax.rollout import rollout_policy
 
     def snapshot(sim_state):
         data = sim_state.data
         return {"qpos": data.qpos, "mocap_pos": data.mocap_pos, "mocap_quat": data.mocap_quat,
                 "time": data.time}
 
-    def one(env, policy, condition):
-        def control_step(sim_state, _):
-            x = env.state(env.params, sim_state)
-            o = env.observe(env.params, sim_state)
-            u = env.clip_action(network.mean(policy, o))
-            nxt = env.step(env.params, sim_state, u)
-            return nxt, (snapshot(nxt), x, u)
+    def recorder(env, policy, conditions):
+        noise = jnp.zeros((conditions.shape[0], 1, T, env.dU))
+        samples, states = rollout_policy(env, conditions, lambda o: network.mean(policy, o), noise, record=snapshot)
+        first_sample = lambda a: a[:, 0]
+        return {**jax.tree.map(first_sample, states), "X": samples.X[:, 0], "U": samples.U[:, 0],
+                "valid": samples.valid[:, 0]}
 
-        initial = env.reset(env.params, condition)
-        _, (states, X, U) = jax.lax.scan(control_step, initial, None, length=T)
-        first = snapshot(initial)
-        states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, states)
-        return {**states, "X": X, "U": U}
-
-    recorder = jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
-    return jax.device_get(recorder(env, policy, jnp.asarray(conditions)))
+    return jax.device_get(jax.jit(recorder)(env, policy, jnp.asarray(conditions)))
 
 
 def _hold_non_finite(qpos, mocap_pos, mocap_quat):
@@ -462,7 +457,8 @@ def main(argv=None) -> int:
     fps = args.fps or min(real_fps, MAX_DEFAULT_FPS)
     metrics = run.task.metrics(np.asarray(recorded["X"]), np.asarray(recorded["U"]))
     for k in range(args.conditions):
-        numbers = " ".join(f"{name}={float(values[k]):.4g}" for name, values in metrics.items())
+        numbers = (" ".join(f"{name}={float(values[k]):.4g}" for name, values in metrics.items())
+                   if recorded["valid"][k] else "no metrics: the rollout went non-finite")
         note = f" (non-finite from step {diverged[k]}: last finite frame held)" if diverged[k] is not None else ""
         print(f"clip {k + 1}: {numbers}{note}", flush=True)
 

@@ -107,3 +107,24 @@ def test_lqr_optimum_reference_is_a_minimum():
     rng = np.random.default_rng(0)
     for _ in range(5):
         assert simulate(K, k + 0.05 * rng.normal(size=k.shape)) > best
+
+
+def test_record_hook_keeps_every_state_and_the_last():
+    # record(sim_state) sees the state before each of the T actions and the one after the
+    # last: [T + 1], the first T equal to X, the last one the numpy step of the last action.
+    # A diverged rollout's record is left as simulated, while its Samples are zeroed.
+    env = point_mass(force_limit=1.5)
+    conditions = jnp.array([[0.0, 0.0], [1.0, -1.0], [jnp.nan, 0.0]])
+    controllers = _controllers(jax.random.PRNGKey(3))
+    noise = exploration_noise(jax.random.PRNGKey(4), (N, M, T, 2))
+    from gpsjax.rollout import linear_gaussian_action, rollout
+    samples, recorded = jax.jit(
+        lambda c, k, e: rollout(env, c, linear_gaussian_action, e, k, record=lambda s: {"x": env.state(env.params, s)})
+    )(conditions, controllers, noise)
+    assert recorded["x"].shape == (N, M, T + 1, 4)
+    np.testing.assert_array_equal(recorded["x"][:2, :, :T], samples.X[:2])
+    A, B = point_mass_matrices()
+    last = np.einsum("ij,nmj->nmi", A, np.asarray(samples.X[:2, :, -1])) + np.einsum(
+        "ij,nmj->nmi", B, np.asarray(samples.U[:2, :, -1]))
+    np.testing.assert_allclose(recorded["x"][:2, :, T], last, rtol=1e-4, atol=1e-4)
+    assert samples.valid.tolist()[2] == [False] * M and bool(jnp.isnan(recorded["x"][2]).any())
