@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 from flax import struct
 
 SimState = Any  # any pytree: an mjx.Data with cached sensor readings, or a plain array
@@ -28,6 +29,9 @@ class Environment:
     state(params, sim_state) -> x [dX]: the full state the local controllers see.
     observe(params, sim_state) -> o [dO]: what the global policy sees.
     clip_action(u) -> u [dU]: the actuator limits; the rollout records the clipped action.
+
+    ``Environment.create`` works dX and dO out from the functions; ``gpsjax.sim.
+    make_environment`` builds one for an MJCF.
     """
 
     params: Any
@@ -39,3 +43,42 @@ class Environment:
     dX: int = struct.field(pytree_node=False)
     dU: int = struct.field(pytree_node=False)
     dO: int = struct.field(pytree_node=False)
+
+    @classmethod
+    def create(cls, params: Any, reset, step, state, observe=None, clip_action=None, *, dU: int,
+               condition: Any) -> "Environment":
+        """An Environment whose dX and dO are read off its functions, not declared.
+
+        condition: an example condition [dC] (an array, or a ``jax.ShapeDtypeStruct``):
+        reset, state, observe and one step are traced on it with ``jax.eval_shape``
+        (nothing is compiled or run). observe defaults to state (the policy sees the full
+        state), clip_action to no limit. Raises a one-line ValueError when a function fails
+        to trace or gives other than a 1-D float vector, or a step changes dX.
+        """
+        observe = observe or state
+        clip_action = clip_action or (lambda u: u)
+        if not isinstance(dU, int) or isinstance(dU, bool) or dU < 1:
+            raise ValueError(f"Environment.create: dU must be a positive int, got {dU!r}")
+
+        def shapes(params, condition):
+            sim_state = reset(params, condition)
+            x, o = state(params, sim_state), observe(params, sim_state)
+            u = clip_action(jnp.zeros((dU,), x.dtype))
+            return x, o, u, state(params, step(params, sim_state, u))
+
+        try:
+            x, o, u, stepped = jax.eval_shape(shapes, params, condition)
+        except Exception as error:  # a user's function failed to trace: say which call
+            first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            raise ValueError(f"Environment.create: reset/step/state/observe failed on the example condition: "
+                             f"{type(error).__name__}: {first}") from None
+        for name, value in (("state", x), ("observation", o), ("clipped action", u)):
+            if value.ndim != 1 or not jnp.issubdtype(value.dtype, jnp.floating):
+                raise ValueError(f"Environment.create: the {name} must be a 1-D float vector, got "
+                                 f"{value.dtype} {tuple(value.shape)}")
+        if stepped.shape != x.shape or u.shape != (dU,):
+            raise ValueError(f"Environment.create: a step changes the state from {tuple(x.shape)} to "
+                             f"{tuple(stepped.shape)}" if stepped.shape != x.shape else
+                             f"Environment.create: clip_action turns [{dU}] into {tuple(u.shape)}")
+        return cls(params=params, reset=reset, step=step, state=state, observe=observe, clip_action=clip_action,
+                   dX=int(x.shape[0]), dU=dU, dO=int(o.shape[0]))

@@ -38,9 +38,9 @@ def make_env(force_limit: float = 100.0) -> Environment:
         # Nonlinear but invertible: the policy must undo the squashing to act linearly in x.
         return jnp.concatenate([jnp.tanh(2.0 * x[:2]), x[:2] ** 3, x[2:]])
 
-    return Environment(params={"A": A, "B": B}, reset=reset, step=step, state=lambda params, x: x,
-                       observe=observe, clip_action=lambda u: jnp.clip(u, -force_limit, force_limit),
-                       dX=4, dU=2, dO=6)
+    return Environment.create({"A": A, "B": B}, reset, step, state=lambda params, x: x, observe=observe,
+                              clip_action=lambda u: jnp.clip(u, -force_limit, force_limit), dU=2,
+                              condition=jnp.zeros(2))
 
 
 def cost(x, u):
