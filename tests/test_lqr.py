@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
+import builders
 from gpsjax import lqr
 from gpsjax.trajopt import augmented_cost
 from gpsjax.types import (
@@ -25,53 +26,20 @@ forward = jax.jit(lqr.forward_pass)
 kl_per_step = jax.jit(lqr.trajectory_kl)
 
 
-def _f32(a):
-    """Rounds to float32 and back, so numpy references use exactly JAX's values."""
-    return np.asarray(a, np.float32).astype(np.float64)
-
-
-def _spd(rng, n, scale=1.0, floor=0.3):
-    m = rng.normal(size=(n, n))
-    return _f32(scale * (m @ m.T / n + floor * np.eye(n)))
-
-
 def make_dynamics(rng, noise=0.02):
-    A = np.eye(DX) + 0.15 * rng.normal(size=(DX, DX))
-    B = 0.5 * rng.normal(size=(DX, DU))
-    Fm = _f32(np.stack([np.concatenate([A, B], 1) + 0.02 * rng.normal(size=(DX, DXU)) for _ in range(T)]))
-    fv = _f32(0.1 * rng.normal(size=(T, DX)))
-    cov = np.stack([_spd(rng, DX, noise) for _ in range(T)])
-    x0_mean = _f32(rng.normal(size=DX))
-    x0_cov = _spd(rng, DX, 0.05)
-    return dict(Fm=Fm, fv=fv, cov=cov, x0_mean=x0_mean, x0_cov=x0_cov)
+    return builders.random_dynamics(rng, T, DX, DU, noise)
 
 
 def make_cost(rng):
-    Cm = np.stack([_spd(rng, DXU) for _ in range(T)])
-    cv = _f32(rng.normal(size=(T, DXU)))
-    cc = _f32(rng.normal(size=T))
-    return dict(Cm=Cm, cv=cv, cc=cc)
+    return builders.random_cost(rng, T, DXU)
 
 
 def make_controller(rng, gain=0.3, cov_scale=0.2):
-    K = _f32(gain * rng.normal(size=(T, DU, DX)))
-    k = _f32(0.3 * rng.normal(size=(T, DU)))
-    cov = np.stack([_spd(rng, DU, cov_scale) for _ in range(T)])
-    return dict(K=K, k=k, cov=cov)
+    return builders.random_controller(rng, T, DX, DU, gain, cov_scale)
 
 
-def jdyn(d):
-    return LinearGaussianDynamics(**{n: jnp.asarray(v, jnp.float32) for n, v in d.items()})
-
-
-def jcost(c):
-    return QuadraticCost(**{n: jnp.asarray(v, jnp.float32) for n, v in c.items()})
-
-
-def jctrl(c):
-    return LinearGaussianController.from_cov(
-        *(jnp.asarray(c[n], jnp.float32) for n in ("K", "k", "cov"))
-    )
+jdyn, jcost, jctrl = builders.jax_dynamics, builders.jax_cost, builders.jax_controller
+_f32, _spd = builders.f32, builders.spd
 
 
 def np_riccati(Cm, cv, Fm, fv):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
+import builders
 from gpsjax import lqr, trajopt
 from gpsjax.types import (
     LinearGaussianController,
@@ -21,29 +22,11 @@ T, DX, DU = 10, 3, 2
 DXU = DX + DU
 
 
-def _spd(rng, n, scale=1.0, floor=0.3):
-    m = rng.normal(size=(n, n))
-    return scale * (m @ m.T / n + floor * np.eye(n))
-
-
 def make_problem(seed, cost_drive=3.0):
     """Random stable-ish dynamics, a PD cost pulling away from 0, and a zero anchor."""
     rng = np.random.default_rng(seed)
-    A = np.eye(DX) + 0.15 * rng.normal(size=(DX, DX))
-    B = 0.5 * rng.normal(size=(DX, DU))
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    dyn = LinearGaussianDynamics(
-        Fm=f32(np.stack([np.concatenate([A, B], 1)] * T)),
-        fv=f32(0.1 * rng.normal(size=(T, DX))),
-        cov=f32(np.stack([_spd(rng, DX, 0.02) for _ in range(T)])),
-        x0_mean=f32(rng.normal(size=DX)),
-        x0_cov=f32(_spd(rng, DX, 0.05)),
-    )
-    cost = QuadraticCost(
-        Cm=f32(np.stack([_spd(rng, DXU) for _ in range(T)])),
-        cv=f32(cost_drive * rng.normal(size=(T, DXU))),
-        cc=f32(np.zeros(T)),
-    )
+    dyn = builders.jax_dynamics(builders.random_dynamics(rng, T, DX, DU, jitter=0.0))
+    cost = builders.jax_cost(builders.random_cost(rng, T, DXU, drive=cost_drive, constant=False))
     anchor = LinearGaussianController.from_cov(
         jnp.zeros((T, DU, DX)), jnp.zeros((T, DU)), jnp.tile(0.1 * jnp.eye(DU), (T, 1, 1))
     )
@@ -51,11 +34,7 @@ def make_problem(seed, cost_drive=3.0):
 
 
 def random_controller(rng):
-    return LinearGaussianController.from_cov(
-        jnp.asarray(0.3 * rng.normal(size=(T, DU, DX)), jnp.float32),
-        jnp.asarray(0.3 * rng.normal(size=(T, DU)), jnp.float32),
-        jnp.asarray(np.stack([_spd(rng, DU, 0.2) for _ in range(T)]), jnp.float32),
-    )
+    return builders.jax_controller(builders.random_controller(rng, T, DX, DU))
 
 
 @jax.jit
