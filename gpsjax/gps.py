@@ -19,6 +19,7 @@ from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from gpsjax import dynamics as dynamics_fit
@@ -172,12 +173,27 @@ def _init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
 
 
 def place_state(state: GPSState) -> GPSState:
-    """Commits every array of the state to the default device.
+    """Commits every array of the state to a device, keeping the placement it has.
 
-    jit outputs are committed arrays; a freshly built or restored state is not. jit keys
-    its cache on that difference, so without this the second iteration would compile the
-    whole program again."""
-    return jax.device_put(state, jax.devices()[0])
+    jit keys its cache on whether an argument is committed to a device; a freshly built
+    or restored state mixes committed and uncommitted arrays, and without this the second
+    iteration would compile the whole program again. Arrays already committed (those of a
+    state ``gpsjax.sharding.shard_state`` spread over several devices, say) stay where
+    they are; the others go where those are (replicated over their devices), or to the
+    default device when none is committed."""
+    arrays = [leaf for leaf in jax.tree.leaves(state) if isinstance(leaf, jax.Array)]
+    device_sets = {frozenset(leaf.sharding.device_set) for leaf in arrays if leaf.committed}
+    if len(device_sets) > 1:
+        raise ValueError(f"the GPS state's arrays are committed to {len(device_sets)} different sets of devices; "
+                         "place them on one (gpsjax.sharding.shard_state)")
+    devices = sorted(device_sets.pop(), key=lambda d: d.id) if device_sets else [jax.devices()[0]]
+    if len(devices) == 1:
+        target = jax.sharding.SingleDeviceSharding(devices[0])
+    else:
+        mesh = jax.sharding.Mesh(np.array(devices), ("devices",))
+        target = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    keep = lambda leaf: isinstance(leaf, jax.Array) and leaf.committed
+    return jax.tree.map(lambda leaf: leaf if keep(leaf) else jax.device_put(leaf, target), state)
 
 
 # --- phases ------------------------------------------------------------------------

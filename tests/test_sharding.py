@@ -38,6 +38,14 @@ SCRIPT = textwrap.dedent("""
             s, metrics = gps_iteration(p, s, jax.random.PRNGKey(i))
         runs[name] = (s, metrics)
     devices = len(runs["sharded"][0].controllers.K.sharding.device_set)
+    # place_state (run on every fresh or restored state) keeps a sharded state's placement,
+    # and puts an uncommitted leaf beside it, on the same devices.
+    from gpsjax.gps import place_state
+    sharded = sharding.shard_state(state, mesh)
+    placed = place_state(sharded.replace(iteration=np.int32(3)))
+    kept = placed.controllers.K.sharding == sharded.controllers.K.sharding
+    beside = placed.iteration.sharding.device_set == sharded.controllers.K.sharding.device_set
+    assert kept and beside, (placed.controllers.K.sharding, placed.iteration.sharding)
     a, b = jax.device_get(runs["single"]), jax.device_get(runs["sharded"])
     diff = max(float(np.max(np.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
                if np.issubdtype(np.asarray(x).dtype, np.floating))
