@@ -81,10 +81,11 @@ def test_runs_take_a_task_object(tmp_path):
         experiment.load_run(run.directory, other)
 
 
-def test_wheel_ships_the_models(tmp_path):
+def test_wheel_ships_the_models_and_trains_finger(tmp_path):
     """A wheel built from the repo (pip, no build isolation, from a copy of the sources)
     holds the scenes, and gpsjax imported from it outside the source tree loads every
-    scene (gpsjax.sim reads them with importlib.resources)."""
+    scene (gpsjax.sim reads them with importlib.resources) and runs a GPS iteration of
+    the finger task (tiny: T = 4, one condition, two samples)."""
     import shutil
     import zipfile
 
@@ -113,12 +114,22 @@ def test_wheel_ships_the_models(tmp_path):
             "assert sim.MODELS_DIR.is_relative_to(site), sim.MODELS_DIR\n"
             "for name in sim.SCENES:\n"
             "    mj_model, _ = sim.load_model(sim.scene_path(name))\n"
-            "    print(name, mj_model.nq)\n")
+            "    print(name, mj_model.nq)\n"
+            "import jax, numpy as np, tasks\n"
+            "from gpsjax import experiment, gps_iteration\n"
+            "assert pathlib.Path(tasks.__file__).is_relative_to(site), tasks.__file__\n"
+            "small = dict(T=4, conditions=1, samples=2, policy_steps=2, policy_batch=4, dynamics_buffer=4,\n"
+            "             policy_buffer=4, dynamics_clusters=2, policy_clusters=2, em_iterations=1)\n"
+            "run = experiment.build_run(str(site / 'run'), tasks.get('finger'), 0, small, test_conditions=1)\n"
+            "state, metrics = gps_iteration(run.problem, run.state, jax.random.PRNGKey(0))\n"
+            "cost = np.asarray(metrics['sample_cost'])\n"
+            "assert cost.shape == (1,) and np.isfinite(cost).all() and int(state.iteration) == 1, metrics\n"
+            "print('trained', float(cost[0]))\n")
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(site)}
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300,
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=900,
                          env=env)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert [line.split()[0] for line in out.stdout.split("\n") if line] == list(sim.SCENES)
+    assert [line.split()[0] for line in out.stdout.split("\n") if line] == [*sim.SCENES, "trained"]
 
 
 def test_public_api():
