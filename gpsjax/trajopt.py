@@ -219,102 +219,138 @@ def dual_search_eta(
     log_target = jnp.log(jnp.maximum(kl_target, jnp.finfo(dtype).tiny))
     log_eta0 = jnp.clip(jnp.log(jnp.asarray(eta_init, dtype)), log_min, log_max)
     log_eta0 = jnp.where(jnp.isfinite(log_eta0), log_eta0, 0.0)
-    # Endpoints snap to the bounds within this margin, so "at eta_min" is testable.
-    snap = jnp.asarray(1e-4, dtype)
-
     entropy_bonus = jnp.asarray(entropy_bonus, dtype)
     solve = lambda le: _solve_at_eta(le, cost, dynamics, anchor, nu, policy, lagrange, entropy_bonus)
-    ctrl_shape = jax.eval_shape(solve, log_eta0)[0]
-    empty_ctrl = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), ctrl_shape)
-    false = jnp.asarray(False)
     zero = jnp.asarray(0.0, dtype)
+    empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(solve, log_eta0)[0])
+    nothing = _Evaluation(empty, log_eta0, zero, jnp.asarray(False))
+    false = jnp.asarray(False)
 
-    init = dict(
-        it=jnp.asarray(0, jnp.int32),
-        repairs=jnp.asarray(0, jnp.int32),
-        log_eta=log_eta0,
-        lo=log_min, hi=log_max, has_lo=false, has_hi=false,
-        f_lo=zero, f_lo_known=false, f_hi=zero,
-        done=false, converged=false, inactive=false, saturated=false,
-        last=(empty_ctrl, log_eta0, zero, false),
-        feasible=(empty_ctrl, log_eta0, zero, false),
-        has_feasible=false,
-    )
-
-    def cond_fn(s):
-        return ~s["done"]
-
-    def body_fn(s):
-        log_eta = s["log_eta"]
-        controller, kl, non_pd = solve(log_eta)
+    def body(carry: _SearchCarry) -> _SearchCarry:
+        controller, kl, non_pd = solve(carry.log_eta)
+        evaluated = _Evaluation(controller, carry.log_eta, jnp.where(jnp.isfinite(kl) & ~non_pd, kl, zero), non_pd)
         kl_ok = jnp.isfinite(kl) & ~non_pd
-        kl_safe = jnp.where(kl_ok, kl, zero)
-        too_big = ~kl_ok | (kl_safe > kl_target)
-        f = jnp.log(jnp.maximum(kl_safe, jnp.finfo(dtype).tiny)) - log_target
-        within = kl_ok & (jnp.abs(kl_safe - kl_target) <= tolerance * kl_target)
-        at_min = log_eta <= log_min + snap
-        at_max = log_eta >= log_max - snap
-        inactive = ~within & ~too_big & at_min
-        saturated = ~within & too_big & at_max
-
-        lo = jnp.where(too_big, log_eta, s["lo"])
-        has_lo = s["has_lo"] | too_big
-        f_lo = jnp.where(too_big, f, s["f_lo"])
-        f_lo_known = jnp.where(too_big, kl_ok, s["f_lo_known"])
-        hi = jnp.where(too_big, s["hi"], log_eta)
-        has_hi = s["has_hi"] | ~too_big
-        f_hi = jnp.where(too_big, s["f_hi"], f)
-
-        # Next point: factor-10 steps until bracketed, then safeguarded interpolation.
-        width = hi - lo
-        up = jnp.minimum(lo + _LOG10, log_max)
-        up = jnp.where(log_max - up <= snap, log_max, up)
-        down = jnp.maximum(hi - _LOG10, log_min)
-        down = jnp.where(down - log_min <= snap, log_min, down)
-        denom = f_lo - f_hi
-        frac = jnp.where(denom > 0, f_lo / jnp.where(denom > 0, denom, 1.0), 0.5)
-        frac = jnp.where(f_lo_known, jnp.clip(frac, 0.1, 0.9), 0.5)
-        inside = lo + frac * width
-        nxt = jnp.where(has_lo & has_hi, inside, jnp.where(has_lo, up, down))
-        nxt = jnp.clip(nxt, log_min, log_max)
-
-        it = s["it"] + 1
-        collapsed = has_lo & has_hi & (width <= snap)
-        done = within | inactive | saturated | collapsed | (it >= max_iterations)
-        evaluated = (controller, log_eta, kl_safe, non_pd)
-        return dict(
+        too_big = ~kl_ok | (evaluated.kl > kl_target)  # eta too small: raise it
+        f = jnp.log(jnp.maximum(evaluated.kl, jnp.finfo(dtype).tiny)) - log_target
+        within = kl_ok & (jnp.abs(evaluated.kl - kl_target) <= tolerance * kl_target)
+        inactive = ~within & ~too_big & (carry.log_eta <= log_min + _SNAP)
+        saturated = ~within & too_big & (carry.log_eta >= log_max - _SNAP)
+        bracket = _narrow(carry.bracket, carry.log_eta, f, too_big, kl_ok)
+        it = carry.it + 1
+        collapsed = bracket.has_lo & bracket.has_hi & (bracket.hi - bracket.lo <= _SNAP)
+        return _SearchCarry(
             it=it,
-            repairs=s["repairs"] + non_pd.astype(jnp.int32),
-            log_eta=nxt,
-            lo=lo, hi=hi, has_lo=has_lo, has_hi=has_hi,
-            f_lo=f_lo, f_lo_known=f_lo_known, f_hi=f_hi,
-            done=done, converged=within, inactive=inactive, saturated=saturated,
+            repairs=carry.repairs + non_pd.astype(jnp.int32),
+            log_eta=_next_log_eta(bracket, log_min, log_max),
+            bracket=bracket,
+            done=within | inactive | saturated | collapsed | (it >= max_iterations),
+            converged=within, inactive=inactive, saturated=saturated,
             last=evaluated,
-            feasible=_tree_where(~too_big, evaluated, s["feasible"]),
-            has_feasible=s["has_feasible"] | ~too_big,
+            feasible=_tree_where(~too_big, evaluated, carry.feasible),
+            has_feasible=carry.has_feasible | ~too_big,
         )
 
-    s = jax.lax.while_loop(cond_fn, body_fn, init)
+    start = _SearchCarry(
+        it=jnp.asarray(0, jnp.int32), repairs=jnp.asarray(0, jnp.int32), log_eta=log_eta0,
+        bracket=_Bracket(lo=log_min, hi=log_max, has_lo=false, has_hi=false, f_lo=zero, f_lo_known=false, f_hi=zero),
+        done=false, converged=false, inactive=false, saturated=false,
+        last=nothing, feasible=nothing, has_feasible=false,
+    )
+    end = jax.lax.while_loop(lambda carry: ~carry.done, body, start)
 
-    settled = s["converged"] | s["inactive"] | s["saturated"]
-    use_feasible = ~settled & s["has_feasible"]
-    controller, log_eta, kl, non_pd = _tree_where(use_feasible, s["feasible"], s["last"])
-    finite = jnp.isfinite(kl) & jnp.isfinite(log_eta)
-    for leaf in jax.tree.leaves(controller):
+    # Unconverged: the smallest eta known to satisfy the constraint, when there is one.
+    settled = end.converged | end.inactive | end.saturated
+    chosen = _tree_where(~settled & end.has_feasible, end.feasible, end.last)
+    finite = jnp.isfinite(chosen.kl) & jnp.isfinite(chosen.log_eta)
+    for leaf in jax.tree.leaves(chosen.controller):
         finite = finite & jnp.all(jnp.isfinite(leaf))
-    controller = _tree_where(finite, controller, anchor)
-    eta = jnp.where(finite, jnp.exp(log_eta), jnp.asarray(eta_max, dtype))
-    kl = jnp.where(finite, kl, zero)
+    controller = _tree_where(finite, chosen.controller, anchor)
+    eta = jnp.where(finite, jnp.exp(chosen.log_eta), jnp.asarray(eta_max, dtype))
+    kl = jnp.where(finite, chosen.kl, zero)
     info = SearchInfo(
-        iterations=s["it"],
-        repairs=s["repairs"],
-        converged=s["converged"],
-        inactive=s["inactive"],
-        saturated=s["saturated"],
-        non_pd=non_pd & finite,
+        iterations=end.it,
+        repairs=end.repairs,
+        converged=end.converged,
+        inactive=end.inactive,
+        saturated=end.saturated,
+        non_pd=chosen.non_pd & finite,
         fallback=~finite,
     )
     return controller, eta, kl, info
+
+
+# Endpoints snap to the bounds within this margin (in log eta), so "at eta_min" is testable.
+_SNAP = 1e-4
+
+
+@struct.dataclass
+class _Evaluation:
+    """One backward pass of the search: its controller, log(eta), KL (0 where not finite)
+    and whether Q_uu needed repair."""
+
+    controller: LinearGaussianController
+    log_eta: jax.Array
+    kl: jax.Array
+    non_pd: jax.Array
+
+
+@struct.dataclass
+class _Bracket:
+    """[lo, hi] in log(eta): lo has KL above target (or a non-PD pass), hi at or below.
+    f_* = log(KL / target) at each end; f_lo_known is False where lo's pass was non-PD."""
+
+    lo: jax.Array
+    hi: jax.Array
+    has_lo: jax.Array
+    has_hi: jax.Array
+    f_lo: jax.Array
+    f_lo_known: jax.Array
+    f_hi: jax.Array
+
+
+@struct.dataclass
+class _SearchCarry:
+    it: jax.Array
+    repairs: jax.Array
+    log_eta: jax.Array  # the next point to evaluate
+    bracket: _Bracket
+    done: jax.Array
+    converged: jax.Array
+    inactive: jax.Array
+    saturated: jax.Array
+    last: _Evaluation
+    feasible: _Evaluation  # the last evaluation at or below the target
+    has_feasible: jax.Array
+
+
+def _narrow(bracket: _Bracket, log_eta, f, too_big, kl_ok) -> _Bracket:
+    """The bracket with log_eta as its new lo (KL too big) or hi."""
+    return _Bracket(
+        lo=jnp.where(too_big, log_eta, bracket.lo),
+        hi=jnp.where(too_big, bracket.hi, log_eta),
+        has_lo=bracket.has_lo | too_big,
+        has_hi=bracket.has_hi | ~too_big,
+        f_lo=jnp.where(too_big, f, bracket.f_lo),
+        f_lo_known=jnp.where(too_big, kl_ok, bracket.f_lo_known),
+        f_hi=jnp.where(too_big, bracket.f_hi, f),
+    )
+
+
+def _next_log_eta(bracket: _Bracket, log_min, log_max):
+    """Factor-10 steps (snapping to a bound when within reach) until both ends are known,
+    then log(KL / target) interpolated linearly in log(eta), kept in the inner 80% of the
+    bracket (bisection when lo's KL is unknown)."""
+    snap = jnp.asarray(_SNAP, log_min.dtype)
+    up = jnp.minimum(bracket.lo + _LOG10, log_max)
+    up = jnp.where(log_max - up <= snap, log_max, up)
+    down = jnp.maximum(bracket.hi - _LOG10, log_min)
+    down = jnp.where(down - log_min <= snap, log_min, down)
+    denom = bracket.f_lo - bracket.f_hi
+    frac = jnp.where(denom > 0, bracket.f_lo / jnp.where(denom > 0, denom, 1.0), 0.5)
+    frac = jnp.where(bracket.f_lo_known, jnp.clip(frac, 0.1, 0.9), 0.5)
+    inside = bracket.lo + frac * (bracket.hi - bracket.lo)
+    both = bracket.has_lo & bracket.has_hi
+    return jnp.clip(jnp.where(both, inside, jnp.where(bracket.has_lo, up, down)), log_min, log_max)
 
 
 def adapt_step_multiplier(
