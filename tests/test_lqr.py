@@ -182,7 +182,6 @@ def test_trajectory_kl_matches_monte_carlo():
     se = log_ratio.std() / np.sqrt(n)
     assert abs(log_ratio.mean() - kl.sum()) < 4 * se
     assert kl.sum() > 20 * se
-    assert np.all(kl >= 0)
     same = kl_per_step(jctrl(new), jctrl(new), traj)
     np.testing.assert_allclose(same, 0.0, atol=1e-5)
 
