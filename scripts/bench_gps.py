@@ -2,9 +2,21 @@
 """Time one GPS iteration (and the per-iteration evaluation) on a task.
 
     python scripts/bench_gps.py --task finger --conditions 4 --samples 30 [--json out.json]
+    python scripts/bench_gps.py --task finger --phases
 
 Compile time is reported separately; steady-state times are the mean of --repeat
-iterations after the first, each ended with block_until_ready."""
+iterations after the first, each ended with block_until_ready.
+
+--phases times each phase of one iteration as its own compiled program, fed with the
+previous phase's outputs (after one real iteration, so buffers and priors hold data):
+sampling, cost expansion, dynamics prior + fit, policy linearisation (with its prior
+update), step size, C-step, S-step, relinearisation + dual update, the evaluation
+rollout, then the host side of the training loop: metrics transfer, metrics line +
+checkpoint + best/ + plot (``experiment.record_iteration``) and, inside it, the
+checkpoint and the plot alone. Beside each time: its compile seconds and the sequential
+device work it contains (what bounds it from below however wide the device). Phases
+compiled apart lose the fusion across phase boundaries, so their sum is compared with
+the whole iteration's time."""
 
 from __future__ import annotations
 
@@ -27,8 +39,11 @@ def main(argv=None) -> int:
     parser.add_argument("--policy-steps", type=positive_int)
     parser.add_argument("--test-conditions", type=positive_int, default=100)
     parser.add_argument("--repeat", type=positive_int, default=3)
+    parser.add_argument("--phases", action="store_true", help="time each phase of the iteration apart")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
+    if args.phases:
+        return phases_main(args)
 
     import jax
     import jax.numpy as jnp
@@ -75,6 +90,152 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as handle:
             json.dump(rows, handle, indent=2)
+    return 0
+
+
+def _timed(fn, repeat: int, *args, **kwargs):
+    """(output, first call seconds incl. compile, mean seconds of ``repeat`` more calls)."""
+    import jax
+
+    began = time.perf_counter()
+    out = jax.block_until_ready(fn(*args, **kwargs))
+    first = time.perf_counter() - began
+    times = []
+    for _ in range(repeat):
+        began = time.perf_counter()
+        jax.block_until_ready(fn(*args, **kwargs))
+        times.append(time.perf_counter() - began)
+    return out, first, sum(times) / len(times)
+
+
+def time_phases(run, repeat: int, directory: str) -> list[dict]:
+    """Rows {phase, seconds, compile_seconds, sequential} for ``run`` (see the docstring)."""
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gpsjax import checkpoint, experiment, gps
+    from gpsjax.cost import quadratic_expansion, trajectory_costs
+
+    problem, config = run.problem, run.config
+    # Validation rows ride in the unseen-test batch, as in experiment.iterate.
+    tests = jnp.asarray(np.concatenate([run.test_conditions, run.validation_conditions]))
+    # One real iteration first: the priors' buffers, the previous iteration and the policy
+    # then hold what they hold in a run, so each phase does its real work.
+    began = time.perf_counter()
+    state, _ = jax.block_until_ready(gps.gps_iteration(problem, run.state, jax.random.PRNGKey(0)))
+    whole_first = time.perf_counter() - began
+    keys = jax.random.split(jax.random.PRNGKey(1), 4)
+    rows = []
+
+    def phase(name, fn, *args, sequential=""):
+        out, first, mean = _timed(jax.jit(fn), repeat, *args)
+        rows.append({"phase": name, "seconds": mean, "compile_seconds": max(first - mean, 0.0),
+                     "sequential": sequential})
+        return out
+
+    T, N, M = config.T, config.conditions, config.samples
+    samples = phase("sampling (N x M rollouts)", gps._sample, problem, config, state.controllers, keys[0],
+                    sequential=f"{T} control steps")
+    cost = phase("cost expansion", lambda p, smp: (
+        trajectory_costs(p.cost_fn, smp.X, smp.U).sum(-1),
+        jax.vmap(functools.partial(quadratic_expansion, p.cost_fn))(smp.X, smp.U, smp.valid)), problem, samples,
+        sequential="autodiff per step, vmapped")[1]
+    _, dynamics, _, _ = phase("dynamics prior (EM) + fit", gps._fit_dynamics, config, state.dynamics_prior, samples,
+                              keys[1], sequential=f"{config.em_iterations} EM iterations")
+    linearization = phase("policy linearisation + its prior", lambda *a: gps._linearize_policy(*a, key=keys[2]),
+                          problem, config, state.policy, state.policy_prior, samples,
+                          sequential=f"{config.em_iterations} EM iterations")
+    badmm = config.algorithm == "badmm"
+    anchor = state.controllers if badmm else linearization.controller
+    step_mult = phase("step size", gps._adapt_step_size, config, state.previous, state.controllers, anchor,
+                      dynamics, cost, state.step_mult, sequential=f"3 x {T}-step forward passes")
+    extra = dict(nu=state.nu, policy=linearization.controller, lagrange=state.lagrange) if badmm else {}
+    c_step = phase("C-step (dual search)", lambda *a: gps._c_step(*a, **extra), config, cost, dynamics, anchor,
+                   step_mult, state.eta)
+    passes = np.asarray(c_step.search.iterations)
+    rows[-1]["sequential"] = (f"{passes.max()} (mean {passes.mean():.1f}) backward + forward passes of "
+                              f"{T} steps")
+    nu = state.nu if badmm else jnp.ones_like(state.nu)
+    lagrange = state.lagrange if badmm else jnp.zeros_like(state.lagrange)
+    s_step = phase("S-step (policy training)", gps._s_step, problem, config, state.policy, c_step.controllers,
+                   samples, nu, lagrange, keys[3], sequential=f"{config.policy_steps} Adam steps")
+
+    def relinearise_and_dual(problem, config, policy, prior, samples, controllers, dynamics, nu, lagrange):
+        policy_controller = gps._linearize_policy(problem, config, policy, prior, samples).controller
+        policy_kl, gap = gps._policy_divergence(controllers, policy_controller, dynamics)
+        return gps._dual_update(config, policy_kl, gap, nu, lagrange)
+
+    phase("relinearisation + dual update", relinearise_and_dual, problem, config, s_step.policy,
+          linearization.prior, samples, c_step.controllers, dynamics, nu, lagrange,
+          sequential=f"one {T}-step forward pass")
+    evaluation = phase("evaluation (2N + P rollouts)", gps.evaluate, problem, state, tests,
+                       sequential=f"{T} control steps")
+    whole, _, mean = _timed(gps.gps_iteration, repeat, problem, state, jax.random.PRNGKey(2))
+    rows.append({"phase": "whole iteration (one program)", "seconds": mean,
+                 "compile_seconds": max(whole_first - mean, 0.0), "sequential": ""})
+
+    # The host side of the loop, as experiment.iterate does it.
+    metrics = whole[1]
+    began = time.perf_counter()
+    for _ in range(repeat):
+        row = {k: v for k, v in jax.device_get(metrics).items()}
+    rows.append({"phase": "metrics transfer", "seconds": (time.perf_counter() - began) / repeat,
+                 "compile_seconds": 0.0, "sequential": ""})
+    run.directory = directory
+    experiment.prepare_directory(run, resume=False)
+    num_validation = int(run.validation_conditions.shape[0])
+    row = {"iteration": 0, **{k: experiment.to_plain(v) for k, v in row.items() if k != "iteration"},
+           **experiment.evaluation_summary(run.task, evaluation, num_validation), "seconds": 0.0}
+    best, times, saves, plots = np.inf, [], [], []
+    for i in range(repeat):
+        began = time.perf_counter()
+        best = experiment.record_iteration(run, i, state, dict(row, iteration=i), best)
+        times.append(time.perf_counter() - began)
+        began = time.perf_counter()
+        checkpoint.save(os.path.join(directory, "bench-checkpoints"), i + 1, state)
+        saves.append(time.perf_counter() - began)
+        began = time.perf_counter()
+        experiment.plot_learning_curve(directory, run.task)
+        plots.append(time.perf_counter() - began)
+    for name, values in (("files: metrics line + checkpoint + best/ + plot", times), ("  of which checkpoint", saves),
+                         ("  of which plot", plots)):
+        rows.append({"phase": name, "seconds": sum(values) / len(values), "compile_seconds": 0.0, "sequential": ""})
+    return rows
+
+
+def phases_main(args) -> int:
+    import tempfile
+
+    import jax
+
+    import tasks
+    from gpsjax import experiment
+
+    device = jax.devices()[0].device_kind
+    all_rows = []
+    for n in args.conditions:
+        overrides = dict(conditions=n, samples=args.samples, T=args.horizon, policy_steps=args.policy_steps)
+        run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions,
+                                   validation_conditions=20)
+        with tempfile.TemporaryDirectory() as directory:
+            rows = time_phases(run, args.repeat, os.path.join(directory, "run"))
+        head = (f"{args.task}, {device}, N x M = {n} x {args.samples}, T = {run.config.T}, "
+                f"{run.config.algorithm}, policy steps {run.config.policy_steps}, mean of {args.repeat}")
+        print(f"\n{head}\n\n| phase | s | compile s | sequential work |\n|---|---|---|---|")
+        device_phases = [r for r in rows if not r["phase"].startswith(("whole", "metrics", "files", "  "))]
+        for r in rows:
+            print(f"| {r['phase']} | {r['seconds']:.4f} | {r['compile_seconds']:.1f} | {r['sequential']} |")
+        print(f"| sum of the device phases above | {sum(r['seconds'] for r in device_phases):.4f} | | |")
+        for r in rows:
+            r.update(task=args.task, device=device, conditions=n, samples=args.samples, T=run.config.T,
+                     policy_steps=run.config.policy_steps, algorithm=run.config.algorithm)
+        all_rows += rows
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump(all_rows, handle, indent=2)
     return 0
 
 
