@@ -66,6 +66,59 @@ def enable_compile_cache(directory: Optional[str] = None) -> Optional[str]:
     return directory
 
 
+class CompileCacheCounter:
+    """Counts the persistent compile cache's hits and misses from JAX's monitoring events
+    (every program compiled while the cache is on asks it first), so a run can say
+    whether its first iteration compiled or read its programs back.
+
+        with CompileCacheCounter() as counter:
+            ...  # first iteration
+        counter.hits, counter.misses, counter.seconds_saved
+    """
+
+    def __init__(self):
+        self.hits = self.misses = 0
+        self.seconds_saved = 0.0
+
+    def _event(self, event: str, **kwargs) -> None:
+        if event == "/jax/compilation_cache/cache_hits":
+            self.hits += 1
+        elif event == "/jax/compilation_cache/cache_misses":
+            self.misses += 1
+
+    def _duration(self, event: str, duration_secs: float, **kwargs) -> None:
+        if event == "/jax/compilation_cache/compile_time_saved_sec":
+            self.seconds_saved += duration_secs
+
+    def start(self) -> "CompileCacheCounter":
+        jax.monitoring.register_event_listener(self._event)
+        jax.monitoring.register_event_duration_secs_listener(self._duration)
+        return self
+
+    def stop(self) -> None:
+        jax.monitoring.unregister_event_listener(self._event)
+        jax.monitoring.unregister_event_duration_listener(self._duration)
+
+    def __enter__(self) -> "CompileCacheCounter":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def describe(self, directory: Optional[str]) -> str:
+        """One phrase for the progress line: what the cache did."""
+        programs = lambda n: f"{n} program{'' if n == 1 else 's'}"
+        if not directory:
+            return "compile cache off"
+        if self.hits and not self.misses:
+            return (f"{programs(self.hits)} read from the compile cache, "
+                    f"{max(self.seconds_saved, 0.0):.0f} s of compiling "
+                    f"saved")
+        if self.hits:
+            return f"{programs(self.hits)} read from the compile cache, {programs(self.misses)} compiled and stored"
+        return f"{programs(self.misses)} compiled and stored in the compile cache {directory}"
+
+
 _ENVIRONMENTS: dict = {}
 
 

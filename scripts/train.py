@@ -95,7 +95,7 @@ def _main(argv, where: dict) -> int:
     from gpsjax import experiment  # heavy imports after argument checks
     from gpsjax.checkpoint import CheckpointError
 
-    experiment.enable_compile_cache(args.compile_cache)
+    cache_directory = experiment.enable_compile_cache(args.compile_cache)
 
     task = args.task or "finger"
     seed = 0 if args.seed is None else args.seed
@@ -135,8 +135,13 @@ def _main(argv, where: dict) -> int:
     # after the first iteration, so the compile does not inflate the ETA.
     bar = tqdm(total=run.iterations, initial=start, unit="it", disable=args.no_progress, dynamic_ncols=True,
                smoothing=0, desc="compiling")
+    cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
     for row in experiment.iterate(run, start):
         rows.append(row)
+        cached = ""
+        if cache is not None:
+            cache.stop()
+            cached, cache = f" ({cache.describe(cache_directory)})", None
         status = {"cost": f"{row['local_cost']:.3g}", "local": f"{row[f'local_{headline}']:.3g}",
                   "seen": f"{row[f'policy_train_{headline}']:.3g}",
                   "unseen": f"{row[f'policy_test_{headline}']:.3g}", "s": f"{row['seconds']:.1f}"}
@@ -144,9 +149,11 @@ def _main(argv, where: dict) -> int:
         if problems:  # only when non-zero: a run that learns nothing must not look fine
             status["PROBLEMS"] = problems
         if args.no_progress:
-            print(f"iteration {row['iteration'] + 1}: " + " ".join(f"{k}={v}" for k, v in status.items()), flush=True)
+            print(f"iteration {row['iteration'] + 1}: " + " ".join(f"{k}={v}" for k, v in status.items()) + cached,
+                  flush=True)
         elif bar.n == start:  # the first iteration held the compile: time only the rest
-            bar.write(f"iteration {row['iteration'] + 1}: {row['seconds']:.0f} s, compile included", file=sys.stderr)
+            bar.write(f"iteration {row['iteration'] + 1}: {row['seconds']:.0f} s, compile included{cached}",
+                      file=sys.stderr)
             bar.set_description("training", refresh=False)
             bar.n = bar.initial = start + 1
             bar.start_t = bar.last_print_t = bar._time()

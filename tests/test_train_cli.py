@@ -222,3 +222,28 @@ def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path,
     for axis in figure.axes:
         ticks = axis.get_xticks()
         assert len(ticks) and all(float(t).is_integer() for t in ticks), ticks
+
+
+def test_compile_cache_counter_tells_a_compile_from_a_cache_read(tmp_path):
+    """A fresh process compiles a program and stores it; a second one reads it back: the
+    counter train.py reports after the first iteration sees a miss, then a hit."""
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, jax.numpy as jnp\n"
+        "from gpsjax import experiment\n"
+        f"directory = experiment.enable_compile_cache({str(tmp_path)!r})\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
+        "with experiment.CompileCacheCounter() as counter:\n"
+        "    jax.jit(lambda x: jnp.sin(x) * 3 + 1)(jnp.arange(7.0)).block_until_ready()\n"
+        "print(counter.hits, counter.misses, '|', counter.describe(directory))\n")
+    outputs = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
+        assert out.returncode == 0, out.stderr[-2000:]
+        outputs.append(out.stdout.strip().splitlines()[-1])
+    (hits, misses), (hits_again, misses_again) = (map(int, o.split("|")[0].split()) for o in outputs)
+    assert hits == 0 and misses >= 1 and f"{misses} program" in outputs[0] and "compiled and stored" in outputs[0]
+    assert (hits_again, misses_again) == (misses, 0) and "read from the compile cache" in outputs[1], outputs
