@@ -120,8 +120,8 @@ def brute_force_optimum(sys):
     return _unpack(result.x), result.fun
 
 
-def c_step(sys, value_scale=True):
-    """gpsjax's solve of the Lagrangian at the system's eta (the dual search's inner step)."""
+def _jax_problem(sys):
+    """The system's cost, dynamics, anchor and policy as gpsjax structs (float32)."""
     f = lambda a: jnp.asarray(a, jnp.float32)
     Fm = np.concatenate([sys["A"], sys["B"]], axis=-1)
     dynamics = LinearGaussianDynamics(Fm=f(Fm), fv=f(sys["c"]), cov=f(sys["W"]), x0_mean=f(sys["m0"]),
@@ -129,6 +129,13 @@ def c_step(sys, value_scale=True):
     cost = QuadraticCost(Cm=f(sys["Cm"]), cv=f(sys["cv"]), cc=f(np.zeros(T)))
     anchor = LinearGaussianController.from_cov(*(f(a) for a in sys["anchor"]))
     policy = LinearGaussianController.from_cov(*(f(a) for a in sys["policy"]))
+    return cost, dynamics, anchor, policy
+
+
+def c_step(sys, value_scale=True):
+    """gpsjax's solve of the Lagrangian at the system's eta (the dual search's inner step)."""
+    f = lambda a: jnp.asarray(a, jnp.float32)
+    cost, dynamics, anchor, policy = _jax_problem(sys)
     eta, lam, bonus = f(sys["eta"]), f(sys["lam"]), f(sys.get("bonus", 0.0))
     nu, policy = (None, None) if sys["nu"] is None else (f(sys["nu"]), policy)
     if value_scale:
@@ -184,3 +191,50 @@ def test_c_step_with_an_entropy_bonus_is_the_optimum_of_the_bonused_objective(et
     if eta < 1e-3:
         with_bonus, without = c_step(sys)[2], c_step(dict(sys, bonus=0.0))[2]
         assert np.all(with_bonus > 1e3 * without)
+
+
+# --------------------------------------------------------------------------- covariance collapse
+
+
+@pytest.mark.parametrize("bonus", [0.0, 0.02])
+def test_badmm_covariance_collapses_without_an_entropy_bonus(bonus):
+    """The loop C-step -> S-step covariance -> C-step, at the last step (V_T = 0, so its
+    Q_uu is the cost's R plus the KL terms): with the policy and the anchor carrying the
+    last controller's covariance Sigma_k (the S-step's closed form 3.5.2 returns it for
+    one step), the max-entropy solution of (14) has
+        Sigma_{k+1}^-1 = (R + (nu + eta) Sigma_k^-1) / (eta + nu + b).
+    Without a bonus (b = 0, the thesis) the precision grows by R / (eta + nu) every
+    iteration, without bound: the exploration noise shrinks like 1/sqrt(k), which is what
+    the finger runs' ``controller_noise_std`` shows. With b > 0 it converges to the fixed
+    point Sigma* = b R^-1 at the rate (eta + nu) / (eta + nu + b)."""
+    from gpsjax import policy as policy_lib
+
+    rng = np.random.default_rng(3)
+    sys = _system(0)
+    cost, dynamics, _, _ = _jax_problem(sys)
+    R = sys["Cm"][-1][DX:, DX:]
+    eta, nu = 1e-3, np.full(T, 5e-3)
+
+    @jax.jit
+    def iterate(K, k, cov):
+        previous = LinearGaussianController.from_cov(K, k, cov)
+        policy_cov = policy_lib.policy_covariance(previous.inv_cov[-1:], jnp.asarray(nu[-1:], jnp.float32))
+        policy = LinearGaussianController.from_cov(K, k, jnp.broadcast_to(policy_cov, cov.shape))
+        controller, _, non_pd = trajopt._solve_at_eta(jnp.log(jnp.float32(eta)), cost, dynamics, previous,
+                                                      jnp.asarray(nu, jnp.float32), policy, None, jnp.float32(bonus))
+        return controller, non_pd
+
+    K, k = jnp.asarray(rng.normal(size=(T, DU, DX)), jnp.float32), jnp.asarray(rng.normal(size=(T, DU)), jnp.float32)
+    cov = jnp.tile(jnp.eye(DU, dtype=jnp.float32) * 0.5, (T, 1, 1))
+    precision = np.linalg.inv(np.asarray(cov[-1], np.float64))
+    for _ in range(40):
+        controller, non_pd = iterate(K, k, cov)
+        assert not bool(non_pd)
+        precision = (R + (nu[-1] + eta) * precision) / (eta + nu[-1] + bonus)  # the recursion, in float64
+        np.testing.assert_allclose(np.asarray(controller.inv_cov[-1]), precision, rtol=2e-3)
+        K, k, cov = controller.K, controller.k, controller.cov
+    if bonus == 0.0:
+        # 40 iterations: the precision has grown by 40 R / (eta + nu), the noise by ~sqrt(40) less.
+        np.testing.assert_allclose(precision, np.linalg.inv(0.5 * np.eye(DU)) + 40 * R / (eta + nu[-1]), rtol=1e-6)
+    else:
+        np.testing.assert_allclose(np.asarray(cov[-1]), bonus * np.linalg.inv(R), rtol=2e-2)
