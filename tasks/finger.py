@@ -11,31 +11,42 @@ our simulator enforces joint limits: the thumb's proximal target 0.25 lies 0.013
 its 0.263 limit and is clipped to the limit, and initial angles are clipped 0.01 rad inside
 the ranges (a start beyond a limit would begin with a large constraint impulse).
 
-Two GPS settings differ from the thesis code (docs/results.md has runs with both):
+Four GPS settings differ from the thesis code (docs/results.md has runs with them and
+without):
   * init_var = 1e-3 (thesis 1e-4): exploration std 0.03 N m against our symmetric 0.7 N m
     torque range; the thesis' 0.01 N m was against a 0.1 N m clip.
   * nu_min = 5e-3 (thesis: no floor): BADMM's nu_t otherwise decays by x0.75 per
     iteration to ~5e-4 and the policy-KL term stops tying the local controllers to the
     policy; in our run without the floor the unseen error grew from 0.15 to 18 deg after
-    iteration ~11. With it the policy stayed globally stable (0.15 deg unseen after 30
-    iterations, seed 0, H100). One seed each: evidence, not proof.
-``--set init_var=1e-4 --set nu_min=1e-6`` restores the thesis values.
+    iteration ~11 (seed 0, H100).
+  * entropy_bonus = 5e-3 (thesis: none), for BADMM and MDGPS: without it the C-step ->
+    S-step loop shrinks the controllers' covariance without bound (precision + R / (eta +
+    nu) per iteration; docs/algorithm.md derives it, tests/test_cstep.py checks it), the
+    samples cover ever less around the training trajectories and the policy's unseen
+    cost rises while its seen cost falls (BADMM, zero start, CPU: noise 0.070 -> 0.022
+    N m, unseen cost 3.2 -> 7.6, unseen error 0.14 -> 0.75 deg from iteration 18 to 30).
+    MDGPS diverged without it (NaN policy KLs).
+  * policy_steps = 1000 (thesis code 10 000; ours was 4000): 4000 Adam
+    steps per S-step over the 12 000 pairs of one iteration overfit the four training
+    tubes, and 4 of 5 zero-start MDGPS runs lost their unseen conditions after iteration
+    5-10; with 1000, 3 of 3 zero-start runs stayed general (CPU, 14 iterations).
+``--set init_var=1e-4 --set nu_min=1e-6 --set entropy_bonus=0 --policy-steps 10000``
+restores the thesis values.
 
-With ``--algorithm mdgps`` two more defaults apply (``algorithm_defaults``): an entropy
-bonus 5e-3 in the C-step and eta_min 5e-3, MDGPS' counterparts of BADMM's nu_t and its
-floor (the KL to the policy has no other weight than eta there). Without them MDGPS
-diverged (covariance collapse, NaN policy KLs); with them it holds the PD start (0.56 deg
-unseen after 10 iterations, seed 0, CPU) and from the zero start learns to 0.09 deg by
-iteration 8 before losing generality (docs/results.md, 2026-12-17).
+With ``--algorithm mdgps`` one more default applies (``algorithm_defaults``): eta_min
+5e-3, MDGPS' counterpart of BADMM's nu floor (the KL to the policy has no other weight
+than eta there). From the zero start MDGPS then reached 0.124 deg unseen after 30
+iterations (20.7 at the first; seed 0, CPU, 2026-12-17).
 
 The PD start (also ``--start pd``) departs from the thesis, which started from zero gains:
 ``--start zero`` does that. From zero gains with the thesis' 1e-4 the fingers stay on
 their joint limits (20 deg unseen after 30 iterations); with the exploration scaled to
 our torque range (init_var 5e-3: 10 % of +-0.7 N m, as the thesis' 0.01 of its 0.1 N m
-clip) the zero start learns (0.1-0.3 deg by iteration 4-10), and how long the policy
-stays general depends on the nu floor (docs/results.md, CPU runs of 2026-12-15: one
-seed 0.65 deg unseen after 30 iterations with nu_min 2e-2, seed 1 degrading from
-iteration 12 to 8 deg). Not the default until several seeds agree.
+clip) the zero start learns (0.1-0.3 deg by iteration 4-10); the later loss of
+generality of those runs was the S-step overfitting and the covariance collapse that
+the last two settings above address. ``--start zero --set init_var=5e-3`` is the
+thesis' start scaled to our torque range; the PD start stays the default until the
+zero start has several seeds at 30 iterations (docs/results.md).
 """
 
 from __future__ import annotations
@@ -127,10 +138,10 @@ TASK = Task(
     headline="final_joint_error_deg",
     defaults=dict(iterations=30, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
-                  init_var=1e-3, nu_min=5e-3),
-    # MDGPS (no nu_t) needs its own temperature and policy-KL floors: without them it
-    # diverged from the PD start (policy loss 7e30, NaN KLs; docs/results.md).
-    algorithm_defaults={"mdgps": dict(entropy_bonus=5e-3, eta_min=5e-3)},
+                  init_var=1e-3, nu_min=5e-3, entropy_bonus=5e-3, policy_steps=1000),
+    # MDGPS (no nu_t) needs its own floor on the policy-KL weight: without it (and the
+    # bonus) it diverged from the PD start (policy loss 7e30, NaN KLs; docs/results.md).
+    algorithm_defaults={"mdgps": dict(eta_min=5e-3)},
     initial_controllers=pd_controllers,
     starts={"pd": pd_controllers},
     render_scene="finger",
