@@ -247,8 +247,27 @@ def record_iteration(run: Run, iteration: int, state: GPSState, row: dict, best:
         best = score
         save_best(run.directory, iteration + 1, score)
     run.state = state
-    plot_learning_curve(run.directory, run.task)
+    if plot_due(run.directory, iteration, run.iterations):
+        plot_learning_curve(run.directory, run.task)
     return best
+
+
+# The plot is redrawn from metrics.jsonl, so skipping one loses nothing; redrawing it every
+# iteration cost 0.2-0.5 s (bench_gps --phases), more than a point-mass iteration.
+PLOT_INTERVAL_S = 10.0
+_LAST_PLOT: dict = {}
+
+
+def plot_due(directory: str, iteration: int, iterations: int, now: Optional[float] = None) -> bool:
+    """Whether iteration ``iteration`` (0-based) of ``iterations`` redraws the learning
+    curve: its first iteration in this process, its last, and otherwise at most once per
+    ``PLOT_INTERVAL_S`` seconds. Records the time when it says yes."""
+    now = time.monotonic() if now is None else now
+    last = _LAST_PLOT.get(directory)
+    due = last is None or iteration + 1 >= iterations or now - last >= PLOT_INTERVAL_S
+    if due:
+        _LAST_PLOT[directory] = now
+    return due
 
 
 @contextlib.contextmanager

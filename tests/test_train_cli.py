@@ -247,3 +247,14 @@ def test_compile_cache_counter_tells_a_compile_from_a_cache_read(tmp_path):
     (hits, misses), (hits_again, misses_again) = (map(int, o.split("|")[0].split()) for o in outputs)
     assert hits == 0 and misses >= 1 and f"{misses} program" in outputs[0] and "compiled and stored" in outputs[0]
     assert (hits_again, misses_again) == (misses, 0) and "read from the compile cache" in outputs[1], outputs
+
+
+def test_the_plot_is_redrawn_first_last_and_at_most_every_interval():
+    from gpsjax import experiment
+
+    directory = "/nonexistent/plot-due"
+    interval = experiment.PLOT_INTERVAL_S
+    times = [0.0, 1.0, interval - 0.5, interval + 0.5, interval + 1.0, interval + 2.0]
+    due = [experiment.plot_due(directory, i, len(times), now) for i, now in enumerate(times)]
+    # first, then nothing until the interval has passed since it, then the last one
+    assert due == [True, False, False, True, False, True]
