@@ -28,6 +28,8 @@
       <geom contype="0" conaffinity="0" group="2"/>
     </default>
   </default>
+  <!-- Default view: hand and box (the floor plane alone would set a 0.78 m extent). -->
+  <statistic center="-0.08 0 0.42" extent="0.4"/>
   <worldbody>
     <light name="top" pos="0 0 1.5" dir="0 0 -1"/>
     <site name="object_frame" pos="0 0 0.5" quat="0 0 0 1" size="0.005" group="5"/>
@@ -119,9 +121,10 @@
       <site name="bottom_nw" pos="-0.025 0.025 -0.1" size="0.003"/>
       <site name="bottom_se" pos="0.025 -0.025 -0.1" size="0.003"/>
     </body>
-    <!-- Static, non-colliding target pose (thesis: obj (0.1, 0, 0), RPY (pi/4, 0, -pi/16)). -->
+    <!-- Static target pose (thesis: obj (0.1, 0, 0), RPY (pi/4, 0, -pi/16)): its marker sites
+         only. scripts/render.py draws the transparent target box (tasks/cuboid.py's ghost);
+         a geom here as well would be drawn twice in the same place. -->
     <body name="target" pos="-0.1 0 0.5" quat="0.09055602979 0.03750953569 0.380840707 0.9194308">
-      <geom name="target" class="visual" type="box" size="0.025 0.025 0.1" rgba="0.2 0.8 0.2 0.3"/>
       <site name="target_top_ne" pos="0.025 0.025 0.1" size="0.003"/>
       <site name="target_top_sw" pos="-0.025 -0.025 0.1" size="0.003"/>
       <site name="target_bottom_nw" pos="-0.025 0.025 -0.1" size="0.003"/>

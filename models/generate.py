@@ -82,6 +82,7 @@ CYL_RANGE_X, CYL_RANGE_Y = (0.095, 0.105), (-0.06, 0.02)  # thesis placement (ob
 CUBOID_HALF, CUBOID_MASS = (0.025, 0.025, 0.1), 0.005
 CUBOID_START_OBJ = (0.1, 0.0, 0.0)
 CUBOID_TARGET_OBJ, CUBOID_TARGET_RPY = (0.1, 0.0, 0.0), (np.pi / 4, 0.0, -np.pi / 16)
+CUBOID_VIEW_CENTRE_OBJ, CUBOID_VIEW_EXTENT = (0.08, 0.0, -0.08), 0.4  # free camera (renders only)
 MARKERS = (("top_ne", (1, 1, 1)), ("top_sw", (-1, -1, 1)),
            ("bottom_nw", (-1, 1, -1)), ("bottom_se", (1, -1, -1)))
 
@@ -279,8 +280,9 @@ def hand_pairs(n_samples: int = N_SAMPLES):
 
 # --------------------------------------------------------------------------- scenes
 def hand_scene_xml(model_name, hand_pos, gravity, hpairs, opairs, world_extra,
-                   hand_quat=HAND_QUAT, max_contacts=MAX_CONTACTS["finger"]):
+                   hand_quat=HAND_QUAT, max_contacts=MAX_CONTACTS["finger"], top_extra=""):
     return (header(model_name, gravity, max_contacts)
+            + top_extra
             + "  <worldbody>\n"
             + '    <light name="top" pos="0 0 1.5" dir="0 0 -1"/>\n'
             + object_frame_site(hand_pos, hand_quat)
@@ -329,10 +331,20 @@ def cuboid_world(hand_pos) -> str:
       <freejoint name="cuboid_free"/>
       <geom name="cuboid" class="object" type="box" size="{fmt(half)}" mass="{CUBOID_MASS}"/>
 {sites.format(p="")}    </body>
-    <!-- Static, non-colliding target pose (thesis: obj (0.1, 0, 0), RPY (pi/4, 0, -pi/16)). -->
+    <!-- Static target pose (thesis: obj (0.1, 0, 0), RPY (pi/4, 0, -pi/16)): its marker sites
+         only. scripts/render.py draws the transparent target box (tasks/cuboid.py's ghost);
+         a geom here as well would be drawn twice in the same place. -->
     <body name="target" pos="{fmt(target)}" quat="{fmt(tquat)}">
-      <geom name="target" class="visual" type="box" size="{fmt(half)}" rgba="0.2 0.8 0.2 0.3"/>
 {sites.format(p="target_")}    </body>
+"""
+
+
+def cuboid_statistic(hand_pos) -> str:
+    """The free camera's centre and extent (render.py's default view): the hand and the box,
+    not the whole 2 x 2 m floor, whose size would otherwise set the extent (0.78)."""
+    centre = obj_to_world(hand_pos, CUBOID_VIEW_CENTRE_OBJ)
+    return f"""  <!-- Default view: hand and box (the floor plane alone would set a 0.78 m extent). -->
+  <statistic center="{fmt(centre)}" extent="{CUBOID_VIEW_EXTENT}"/>
 """
 
 
@@ -377,7 +389,8 @@ def build_all(n_samples: int = N_SAMPLES) -> dict[str, str]:
                                          max_contacts=MAX_CONTACTS["cylinder"])
     cub = HAND_POS["cuboid"]
     out["cuboid.xml"] = hand_scene_xml("allegro_cuboid", cub, -9.81, hp, object_pairs_cuboid(),
-                                       cuboid_world(cub), max_contacts=MAX_CONTACTS["cuboid"])
+                                       cuboid_world(cub), max_contacts=MAX_CONTACTS["cuboid"],
+                                       top_extra=cuboid_statistic(cub))
     return out
 
 
