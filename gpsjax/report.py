@@ -90,7 +90,8 @@ CURVES = (("local", "local controllers"), ("policy_train", "global policy, seen"
 
 
 def plot_learning_curve(directory: str, task) -> str:
-    """Cost and headline metric per iteration for the three evaluations (thesis Fig. 11)."""
+    """Cost, headline metric and the task's ``plot_metrics`` per iteration for the three
+    evaluations (thesis Fig. 11, Fig. 18)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -116,21 +117,33 @@ def learning_curve_figure(task, rows: list[dict], best: Optional[dict] = None):
     from matplotlib.ticker import MaxNLocator
 
     iterations = [r["iteration"] + 1 for r in rows]
-    figure, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    # The cost, the headline, then one panel per further metric the task names (thesis
+    # Fig. 18 shows four); at most three panels a row.
+    names = [task.headline] + [m for m in task.plot_metrics if m != task.headline]
+    columns = min(len(names) + 1, 3)
+    grid_rows = -(-(len(names) + 1) // columns)
+    figure, grid = plt.subplots(grid_rows, columns, figsize=(5 * columns, 3.8 * grid_rows), squeeze=False)
+    axes = list(grid.reshape(-1))
+    for unused in axes[len(names) + 1:]:
+        figure.delaxes(unused)
+    axes = axes[:len(names) + 1]
     for key, label in CURVES:
         axes[0].plot(iterations, [r[f"{key}_cost"] for r in rows], marker=".", label=label)
-        axes[1].plot(iterations, [r[f"{key}_{task.headline}"] for r in rows], marker=".", label=label)
+        for axis, name in zip(axes[1:], names):
+            axis.plot(iterations, [r.get(f"{key}_{name}", np.nan) for r in rows], marker=".", label=label)
     if best is not None:
-        axes[1].plot(iterations, [r.get(f"policy_validation_{task.headline}", np.nan) for r in rows],
-                     linestyle=":", color="gray", label="global policy, validation")
+        for axis, name in zip(axes[1:], names):
+            axis.plot(iterations, [r.get(f"policy_validation_{name}", np.nan) for r in rows],
+                      linestyle=":", color="gray", label="global policy, validation")
         for axis in axes:
             axis.axvline(best["iteration"] + 1, color="gray", alpha=0.4, linewidth=1)
     axes[0].set_ylabel("cost (mean action rollouts)")
     axes[0].set_yscale("log" if all(r[f"{k}_cost"] > 0 for r in rows for k, _ in CURVES) else "linear")
-    axes[1].set_ylabel(task.headline.replace("_", " "))
-    # Errors span sub-degree to tens of degrees: a log axis keeps both readable.
-    headline_values = [r[f"{k}_{task.headline}"] for r in rows for k, _ in CURVES]
-    axes[1].set_yscale("log" if all(v > 0 for v in headline_values) else "linear")
+    for axis, name in zip(axes[1:], names):
+        axis.set_ylabel(name.replace("_", " "))
+        # Errors span sub-degree to tens of degrees: a log axis keeps both readable.
+        values = [r.get(f"{k}_{name}", np.nan) for r in rows for k, _ in CURVES]
+        axis.set_yscale("log" if all(v > 0 for v in values) else "linear")
     for axis in axes:
         axis.set_xlabel("iteration")
         axis.xaxis.set_major_locator(MaxNLocator(integer=True))  # no 1.5th iteration

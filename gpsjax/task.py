@@ -35,7 +35,8 @@ class Task:
     which render.py draws as a transparent ghost over each frame (qpos is the frame's, so an
     object task can keep the hand where it is and move only the object to its target; the
     names pick the bodies whose geoms make the ghost, None: every body); cpu_compile_seconds:
-    the measured compile of one GPS iteration on a 2-core CPU, for train.py's notice."""
+    the measured compile of one GPS iteration on a 2-core CPU, for train.py's notice;
+    plot_metrics: further metric names the learning-curve plot draws one panel each for."""
 
     name: str
     description: str
@@ -53,6 +54,8 @@ class Task:
     render_scene: Optional[str] = None  # scene name for sim.scene_path (rendering), if any
     render_target: Optional[Callable] = None
     cpu_compile_seconds: Optional[float] = None
+    # Metrics drawn in panels of their own after the headline's (learning_curve.png).
+    plot_metrics: tuple = ()
 
     def training_conditions(self, seed: int, n: int) -> np.ndarray:
         return self.sample_conditions(np.random.default_rng([seed, 0]), n)
