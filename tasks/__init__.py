@@ -2,7 +2,7 @@
 imports this package (tasks are handed to it as ``gpsjax.Task`` objects).
 
 ``tasks.get(name)`` returns a registered task's ``Task``; ``REGISTRY`` maps each name to
-the module whose ``TASK`` it is, imported only when asked for (finger and cylinder load an MJX model).
+the module whose ``TASK`` it is, imported only when asked for (finger, cylinder and cuboid load an MJX model).
 A task of your own needs no entry here: build a ``gpsjax.Task`` and pass it to
 ``gpsjax.experiment.build_run``.
 """
@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import importlib
 
-REGISTRY = {"finger": "tasks.finger", "cylinder": "tasks.cylinder", "pointmass": "tasks.pointmass"}
-PLANNED = ("cuboid",)  # thesis 4.4: scene in models/, no task yet
+REGISTRY = {"finger": "tasks.finger", "cylinder": "tasks.cylinder", "cuboid": "tasks.cuboid",
+            "pointmass": "tasks.pointmass"}
+PLANNED = ()  # names with a scene in models/ but no task yet
 NAMES = tuple(REGISTRY)
 
 
