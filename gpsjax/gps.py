@@ -285,7 +285,9 @@ def _linearize_policy(problem: GPSProblem, config: GPSConfig, policy_state, prio
 def _adapt_step_size(config: GPSConfig, previous: PreviousIteration, controllers: LinearGaussianController,
                      measured: LinearGaussianController, dynamics, cost, step_mult) -> jax.Array:
     """Step-size multiplier [N] from the last C-step's predicted against its actual
-    improvement, both under the Laplace (linear-Gaussian) approximation.
+    improvement, both under the Laplace (linear-Gaussian) approximation, of the objective
+    the C-step minimises: the expected cost minus ``entropy_bonus`` times the actions'
+    entropy (the expected cost alone when the bonus is 0, as cbfinn).
 
     Improvement is measured from the last C-step's anchor (the distribution its KL bound
     was taken from): predicted is what ``controllers`` (the last C-step's result) promised
@@ -299,10 +301,18 @@ def _adapt_step_size(config: GPSConfig, previous: PreviousIteration, controllers
     (docs/algorithm.md).
     """
 
+    def objective(controller, dyn, cst):
+        # The C-step minimises E[cost] - b sum_t H_t: with an entropy bonus b it raises the
+        # covariance on purpose (towards b R^-1, docs/algorithm.md), which raises E[cost]
+        # alone. Judged on E[cost] alone that reads as a predicted worsening, and the step
+        # shrank to its floor from the PD start; judge it on what the C-step optimises.
+        entropy = jnp.sum(jnp.log(jnp.diagonal(controller.chol, axis1=-2, axis2=-1)))  # + const
+        return trajopt.estimate_cost(controller, dyn, cst) - config.entropy_bonus * entropy
+
     def per_condition(prev_anchor, prev_dyn, prev_cost, ctrl, new, dyn, cst, mult):
-        previous_obj = trajopt.estimate_cost(prev_anchor, prev_dyn, prev_cost)
-        predicted_obj = trajopt.estimate_cost(ctrl, prev_dyn, prev_cost)
-        actual_obj = trajopt.estimate_cost(new, dyn, cst)
+        previous_obj = objective(prev_anchor, prev_dyn, prev_cost)
+        predicted_obj = objective(ctrl, prev_dyn, prev_cost)
+        actual_obj = objective(new, dyn, cst)
         return trajopt.adapt_step_multiplier(mult, previous_obj - predicted_obj, previous_obj - actual_obj,
                                              config.min_step_mult, config.max_step_mult)
 

@@ -216,3 +216,31 @@ def test_mdgps_step_size_follows_the_anchor_not_the_local_controllers(mdgps_run)
     clip = lambda m: np.clip(m, float(config.min_step_mult), float(config.max_step_mult))
     np.testing.assert_allclose(np.asarray(as_predicted), clip(5 * mult), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(not_better), clip(0.5 * mult), rtol=1e-5)
+
+
+@pytest.mark.parametrize("bonus", [0.0, 0.05])
+def test_step_rule_judges_the_objective_the_c_step_minimises(bonus):
+    """A C-step that only moves the action covariance from 1e-3 I towards b R^-1 (what an
+    entropy bonus b makes it do; the mean unchanged) raises the expected cost by
+    tr(R dSigma) / 2 per step and lowers E[cost] - b H, which is convex in Sigma with its
+    minimum at b R^-1. With the dynamics and cost unchanged, prediction and outcome agree:
+    judged on the bonused objective the step grows (x5, cbfinn's rule for pred = act > 0);
+    without a bonus, the same covariance move is a predicted worsening and shrinks it (x0.1)."""
+    from gpsjax import gps as gps_lib
+    from gpsjax.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+    T, dX, dU = 4, 2, 2
+    R = jnp.eye(dU)
+    Cm = jnp.zeros((T, dX + dU, dX + dU)).at[:, dX:, dX:].set(R).at[:, :dX, :dX].set(jnp.eye(dX))
+    cost = QuadraticCost(Cm=Cm[None], cv=jnp.zeros((1, T, dX + dU)), cc=jnp.zeros((1, T)))
+    Fm = jnp.broadcast_to(jnp.concatenate([0.9 * jnp.eye(dX), 0.1 * jnp.eye(dX)], 1), (1, T, dX, dX + dU))
+    dynamics = LinearGaussianDynamics(Fm=Fm, fv=jnp.zeros((1, T, dX)), cov=jnp.full((1, T, dX, dX), 0.0) +
+                                      1e-4 * jnp.eye(dX), x0_mean=jnp.ones((1, dX)), x0_cov=1e-4 * jnp.eye(dX)[None])
+    gains = lambda var: LinearGaussianController.from_cov(jnp.zeros((1, T, dU, dX)), jnp.zeros((1, T, dU)),
+                                                          jnp.broadcast_to(var * jnp.eye(dU), (1, T, dU, dU)))
+    before, after = gains(1e-3), gains(0.05)  # b R^-1 for b = 0.05
+    previous = gps_lib.PreviousIteration(anchor=before, dynamics=dynamics, cost=cost, available=jnp.ones((), bool))
+    config = GPSConfig(T=T, conditions=1, entropy_bonus=bonus)
+    # BADMM: the anchor measured now is the last C-step's result (the sampling controllers).
+    new = gps_lib._adapt_step_size(config, previous, after, after, dynamics, cost, jnp.ones((1,)))
+    assert float(new[0]) == pytest.approx(5.0 if bonus else 0.1)
