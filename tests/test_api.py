@@ -47,15 +47,16 @@ def test_gpsjax_sources_import_neither_tasks_nor_scripts():
     assert not found, found
 
 
-def test_task_registry_errors_are_one_line():
+def test_task_registry_errors_are_one_line(monkeypatch):
     import tasks
     from gpsjax.experiment import RunError
 
-    assert set(tasks.REGISTRY) >= {"finger", "pointmass"}
-    with pytest.raises(RunError, match=r"^unknown task 'juggling'; choose one of finger, cylinder, pointmass$"):
+    assert set(tasks.REGISTRY) >= {"finger", "cylinder", "cuboid", "pointmass"}
+    with pytest.raises(RunError, match=r"^unknown task 'juggling'; choose one of finger, cylinder, cuboid, pointmass$"):
         tasks.get("juggling")
-    with pytest.raises(RunError, match=r"^task 'cuboid' is not implemented yet"):
-        tasks.get("cuboid")
+    monkeypatch.setattr(tasks, "PLANNED", ("juggling",))  # a task announced, not yet written
+    with pytest.raises(RunError, match=r"^task 'juggling' is not implemented yet"):
+        tasks.get("juggling")
 
 
 def test_runs_take_a_task_object(tmp_path):
