@@ -116,7 +116,6 @@ def test_evaluate_script_prints_table(runs, capsys):
 
 @pytest.mark.parametrize("args, message", [
     (["--task", "juggling"], "unknown task"),
-    (["--task", "cuboid"], "not implemented yet"),
     (["--iterations", "0"], "positive"),
     (["--samples", "-3"], "positive"),
     (["--conditions", "two"], "not an integer"),
