@@ -95,6 +95,32 @@ def rollout(name: str, solver_loop: str = "auto"):
         np.asarray, compiled(mjx_model, jnp.asarray(conds, jnp.float32), jnp.asarray(us, jnp.float32)))
 
 
+def open_loop_records(env, mjx_model, conds, us) -> dict:
+    """A task environment's open-loop rollouts, compiled once with FAST_COMPILE: conds
+    [B, dC], us [B, T, dU] (clipped by the env) -> numpy dict with qpos, qvel, ctrl,
+    taxels, x, o [B, T, ...] after each control step, and the same under ``reset`` [B, ...]
+    for the state the reset returns (the task tests compare both with MuJoCo C)."""
+
+    def one(params, cond, controls):
+        s0 = env.reset(params, cond)
+
+        def record(s):
+            return dict(qpos=s.data.qpos, qvel=s.data.qvel, ctrl=s.data.ctrl, taxels=s.taxels,
+                        x=env.state(params, s), o=env.observe(params, s))
+
+        def body(s, u):
+            s = env.step(params, s, env.clip_action(u))
+            return s, record(s)
+
+        _, traj = jax.lax.scan(body, s0, controls)
+        return dict(reset=record(s0), **traj)
+
+    conds, us = jnp.asarray(conds, jnp.float32), jnp.asarray(us, jnp.float32)
+    fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    compiled = fn.lower(mjx_model, conds, us).compile(compiler_options=FAST_COMPILE)
+    return jax.tree.map(np.asarray, compiled(mjx_model, conds, us))
+
+
 def c_rollout(mj_model, cond, us, substeps: int = SUBSTEPS):
     """MuJoCo C reference for one rollout: same reset (mj_forward at qpos) and controls
     (clipped, held for ``substeps`` mj_step calls). Returns the same keys as ``rollout``

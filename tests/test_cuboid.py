@@ -57,25 +57,8 @@ def rollout(cuboid_child):
     # while this process compiles the rollout (2 cores: the two compiles overlap).
     env = cuboid.make_env()
     mj_model, mjx_model = cuboid._model()
-
-    def one(params, cond, us):
-        s0 = env.reset(params, cond)
-
-        def record(s):
-            return dict(qpos=s.data.qpos, qvel=s.data.qvel, ctrl=s.data.ctrl, taxels=s.taxels,
-                        x=env.state(params, s), o=env.observe(params, s))
-
-        def body(s, u):
-            s = env.step(params, s, env.clip_action(u))
-            return s, record(s)
-
-        _, traj = jax.lax.scan(body, s0, us)
-        return dict(reset=record(s0), **traj)
-
     conds, us = _conditions(), _controls()
-    fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
-    compiled = fn.lower(mjx_model, jnp.asarray(conds), jnp.asarray(us)).compile(compiler_options=sf.FAST_COMPILE)
-    out = jax.tree.map(np.asarray, compiled(mjx_model, jnp.asarray(conds), jnp.asarray(us)))
+    out = sf.open_loop_records(env, mjx_model, conds, us)
     # x and o with the reset state first: [B, T_LONG + 1, ..]
     for key in ("qpos", "qvel", "x", "o", "taxels"):
         out["all_" + key] = np.concatenate([out["reset"][key][:, None], out[key]], axis=1)

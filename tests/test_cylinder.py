@@ -44,26 +44,9 @@ def _controls():
 def rollout():
     env = cylinder.make_env()
     mj_model, mjx_model = cylinder._model()
-
-    def one(params, cond, us):
-        s0 = env.reset(params, cond)
-
-        def record(s):
-            return dict(qpos=s.data.qpos, qvel=s.data.qvel, ctrl=s.data.ctrl, taxels=s.taxels,
-                        x=env.state(params, s), o=env.observe(params, s))
-
-        def body(s, u):
-            s = env.step(params, s, env.clip_action(u))
-            return s, record(s)
-
-        _, traj = jax.lax.scan(body, s0, us)
-        return dict(reset=record(s0), **traj)
-
     conds = np.stack([C0, C0, FAR]).astype(np.float32)
     us = _controls().astype(np.float32)
-    fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
-    compiled = fn.lower(mjx_model, jnp.asarray(conds), jnp.asarray(us)).compile(compiler_options=sf.FAST_COMPILE)
-    out = jax.tree.map(np.asarray, compiled(mjx_model, jnp.asarray(conds), jnp.asarray(us)))
+    out = sf.open_loop_records(env, mjx_model, conds, us)
     return env, mj_model, conds, us, out
 
 
