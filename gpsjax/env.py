@@ -60,25 +60,39 @@ class Environment:
         if not isinstance(dU, int) or isinstance(dU, bool) or dU < 1:
             raise ValueError(f"Environment.create: dU must be a positive int, got {dU!r}")
 
-        def shapes(params, condition):
-            sim_state = reset(params, condition)
-            x, o = state(params, sim_state), observe(params, sim_state)
-            u = clip_action(jnp.zeros((dU,), x.dtype))
-            return x, o, u, state(params, step(params, sim_state, u))
-
-        try:
-            x, o, u, stepped = jax.eval_shape(shapes, params, condition)
-        except Exception as error:  # a user's function failed to trace: say which call
-            first = (str(error).strip().splitlines() or [type(error).__name__])[0]
-            raise ValueError(f"Environment.create: reset/step/state/observe failed on the example condition: "
-                             f"{type(error).__name__}: {first}") from None
+        x, o, u, stepped = trace_step(params, reset, step, state, observe, clip_action, dU, condition,
+                                      failure="Environment.create: reset/step/state/observe failed on the "
+                                              "example condition")
         for name, value in (("state", x), ("observation", o), ("clipped action", u)):
             if value.ndim != 1 or not jnp.issubdtype(value.dtype, jnp.floating):
                 raise ValueError(f"Environment.create: the {name} must be a 1-D float vector, got "
                                  f"{value.dtype} {tuple(value.shape)}")
-        if stepped.shape != x.shape or u.shape != (dU,):
+        if stepped.shape != x.shape:
             raise ValueError(f"Environment.create: a step changes the state from {tuple(x.shape)} to "
-                             f"{tuple(stepped.shape)}" if stepped.shape != x.shape else
-                             f"Environment.create: clip_action turns [{dU}] into {tuple(u.shape)}")
+                             f"{tuple(stepped.shape)}")
+        if u.shape != (dU,):
+            raise ValueError(f"Environment.create: clip_action turns [{dU}] into {tuple(u.shape)}")
         return cls(params=params, reset=reset, step=step, state=state, observe=observe, clip_action=clip_action,
                    dX=int(x.shape[0]), dU=dU, dO=int(o.shape[0]))
+
+
+def trace_step(params, reset, step, state, observe, clip_action, dU: int, condition, *, failure: str,
+               cost=None) -> tuple:
+    """Shapes (``jax.ShapeDtypeStruct``) of x, o, the clipped zero action u and x after one
+    step from ``condition``, and of cost(x, u) when a cost is given: ``jax.eval_shape``,
+    nothing compiled or run. A function that fails to trace raises a one-line ValueError,
+    ``failure`` followed by the error's first line. ``Environment.create`` and
+    ``gps.check_problem`` both check a system with it."""
+
+    def shapes(params, condition):
+        sim_state = reset(params, condition)
+        x, o = state(params, sim_state), observe(params, sim_state)
+        u = clip_action(jnp.zeros((dU,), x.dtype))
+        out = (x, o, u, state(params, step(params, sim_state, u)))
+        return out if cost is None else out + (cost(x, u),)
+
+    try:
+        return jax.eval_shape(shapes, params, condition)
+    except Exception as error:  # a user's function failed to trace: say which call
+        first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        raise ValueError(f"{failure}: {type(error).__name__}: {first}") from None

@@ -26,7 +26,7 @@ from gpsjax import dynamics as dynamics_fit
 from gpsjax import lqr, policy as policy_lib, prior as prior_lib, trajopt
 from gpsjax.config import GPSConfig
 from gpsjax.cost import CostFn, quadratic_expansion, trajectory_costs
-from gpsjax.env import Environment
+from gpsjax.env import Environment, trace_step
 from gpsjax.rollout import exploration_noise, rollout, rollout_controllers
 from gpsjax.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost, Samples
 
@@ -99,18 +99,9 @@ def check_problem(problem: GPSProblem) -> None:
     if conditions.ndim != 2 or not jnp.issubdtype(conditions.dtype, jnp.floating):
         raise ValueError(f"conditions must be a float array [N, dC], got {conditions.dtype} {tuple(conditions.shape)}")
 
-    def shapes(condition):
-        sim_state = env.reset(env.params, condition)
-        x, o = env.state(env.params, sim_state), env.observe(env.params, sim_state)
-        u = jnp.zeros((env.dU,), x.dtype)
-        stepped = env.state(env.params, env.step(env.params, sim_state, env.clip_action(u)))
-        return x, o, stepped, problem.cost_fn(x, u)
-
-    try:
-        x, o, stepped, cost = jax.eval_shape(shapes, conditions[0])
-    except Exception as error:  # a user's function failed to trace: name where
-        first = (str(error).strip().splitlines() or [type(error).__name__])[0]
-        raise ValueError(f"the environment or cost failed on a condition: {type(error).__name__}: {first}") from None
+    x, o, _, stepped, cost = trace_step(env.params, env.reset, env.step, env.state, env.observe, env.clip_action,
+                                        env.dU, conditions[0], failure="the environment or cost failed on a condition",
+                                        cost=problem.cost_fn)
     for name, got, want in (("state", x.shape, (env.dX,)), ("state after a step", stepped.shape, (env.dX,)),
                             ("observation", o.shape, (env.dO,))):
         if tuple(got) != want:
