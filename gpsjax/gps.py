@@ -233,13 +233,9 @@ def _fit_dynamics(config: GPSConfig, dynamics_prior: prior_lib.MixturePrior, sam
     linear-Gaussian fit under its NIW prior (thesis 3.4).
     -> (prior, dynamics, prior EM info, fit info)."""
     points = jax.vmap(dynamics_fit.dynamics_points)(samples.X, samples.U)
-    keys = jax.random.split(key, config.conditions)
-    prior, prior_info = jax.vmap(
-        lambda p, pts, v, k: prior_lib.update(p, pts, v, k, config.em_iterations,
-                                              config.dynamics_min_points_per_cluster))(
-        dynamics_prior, points, samples.valid, keys)
-    step_priors = jax.vmap(prior_lib.step_priors, in_axes=(0, 0, 0, None))(
-        prior, points, samples.valid.astype(points.dtype), config.dynamics_prior_strength)
+    prior, prior_info, step_priors = prior_lib.condition_step_priors(
+        dynamics_prior, points, samples.valid, config.dynamics_prior_strength, key,
+        em_iterations=config.em_iterations, min_points_per_cluster=config.dynamics_min_points_per_cluster)
     dynamics, fit_info = jax.vmap(
         lambda X, U, v, niw: dynamics_fit.fit_dynamics(X, U, v, niw, config.regularization))(
         samples.X, samples.U, samples.valid, step_priors)
@@ -256,15 +252,10 @@ def _linearize_policy(problem: GPSProblem, config: GPSConfig, policy_state, prio
     """
     network = policy_network(config, problem.env)
     U_policy = network.mean(policy_state, samples.O)  # [N, M, T, dU]
-    prior_info = None
     points = dynamics_fit.policy_points(samples.X, U_policy)
-    if key is not None:
-        prior, prior_info = jax.vmap(
-            lambda p, pts, v, k: prior_lib.update(p, pts, v, k, config.em_iterations,
-                                                  config.policy_min_points_per_cluster))(
-            prior, points, samples.valid, jax.random.split(key, config.conditions))
-    step_priors = jax.vmap(prior_lib.step_priors, in_axes=(0, 0, 0, None))(
-        prior, points, samples.valid.astype(points.dtype), config.policy_prior_strength)
+    prior, prior_info, step_priors = prior_lib.condition_step_priors(
+        prior, points, samples.valid, config.policy_prior_strength, key,
+        em_iterations=config.em_iterations, min_points_per_cluster=config.policy_min_points_per_cluster)
     K, k, residual_cov, fit_info = jax.vmap(
         lambda X, Up, v, niw: dynamics_fit.fit_policy_linearization(X, Up, v, niw, config.regularization))(
         samples.X, U_policy, samples.valid, step_priors)

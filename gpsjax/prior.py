@@ -138,27 +138,39 @@ def refit(
     return new, info
 
 
-def update(
-    prior: MixturePrior,
-    trajectories: jax.Array,
-    valid: jax.Array,
-    key: jax.Array,
-    em_iterations: int = 10,
-    min_points_per_cluster: float = 1000.0,
-    regularization: float = 1e-6,
-    num_kmeans_iterations: int = 10,
-    relative_regularization: float = 1e-5,
-):
-    """Pushes S trajectories [S, T, D] (``valid`` [S]) and refits the mixture.
+def update(prior: MixturePrior, trajectories: jax.Array, valid: jax.Array, key: jax.Array, **refit_options):
+    """Pushes S trajectories [S, T, D] (``valid`` [S]) and refits the mixture: ``push``
+    then ``refit`` (whose keyword options, e.g. the static em_iterations, pass through).
+    Returns (prior, info)."""
+    return refit(push(prior, trajectories, valid), key, **refit_options)
 
-    See ``push`` and ``refit``; em_iterations and num_kmeans_iterations are static.
-    Returns (prior, info).
+
+def condition_step_priors(
+    priors: MixturePrior,
+    points: jax.Array,
+    valid: jax.Array,
+    strength: jax.Array | float,
+    key: jax.Array | None = None,
+    **refit_options,
+):
+    """Both of an iteration's uses of a per-condition prior, over N conditions at once:
+    with ``key`` each condition's mixture is first updated with its samples' points
+    (``update``), then each step's NIW prior is formed from those points (``step_priors``).
+
+    Args:
+      priors: a MixturePrior with a leading [N] axis; points: [N, M, T, D]; valid: [N, M];
+      strength: [] prior strength; key: one key for all conditions, or None to reuse the
+        mixtures as they are (as after an S-step); refit_options: see ``refit``.
+    Returns:
+      (priors, info or None, NIW priors with leading [N, T] axes).
     """
-    prior = push(prior, trajectories, valid)
-    return refit(
-        prior, key, em_iterations, min_points_per_cluster, regularization, num_kmeans_iterations,
-        relative_regularization,
-    )
+    info = None
+    if key is not None:
+        keys = jax.random.split(key, valid.shape[0])
+        priors, info = jax.vmap(lambda p, pts, v, k: update(p, pts, v, k, **refit_options))(
+            priors, points, valid, keys)
+    niws = jax.vmap(step_priors, in_axes=(0, 0, 0, None))(priors, points, valid.astype(points.dtype), strength)
+    return priors, info, niws
 
 
 def niw(prior: MixturePrior, points: jax.Array, weights: jax.Array, strength: jax.Array | float) -> NormalInverseWishart:
