@@ -62,6 +62,9 @@ class GPSConfig:
     eta_min: float = 1e-8
     eta_max: float = 1e16
     policy_lr: float = 1e-3
+    # Decoupled (AdamW) weight decay in the S-step; the thesis has none (facts §5), cbfinn's
+    # default is 0.005 (as an L2 term).
+    policy_weight_decay: float = 0.0
     policy_init_var: float = 0.1
     nu_init: float = 0.01  # BADMM policy weight nu_0 (facts §5)
     lagrange_rate: float = 0.0  # BADMM dual rate alpha (facts §5: 0, lambda stays 0)
@@ -129,7 +132,7 @@ TRACED_RANGES = {
     "init_var": (0, True), "dynamics_prior_strength": (0, False), "policy_prior_strength": (0, False),
     "dynamics_min_points_per_cluster": (0, True), "policy_min_points_per_cluster": (0, True),
     "regularization": (0, False), "eta_init": (0, True), "eta_min": (0, True), "eta_max": (0, True),
-    "policy_lr": (0, True), "policy_init_var": (0, True), "nu_init": (0, True), "lagrange_rate": (0, False),
+    "policy_lr": (0, True), "policy_weight_decay": (0, False), "policy_init_var": (0, True), "nu_init": (0, True), "lagrange_rate": (0, False),
     "policy_kl_target": (0, True), "nu_increase": (1, False), "nu_decrease": (0, True),
     "nu_min": (0, True), "nu_max": (0, True), "entropy_bonus": (0, False),
 }

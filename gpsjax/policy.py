@@ -181,6 +181,7 @@ def train(
     key: jax.Array,
     num_steps: int,
     batch_size: int,
+    weight_decay: float | jax.Array = 0.0,
 ) -> tuple[PolicyState, dict[str, jax.Array]]:
     """Fits mu^pi by precision-weighted regression (thesis section 3.5.1).
 
@@ -198,6 +199,8 @@ def train(
       weights: [S] sample weights; 0 marks an invalid sample, whose arrays may hold NaN.
         Valid weights go through ``normalize_weights`` (mean 1, capped at 2x median).
       key: PRNG key for the minibatches.
+      weight_decay: [] decoupled weight decay (AdamW): each applied step also moves every
+        parameter by -learning_rate * weight_decay * theta. 0 (the thesis) is plain Adam.
 
     Returns:
       The new state (Sigma^pi untouched: see ``policy_covariance``) and metrics:
@@ -257,6 +260,11 @@ def train(
             jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
         )
         updates, new_opt_state = tx.update(grads, opt_state, params)
+        # Decoupled from Adam's normalisation, so the pull toward zero does not depend on
+        # the loss scale; it bounds the random walk that Adam's normalised steps make in
+        # directions the data no longer constrain once the fit has converged.
+        shrink = opt_state.hyperparams["learning_rate"] * weight_decay
+        updates = jax.tree.map(lambda u, p: u - shrink * p, updates, params)
         new_params = optax.apply_updates(params, updates)
         # A non-finite step is dropped whole, Adam moments included, so it cannot linger.
         # With no valid data every step is dropped: Adam's momentum would move a warm start.

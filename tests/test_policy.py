@@ -286,3 +286,32 @@ def test_set_covariance_and_vmapped_mean():
     mapped = jax.jit(jax.vmap(jax.vmap(net.mean, (None, 0)), (None, 0)))(state, obs)
     assert batched.shape == (4, 7, 3)
     np.testing.assert_allclose(batched, mapped, rtol=1e-5, atol=1e-6)
+
+
+def test_weight_decay_shrinks_what_the_data_do_not_constrain_by_the_closed_form():
+    """Decoupled weight decay: an input that never varies (z-scored to 0) gives its row of
+    the first kernel a zero gradient, so Adam leaves it where it is and the decay alone
+    moves it: theta_n = theta_0 (1 - lr wd)^n. The rows the data do constrain still fit."""
+    rng = np.random.default_rng(5)
+    S, dO, dU, steps, lr, wd = 256, 3, 2, 300, 1e-2, 0.5
+    obs = rng.standard_normal((S, dO)).astype(np.float32)
+    obs[:, 2] = 4.0  # constant input
+    u = (obs[:, :2] @ rng.standard_normal((2, dU))).astype(np.float32)
+    prec = np.broadcast_to(np.eye(dU, dtype=np.float32), (S, dU, dU))
+    net = P.PolicyNetwork(action_dim=dU, hidden=(16,))
+    state0 = net.init(jax.random.key(0), dO, learning_rate=lr)
+
+    def first_kernel(state):
+        kernels = [leaf for path, leaf in jax.tree_util.tree_leaves_with_path(state.params)
+                   if "kernel" in jax.tree_util.keystr(path) and leaf.shape[0] == dO]
+        assert len(kernels) == 1
+        return np.asarray(kernels[0])
+
+    plain, _ = train(net, state0, obs, u, prec, np.ones(S, np.float32), jax.random.key(1), steps, 64)
+    decayed, metrics = train(net, state0, obs, u, prec, np.ones(S, np.float32), jax.random.key(1), steps, 64,
+                             wd)
+    k0 = first_kernel(state0)
+    np.testing.assert_array_equal(first_kernel(plain)[2], k0[2])
+    np.testing.assert_allclose(first_kernel(decayed)[2], k0[2] * (1 - lr * wd) ** steps, rtol=1e-4, atol=1e-7)
+    assert np.abs(k0[2]).max() > 0.1 and (1 - lr * wd) ** steps < 0.25  # a visible shrink
+    assert float(metrics["final_loss"]) < 0.2 * float(metrics["initial_loss"])
