@@ -195,6 +195,31 @@ def _shape_mismatch(metadata: Any, abstract: Any) -> Optional[str]:
     return None
 
 
+def _added_config_fields(metadata: Any, abstract: Any) -> list[str]:
+    """Config fields of the template that the checkpoint lacks, when nothing else is
+    missing: fields added to GPSConfig after the checkpoint was written. They take the
+    template's value (run.json's config, else the field's default, which is the
+    behaviour the run had), so a run from before such a field can still be resumed."""
+    stored = {_path_name(p) for p, _ in jax.tree_util.tree_leaves_with_path(metadata)}
+    missing = [_path_name(p) for p, _ in jax.tree_util.tree_leaves_with_path(abstract)
+               if _path_name(p) not in stored]
+    return missing if all(name.startswith("config/") for name in missing) else []
+
+
+def _without(tree: Any, names: list[str]) -> Any:
+    return jax.tree_util.tree_map_with_path(lambda p, leaf: None if _path_name(p) in names else leaf, tree)
+
+
+def _restore_without(manager, step: int, metadata: Any, template: Any) -> Any:
+    """Restores the stored arrays as stored, then places them into ``template``'s
+    structure by name; leaves the checkpoint lacks keep the template's value."""
+    stored_abstract = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype), metadata)
+    raw = manager.restore(step, args=ocp.args.StandardRestore(stored_abstract))
+    by_name = {_path_name(p): leaf for p, leaf in jax.tree_util.tree_leaves_with_path(raw)}
+    return jax.tree_util.tree_map_with_path(
+        lambda p, value: by_name.get(_path_name(p), value), template)
+
+
 def _first_sentence(text: str, limit: int = 160) -> str:
     """The first sentence of an error message, cut at a word, never mid-word."""
     line = text.strip().splitlines()[0] if text.strip() else ""
@@ -263,11 +288,16 @@ def restore(directory: str, template: Any, step: int | None = None) -> tuple[int
     abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype), template)
     try:
         with _manager(directory) as manager:
-            mismatch = _shape_mismatch(manager.item_metadata(step), abstract)
+            metadata = manager.item_metadata(step)
+            added = _added_config_fields(metadata, abstract)
+            mismatch = _shape_mismatch(metadata, _without(abstract, added))
             if mismatch is not None:
                 raise CheckpointError(f"checkpoint {step} in {directory} {mismatch}: it was saved "
                                       f"with another config (an edited run.json?)")
-            restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+            if added:
+                restored = _restore_without(manager, step, metadata, template)
+            else:
+                restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
     except CheckpointError:
         raise
     except Exception as error:  # orbax raises many types; the reason is what matters
