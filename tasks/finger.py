@@ -11,7 +11,7 @@ our simulator enforces joint limits: the thumb's proximal target 0.25 lies 0.013
 its 0.263 limit and is clipped to the limit, and initial angles are clipped 0.01 rad inside
 the ranges (a start beyond a limit would begin with a large constraint impulse).
 
-Four GPS settings differ from the thesis code (docs/results.md has runs with them and
+Five GPS settings differ from the thesis code (docs/results.md has runs with them and
 without):
   * init_var = 1e-3 (thesis 1e-4): exploration std 0.03 N m against our symmetric 0.7 N m
     torque range; the thesis' 0.01 N m was against a 0.1 N m clip.
@@ -30,8 +30,15 @@ without):
     steps per S-step over the 12 000 pairs of one iteration overfit the four training
     tubes, and 4 of 5 zero-start MDGPS runs lost their unseen conditions after iteration
     5-10; with 1000, 3 of 3 zero-start runs stayed general (CPU, 14 iterations).
-``--set init_var=1e-4 --set nu_min=1e-6 --set entropy_bonus=0 --policy-steps 10000``
-restores the thesis values.
+  * policy_weight_decay = 0.1 (thesis: none; decoupled, AdamW-style): without it the
+    policy, once converged on the four training tubes, kept drifting (parameter norm
+    29.3 -> 32.3 from iteration 10 to 30 at a flat loss: Adam's normalised steps in
+    directions the data no longer constrain) until some unseen starts fell into a second
+    equilibrium at the joint limits: 5 of 7 runs with the other defaults lost generality
+    between iterations 17 and 26 (2-8 deg unseen while seen stayed at 0.05-0.12); the
+    three of them rerun with the decay held it to the end (CPU, 2026-12-17).
+``--set init_var=1e-4 --set nu_min=1e-6 --set entropy_bonus=0 --set policy_weight_decay=0
+--policy-steps 10000`` restores the thesis values.
 
 With ``--algorithm mdgps`` one more default applies (``algorithm_defaults``): eta_min
 5e-3, MDGPS' counterpart of BADMM's nu floor (the KL to the policy has no other weight
@@ -138,7 +145,8 @@ TASK = Task(
     headline="final_joint_error_deg",
     defaults=dict(iterations=30, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
-                  init_var=1e-3, nu_min=5e-3, entropy_bonus=5e-3, policy_steps=1000),
+                  init_var=1e-3, nu_min=5e-3, entropy_bonus=5e-3, policy_steps=1000,
+                  policy_weight_decay=0.1),
     # MDGPS (no nu_t) needs its own floor on the policy-KL weight: without it (and the
     # bonus) it diverged from the PD start (policy loss 7e30, NaN KLs; docs/results.md).
     algorithm_defaults={"mdgps": dict(eta_min=5e-3)},
