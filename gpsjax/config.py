@@ -132,7 +132,8 @@ TRACED_RANGES = {
     "init_var": (0, True), "dynamics_prior_strength": (0, False), "policy_prior_strength": (0, False),
     "dynamics_min_points_per_cluster": (0, True), "policy_min_points_per_cluster": (0, True),
     "regularization": (0, False), "eta_init": (0, True), "eta_min": (0, True), "eta_max": (0, True),
-    "policy_lr": (0, True), "policy_weight_decay": (0, False), "policy_init_var": (0, True), "nu_init": (0, True), "lagrange_rate": (0, False),
+    "policy_lr": (0, True), "policy_weight_decay": (0, False), "policy_init_var": (0, True),
+    "nu_init": (0, True), "lagrange_rate": (0, False),
     "policy_kl_target": (0, True), "nu_increase": (1, False), "nu_decrease": (0, True),
     "nu_min": (0, True), "nu_max": (0, True), "entropy_bonus": (0, False),
 }

@@ -169,7 +169,8 @@ def condition_step_priors(
         keys = jax.random.split(key, valid.shape[0])
         priors, info = jax.vmap(lambda p, pts, v, k: update(p, pts, v, k, **refit_options))(
             priors, points, valid, keys)
-    niws = jax.vmap(step_priors, in_axes=(0, 0, 0, None))(priors, points, valid.astype(points.dtype), strength)
+    weights = valid.astype(points.dtype)
+    niws = jax.vmap(step_priors, in_axes=(0, 0, 0, None))(priors, points, weights, strength)
     return priors, info, niws
 
 

@@ -35,7 +35,7 @@ without):
     29.3 -> 32.3 from iteration 10 to 30 at a flat loss: Adam's normalised steps in
     directions the data no longer constrain) until some unseen starts fell into a second
     equilibrium at the joint limits: 5 of 7 runs with the other defaults lost generality
-    between iterations 17 and 26 (2-8 deg unseen while seen stayed at 0.05-0.12); the
+    between iterations 17 and 26 (2.0-7.5 deg unseen at 30, seen 0.05-0.12); the
     four of them rerun with the decay held it to the end (CPU, 2026-12-17).
 ``--set init_var=1e-4 --set nu_min=1e-6 --set entropy_bonus=0 --set policy_weight_decay=0
 --policy-steps 10000`` restores the thesis values.
