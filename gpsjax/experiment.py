@@ -140,7 +140,7 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     if start not in start_choices(task):
         raise RunError(f"unknown start {start!r} for task {task.name}; choose one of "
                        f"{', '.join(start_choices(task))}")
-    config, iterations = make_config(task, overrides)
+    config, iterations = make_config(task, overrides, start)
     if test_conditions < 1:
         raise RunError(f"test conditions must be positive, got {test_conditions}")
     if validation_conditions < 0:

@@ -90,13 +90,14 @@ def merge_overrides(flags: dict, assignments: dict, flag_names: Optional[dict] =
     return merged
 
 
-def make_config(task, overrides: dict) -> tuple[GPSConfig, int]:
-    """The task's defaults, then its defaults for the chosen algorithm, then ``overrides``
-    (None values ignored) -> (config, iterations)."""
+def make_config(task, overrides: dict, start: str = "task") -> tuple[GPSConfig, int]:
+    """The task's defaults, then its defaults for the chosen algorithm, then those for
+    ``start``, then ``overrides`` (None values ignored) -> (config, iterations)."""
     overrides = {k: v for k, v in overrides.items() if v is not None}
     values = dict(task.defaults)
     algorithm = overrides.get("algorithm", values.get("algorithm", GPSConfig.algorithm))
     values.update(getattr(task, "algorithm_defaults", {}).get(algorithm, {}))
+    values.update(getattr(task, "start_defaults", {}).get(start, {}))
     values.update(overrides)
     iterations = int(values.pop("iterations"))
     if iterations < 1:

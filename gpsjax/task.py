@@ -28,6 +28,8 @@ class Task:
     numbers; headline: the metric the progress bar and summary table lead with;
     defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
     algorithm_defaults: {algorithm: fields} applied over ``defaults`` for that algorithm;
+    start_defaults: {start: fields} applied over both for that start ("zero", a name of
+    ``starts``, or "task": the task's own start), e.g. an exploration noise that suits it;
     initial_controllers(config, env, conditions) -> controllers [N, ...] or None for the
     zero-gain start; starts: further named initial controllers of that signature, chosen
     with ``build_run(start=name)`` / ``train.py --start NAME``; render_scene: the scene scripts/render.py draws, if any;
@@ -49,6 +51,9 @@ class Task:
     # Further defaults per algorithm, over ``defaults`` when that algorithm runs (e.g. the
     # MDGPS settings a task needs); explicit overrides still win.
     algorithm_defaults: Mapping[str, dict] = dataclasses.field(default_factory=dict)
+    # Further defaults per start (a zero-gain start explores with more noise than a PD
+    # law); explicit overrides still win.
+    start_defaults: Mapping[str, dict] = dataclasses.field(default_factory=dict)
     initial_controllers: Optional[Callable] = None
     starts: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
     render_scene: Optional[str] = None  # scene name for sim.scene_path (rendering), if any

@@ -51,9 +51,10 @@ their joint limits (20 deg unseen after 30 iterations); with the exploration sca
 our torque range (init_var 5e-3: 10 % of +-0.7 N m, as the thesis' 0.01 of its 0.1 N m
 clip) the zero start learns (0.1-0.3 deg by iteration 4-10); the later loss of
 generality of those runs was the S-step overfitting and the covariance collapse that
-the last two settings above address. ``--start zero --set init_var=5e-3`` is the
-thesis' start scaled to our torque range; the PD start stays the default until the
-zero start has several seeds at 30 iterations (docs/results.md).
+the last two settings above address. ``--start zero`` is the thesis' start scaled to
+our torque range: it explores with init_var 5e-3 unless one is given
+(``start_defaults``; ``--set init_var=1e-4`` is the thesis' own). The PD start stays the
+default until the zero start has several seeds at 30 iterations (docs/results.md).
 """
 
 from __future__ import annotations
@@ -150,6 +151,10 @@ TASK = Task(
     # MDGPS (no nu_t) needs its own floor on the policy-KL weight: without it (and the
     # bonus) it diverged from the PD start (policy loss 7e30, NaN KLs; docs/results.md).
     algorithm_defaults={"mdgps": dict(eta_min=5e-3)},
+    # From zero gains the exploration is the thesis' scaled to our torque range (10 % of
+    # +-0.7 N m, as its 0.01 of a 0.1 N m clip); with the 1e-3 of the PD start the fingers
+    # stay on their joint limits.
+    start_defaults={"zero": dict(init_var=5e-3)},
     initial_controllers=pd_controllers,
     starts={"pd": pd_controllers},
     render_scene="finger",

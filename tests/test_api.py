@@ -181,3 +181,24 @@ def test_algorithm_defaults_apply_only_to_their_algorithm_and_overrides_win():
     assert badmm.entropy_bonus == 0.0 and badmm.kl_step == pointmass.TASK.defaults["kl_step"]
     assert (mdgps.entropy_bonus, mdgps.kl_step) == (0.25, 3.0)
     assert (chosen.entropy_bonus, chosen.kl_step) == (0.25, 0.5)
+
+
+def test_start_defaults_apply_only_to_their_start_over_the_algorithm_ones_and_overrides_win(tmp_path):
+    import dataclasses
+
+    from gpsjax import experiment
+    from tasks import pointmass
+
+    task = dataclasses.replace(pointmass.TASK, algorithm_defaults={"mdgps": {"init_var": 0.5, "kl_step": 3.0}},
+                               start_defaults={"zero": {"init_var": 0.25}})
+    own, _ = experiment.make_config(task, {})
+    zero, _ = experiment.make_config(task, {}, start="zero")
+    zero_mdgps, _ = experiment.make_config(task, {"algorithm": "mdgps"}, start="zero")
+    chosen, _ = experiment.make_config(task, {"init_var": 0.125}, start="zero")
+    assert own.init_var == pointmass.TASK.defaults.get("init_var", experiment.GPSConfig.init_var)
+    assert zero.init_var == 0.25 and (zero_mdgps.init_var, zero_mdgps.kl_step) == (0.25, 3.0)
+    assert chosen.init_var == 0.125
+    # build_run applies them: the run's config (and so run.json) holds the start's value.
+    sizes = dict(T=3, samples=2, conditions=2, policy_hidden=(4,), dynamics_buffer=4, policy_buffer=4,
+                 dynamics_clusters=2, policy_clusters=2)
+    assert experiment.build_run(str(tmp_path), task, 0, sizes, 2, start="zero").config.init_var == 0.25

@@ -87,5 +87,13 @@ def test_zero_start_is_the_thesis_start(tmp_path):
     np.testing.assert_allclose(K[0, 0, :, :16], -finger.KP * np.eye(16))
     np.testing.assert_allclose(K[0, 0, :, 16:], -finger.KD * np.eye(16))
     assert zero.record["start"] == "zero" and pd.record["start"] == "pd"
+    # Without an explicit init_var each start explores with its own: zero gains with 10 %
+    # of the torque range (thesis' relative noise), the PD law with the task's 1e-3.
+    del sizes["init_var"]
+    assert experiment.build_run(str(tmp_path / "z2"), tasks.get("finger"), 0, dict(sizes), 2, 0,
+                                start="zero").config.init_var == pytest.approx(5e-3)
+    for start in ("task", "pd"):
+        assert experiment.build_run(str(tmp_path / start), tasks.get("finger"), 0, dict(sizes), 2, 0,
+                                    start=start).config.init_var == pytest.approx(1e-3)
     with pytest.raises(experiment.RunError, match="unknown start"):
         experiment.build_run(str(tmp_path / "x"), tasks.get("finger"), 0, dict(sizes), 2, 0, start="pd-ish")
