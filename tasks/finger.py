@@ -13,12 +13,15 @@ the ranges (a start beyond a limit would begin with a large constraint impulse).
 
 Five GPS settings differ from the thesis code (docs/results.md has runs with them and
 without):
-  * init_var = 1e-3 (thesis 1e-4): exploration std 0.03 N m against our symmetric 0.7 N m
-    torque range; the thesis' 0.01 N m was against a 0.1 N m clip.
+  * init_var = 5e-3 (thesis 1e-4): exploration std 0.07 N m, 10 % of our symmetric
+    0.7 N m torque range, as the thesis' 0.01 N m was of its 0.1 N m clip. With the
+    thesis' 1e-4 the fingers stay on their joint limits from zero gains (20 deg unseen
+    after 30 iterations).
   * nu_min = 5e-3 (thesis: no floor): BADMM's nu_t otherwise decays by x0.75 per
-    iteration to ~5e-4 and the policy-KL term stops tying the local controllers to the
-    policy; in our run without the floor the unseen error grew from 0.15 to 18 deg after
-    iteration ~11 (seed 0, H100).
+    iteration to ~3e-4 and the policy-KL term stops tying the local controllers to the
+    policy. Without the floor the unseen error grew from 0.15 to 18 deg after iteration
+    ~11 (PD start, seed 0, H100), and, with every other default of now, from 0.12-0.33
+    to 22 deg after iteration 16 (zero start, seed 0, CPU, 2026-12-17).
   * entropy_bonus = 5e-3 (thesis: none), for BADMM and MDGPS: without it the C-step ->
     S-step loop shrinks the controllers' covariance without bound (precision + R / (eta +
     nu) per iteration; docs/algorithm.md derives it, tests/test_cstep.py checks it), the
@@ -38,23 +41,21 @@ without):
     between iterations 17 and 26 (2.0-7.5 deg unseen at 30, seen 0.05-0.12); the
     four of them rerun with the decay held it to the end (CPU, 2026-12-17).
 ``--set init_var=1e-4 --set nu_min=1e-6 --set entropy_bonus=0 --set policy_weight_decay=0
---policy-steps 10000`` restores the thesis values.
+--policy-steps 10000`` restores the thesis values. With these defaults BADMM from the
+thesis' zero-gain start reached 0.2, 0.22 and 0.152 deg unseen after 30 iterations
+(seeds 0-2; 20.1, 15.7 and 17.4 at the first; thesis 0.89; CPU, 2026-12-17).
 
 With ``--algorithm mdgps`` one more default applies (``algorithm_defaults``): eta_min
 5e-3, MDGPS' counterpart of BADMM's nu floor (the KL to the policy has no other weight
-than eta there). From the zero start MDGPS then reached 0.124 deg unseen after 30
-iterations (20.7 at the first; seed 0, CPU, 2026-12-17).
+than eta there). From the zero start, with every default of now, MDGPS reached 0.232,
+0.149 and 0.142 deg unseen after 30 iterations (seeds 0-2; 20.7, 16.1 and 17.4 at the
+first; CPU, 2026-12-17).
 
-The PD start (also ``--start pd``) departs from the thesis, which started from zero gains:
-``--start zero`` does that. From zero gains with the thesis' 1e-4 the fingers stay on
-their joint limits (20 deg unseen after 30 iterations); with the exploration scaled to
-our torque range (init_var 5e-3: 10 % of +-0.7 N m, as the thesis' 0.01 of its 0.1 N m
-clip) the zero start learns (0.1-0.3 deg by iteration 4-10); the later loss of
-generality of those runs was the S-step overfitting and the covariance collapse that
-the last two settings above address. ``--start zero`` is the thesis' start scaled to
-our torque range: it explores with init_var 5e-3 unless one is given
-(``start_defaults``; ``--set init_var=1e-4`` is the thesis' own). The PD start stays the
-default until the zero start has several seeds at 30 iterations (docs/results.md).
+The default start is the thesis' (K = 0, k = 0, Sigma = init_var I). ``--start pd`` starts
+from a PD law toward the target instead, with init_var 1e-3 unless one is given
+(``start_defaults``): a helpful start, at 0.5 deg unseen before GPS has learned anything;
+with the decay it ended at 0.079 and 0.069 deg (seeds 0 and 2; CPU, 2026-12-17). Until
+2026-12-17 it was the default.
 """
 
 from __future__ import annotations
@@ -69,10 +70,10 @@ from gpsjax.task import Task
 
 TORQUE_LIMIT = sim.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 INITIAL_VARIANCE = 0.05
-# PD start for the local controllers (u = KP (q* - q) - KD qdot): keeps the first samples
-# near the target instead of letting gravity throw every finger into its joint limits,
-# where a linear-Gaussian dynamics fit is poor. GPS then learns the gravity compensation.
-# The thesis started from zero torque; see docs/results.md for both.
+# The named PD start (--start pd; u = KP (q* - q) - KD qdot): keeps the first samples near
+# the target instead of letting gravity throw every finger into its joint limits, so GPS
+# starts at 0.5 deg and only learns the gravity compensation. The default is the thesis'
+# zero-gain start; docs/results.md has both.
 KP = 1.0  # N m / rad: 0.2 rad error -> 0.2 N m, inside the 0.7 N m limit
 KD = 0.05  # N m s / rad: damping ratio ~0.6 with ~0.002 kg m^2 reflected inertia
 LIMIT_MARGIN = 0.01
@@ -146,16 +147,15 @@ TASK = Task(
     headline="final_joint_error_deg",
     defaults=dict(iterations=30, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
-                  init_var=1e-3, nu_min=5e-3, entropy_bonus=5e-3, policy_steps=1000,
+                  init_var=5e-3, nu_min=5e-3, entropy_bonus=5e-3, policy_steps=1000,
                   policy_weight_decay=0.1),
     # MDGPS (no nu_t) needs its own floor on the policy-KL weight: without it (and the
     # bonus) it diverged from the PD start (policy loss 7e30, NaN KLs; docs/results.md).
     algorithm_defaults={"mdgps": dict(eta_min=5e-3)},
-    # From zero gains the exploration is the thesis' scaled to our torque range (10 % of
-    # +-0.7 N m, as its 0.01 of a 0.1 N m clip); with the 1e-3 of the PD start the fingers
-    # stay on their joint limits.
-    start_defaults={"zero": dict(init_var=5e-3)},
-    initial_controllers=pd_controllers,
+    # The PD law starts near the target and explores less (init_var 5e-3 is for zero gains,
+    # whose samples must find the target from the joint limits).
+    start_defaults={"pd": dict(init_var=1e-3)},
+    initial_controllers=None,  # the thesis' zero-gain start
     starts={"pd": pd_controllers},
     render_scene="finger",
     render_target=render_target,

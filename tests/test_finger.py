@@ -17,10 +17,12 @@ from scripts import train
 # MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
 pytestmark = pytest.mark.slow
 
-# The thesis' exploration noise (init_var 1e-4, no nu floor), not the finger defaults: at
-# these sizes (T = 8, M = 4) the defaults' 10x noise makes the 4-iteration cost drift up
-# (seen at T = 8 to 100), while with the thesis noise it falls.
-TINY = ["--set", "init_var=1e-4", "--set", "nu_min=1e-6",
+# The PD start with the thesis' exploration noise (init_var 1e-4, no nu floor), not the
+# finger defaults. In 8 steps from zero gains (the default start) the cost is the initial
+# offset and gravity's pull, which no controller undoes that fast: it stayed at 2.01-2.02
+# over 4 iterations. From the PD law it falls, with the thesis noise; the defaults' 1e-3
+# made it drift up (seen at T = 8 to 100). The zero start end to end: test_cylinder.
+TINY = ["--start", "pd", "--set", "init_var=1e-4", "--set", "nu_min=1e-6",
         "--horizon", "8", "--samples", "4", "--conditions", "2", "--test-conditions", "2",
         "--set", "policy_hidden=16", "--set", "policy_steps=20", "--set", "policy_batch=16",
         "--set", "dynamics_buffer=8", "--set", "policy_buffer=8", "--set", "dynamics_clusters=2",
@@ -67,9 +69,10 @@ def test_three_runs_and_a_resume_compile_each_program_once(finger_runs):
     assert new_programs == (1, 1)
 
 
-def test_zero_start_is_the_thesis_start(tmp_path):
-    """--start zero gives the thesis' controllers (K = 0, k = 0, Sigma = init_var I),
-    --start pd finger's PD law, and the choice is kept in run.json for resume."""
+def test_zero_start_is_the_thesis_start_and_the_default(tmp_path):
+    """--start zero (and the default start) gives the thesis' controllers (K = 0, k = 0,
+    Sigma = init_var I), --start pd finger's PD law, and the choice is kept in run.json
+    for resume."""
     import tasks
     from gpsjax import experiment
 
@@ -87,13 +90,15 @@ def test_zero_start_is_the_thesis_start(tmp_path):
     np.testing.assert_allclose(K[0, 0, :, :16], -finger.KP * np.eye(16))
     np.testing.assert_allclose(K[0, 0, :, 16:], -finger.KD * np.eye(16))
     assert zero.record["start"] == "zero" and pd.record["start"] == "pd"
-    # Without an explicit init_var each start explores with its own: zero gains with 10 %
-    # of the torque range (thesis' relative noise), the PD law with the task's 1e-3.
+    # The task's own start is the thesis' zero gains. Without an explicit init_var each
+    # start explores with its own: zero gains with 10 % of the torque range (the thesis'
+    # relative noise), the PD law with 1e-3.
     del sizes["init_var"]
-    assert experiment.build_run(str(tmp_path / "z2"), tasks.get("finger"), 0, dict(sizes), 2, 0,
-                                start="zero").config.init_var == pytest.approx(5e-3)
-    for start in ("task", "pd"):
-        assert experiment.build_run(str(tmp_path / start), tasks.get("finger"), 0, dict(sizes), 2, 0,
-                                    start=start).config.init_var == pytest.approx(1e-3)
+    for start in ("task", "zero"):
+        run = experiment.build_run(str(tmp_path / start), tasks.get("finger"), 0, dict(sizes), 2, 0, start=start)
+        c = jax.device_get(run.state.controllers)
+        assert np.all(c.K == 0) and np.all(c.k == 0) and run.config.init_var == pytest.approx(5e-3)
+    assert experiment.build_run(str(tmp_path / "p2"), tasks.get("finger"), 0, dict(sizes), 2, 0,
+                                start="pd").config.init_var == pytest.approx(1e-3)
     with pytest.raises(experiment.RunError, match="unknown start"):
         experiment.build_run(str(tmp_path / "x"), tasks.get("finger"), 0, dict(sizes), 2, 0, start="pd-ish")
