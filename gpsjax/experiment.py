@@ -42,7 +42,7 @@ from gpsjax.task import Task
 # Re-exported: callers use them as gpsjax.experiment.<name>.
 from gpsjax.run_config import (START_CHOICES, Run, RunError, TaskSource, check_task,  # noqa: F401
                                make_config, merge_overrides, parse_overrides, resolve_task,
-                               start_choices)
+                               resolve_start, start_choices)
 from gpsjax.run_files import (BEST, BEST_RECORD, CHECKPOINTS, METRICS, PLOT, RUN_RECORD,  # noqa: F401
                               best_choice, best_row, is_run_directory, prepare_directory, read_best,
                               read_metrics, reconcile_best, repair_metrics, resume_settings, resume_step,
@@ -151,10 +151,11 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     validation = task.validation_conditions(seed, validation_conditions)
     problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost)
     controllers = None  # init_gps_state's default is the zero start
-    if start == "task" and task.initial_controllers is not None:
+    built = resolve_start(task, start)
+    if built == "task":
         controllers = task.initial_controllers(config, env, conditions)
-    elif start in task.starts:
-        controllers = task.starts[start](config, env, conditions)
+    elif built in task.starts:
+        controllers = task.starts[built](config, env, conditions)
     state = init_gps_state(problem, config, jax.random.PRNGKey(seed), controllers)
     return Run(directory, task, config, iterations, seed, tests, problem, state, validation, start)
 

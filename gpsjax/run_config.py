@@ -92,12 +92,16 @@ def merge_overrides(flags: dict, assignments: dict, flag_names: Optional[dict] =
 
 def make_config(task, overrides: dict, start: str = "task") -> tuple[GPSConfig, int]:
     """The task's defaults, then its defaults for the chosen algorithm, then those for
-    ``start``, then ``overrides`` (None values ignored) -> (config, iterations)."""
+    ``start``, then ``overrides`` (None values ignored) -> (config, iterations).
+
+    "task" for a task without its own initial controllers builds the zero start, so it
+    takes the "zero" start's defaults: one start, one set of defaults, by whichever
+    name it was asked for."""
     overrides = {k: v for k, v in overrides.items() if v is not None}
     values = dict(task.defaults)
     algorithm = overrides.get("algorithm", values.get("algorithm", GPSConfig.algorithm))
     values.update(getattr(task, "algorithm_defaults", {}).get(algorithm, {}))
-    values.update(getattr(task, "start_defaults", {}).get(start, {}))
+    values.update(getattr(task, "start_defaults", {}).get(resolve_start(task, start), {}))
     values.update(overrides)
     iterations = int(values.pop("iterations"))
     if iterations < 1:
@@ -139,3 +143,11 @@ START_CHOICES = ("task", "zero")
 
 def start_choices(task: Task) -> tuple:
     return START_CHOICES + tuple(task.starts)
+
+
+def resolve_start(task: Task, start: str) -> str:
+    """The start that ``start`` builds: "task" is "zero" where the task has no
+    initial controllers of its own; every other name is itself."""
+    if start == "task" and getattr(task, "initial_controllers", None) is None:
+        return "zero"
+    return start

@@ -29,7 +29,9 @@ class Task:
     defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
     algorithm_defaults: {algorithm: fields} applied over ``defaults`` for that algorithm;
     start_defaults: {start: fields} applied over both for that start ("zero", a name of
-    ``starts``, or "task": the task's own start), e.g. an exploration noise that suits it;
+    ``starts``, or "task": the task's own initial controllers; a task without them starts
+    from zero gains by default and so takes the "zero" entry), e.g. an exploration noise
+    that suits it;
     initial_controllers(config, env, conditions) -> controllers [N, ...] or None for the
     zero-gain start; starts: further named initial controllers of that signature, chosen
     with ``build_run(start=name)`` / ``train.py --start NAME``; render_scene: the scene scripts/render.py draws, if any;

@@ -191,13 +191,18 @@ def test_start_defaults_apply_only_to_their_start_over_the_algorithm_ones_and_ov
 
     task = dataclasses.replace(pointmass.TASK, algorithm_defaults={"mdgps": {"init_var": 0.5, "kl_step": 3.0}},
                                start_defaults={"zero": {"init_var": 0.25}})
-    own, _ = experiment.make_config(task, {})
     zero, _ = experiment.make_config(task, {}, start="zero")
     zero_mdgps, _ = experiment.make_config(task, {"algorithm": "mdgps"}, start="zero")
     chosen, _ = experiment.make_config(task, {"init_var": 0.125}, start="zero")
-    assert own.init_var == pointmass.TASK.defaults.get("init_var", experiment.GPSConfig.init_var)
     assert zero.init_var == 0.25 and (zero_mdgps.init_var, zero_mdgps.kl_step) == (0.25, 3.0)
     assert chosen.init_var == 0.125
+    # "task" names the start it builds: zero gains for a task without its own controllers
+    # (so the zero start's defaults), the task's controllers (so not them) for one with.
+    assert pointmass.TASK.initial_controllers is None
+    assert experiment.make_config(task, {})[0].init_var == 0.25
+    own = dataclasses.replace(task, initial_controllers=lambda config, env, conditions: None)
+    assert experiment.make_config(own, {})[0].init_var == pointmass.TASK.defaults.get(
+        "init_var", experiment.GPSConfig.init_var)
     # build_run applies them: the run's config (and so run.json) holds the start's value.
     sizes = dict(T=3, samples=2, conditions=2, policy_hidden=(4,), dynamics_buffer=4, policy_buffer=4,
                  dynamics_clusters=2, policy_clusters=2)
