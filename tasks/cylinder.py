@@ -154,23 +154,50 @@ def _layout(mj_model):
                 origin=np.asarray(origin, np.float32), rotation=np.asarray(rotation, np.float32))
 
 
-def reset_fn(mj_model, settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
-    """reset(params, condition [10]) -> SimState after the settle (see the module docstring)."""
+def _settle_parts(mj_model, solver_loop: str):
+    """(start(params, condition) -> SimState before the settle, physics(params, data) ->
+    data one physics step of the settle later): what reset and settle_taxels_fn share."""
     lay = _layout(mj_model)
     qpos0 = np.array(mj_model.qpos0, np.float32)
     z = cylinder_height()
     settle = sim.hold_servo(mj_model, np.ones(16, bool), SETTLE_TARGET)
 
-    def reset(params, condition):
+    def start(params, condition):
         qpos = jnp.asarray(qpos0, condition.dtype).at[lay["q_used"]].set(condition[:USED_FINGERS])
         centre = jnp.concatenate([condition[USED_FINGERS:USED_FINGERS + 2], jnp.full((1,), z, condition.dtype)])
         mocap = jnp.asarray(lay["origin"]) + jnp.asarray(lay["rotation"]) @ centre
-        start = sim.set_joint_state(params, qpos, mocap_pos=mocap[None])
+        return sim.set_joint_state(params, qpos, mocap_pos=mocap[None])
 
-        def physics(_, data):
-            return sim.physics_step(params, settle(params, data), solver_loop=solver_loop)
+    def physics(params, data):
+        return sim.physics_step(params, settle(params, data), solver_loop=solver_loop)
 
-        data = jax.lax.fori_loop(0, settle_steps * SUBSTEPS, physics, start.data)
+    return start, physics
+
+
+def settle_taxels_fn(mj_model, settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
+    """settle_taxels(params, condition [10]) -> taxels [settle_steps, n_tips * 23], read at the
+    end of every control step of the settle (the last row is the reset's): when the tips
+    reach the cylinder. Not part of training (reset runs the settle without reading)."""
+    start, physics = _settle_parts(mj_model, solver_loop)
+
+    def settle_taxels(params, condition):
+        def control_step(data, _):
+            data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: physics(params, d), data)
+            return data, sim.read_taxels(params, data)
+
+        return jax.lax.scan(control_step, start(params, condition).data, length=settle_steps)[1]
+
+    return settle_taxels
+
+
+def reset_fn(mj_model, settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
+    """reset(params, condition [10]) -> SimState after the settle (see the module docstring)."""
+    lay = _layout(mj_model)
+    start, physics = _settle_parts(mj_model, solver_loop)
+
+    def reset(params, condition):
+        data = jax.lax.fori_loop(0, settle_steps * SUBSTEPS, lambda _, d: physics(params, d),
+                                 start(params, condition).data)
         # Torque control from rest, the cylinder at angle 0. The taxels (and the contacts
         # they come from) are the settle's last step's: zeroing velocities and turning the
         # axisymmetric cylinder move no geometry.

@@ -75,11 +75,14 @@ def c_reference(mj_model, cond, us):
     mujoco.mj_forward(mj_model, d)
     target = np.zeros(16)
     target[:8] = [0.0, 1.3, 0.35, 1.0, 0.0, 0.7, 0.9, 0.8]
-    for _ in range(30 * 10):
+    tips = tactile.tip_geom_ids(mj_model, sim.TIP_GEOMS)
+    settle_taxels = []
+    for step in range(30 * 10):
         d.ctrl[:] = _servo(mj_model, d, target)
         mujoco.mj_step(mj_model, d)
-    tips = tactile.tip_geom_ids(mj_model, sim.TIP_GEOMS)
-    out = dict(taxels0=tactile.taxel_readings_numpy(mj_model, d, tips),
+        if step % 10 == 9:
+            settle_taxels.append(tactile.taxel_readings_numpy(mj_model, d, tips))
+    out = dict(taxels0=tactile.taxel_readings_numpy(mj_model, d, tips), settle_taxels=np.array(settle_taxels),
                contacts0={frozenset((mj_model.geom(c.geom[0]).name, mj_model.geom(c.geom[1]).name))
                           for c in d.contact[:d.ncon]})
     d.qpos[mj_model.joint("cylinder_hinge").qposadr[0]] = 0.0
@@ -298,6 +301,14 @@ for part in ("local", "policy_train", "policy_test"):
         out[part + "_" + key] = np.asarray(getattr(result[part], key)[:, 0])
     out[part + "_mean"] = np.asarray(mean(jnp.asarray(out[part + "_O"])))
 np.savez(root + "/evaluation.npz", **out)
+# The touch plot of the straight run, its trace kept for the test.
+from scripts import plot_touch
+traced = {{}}
+trace = plot_touch.touch_trace
+plot_touch.touch_trace = lambda run, condition: traced.setdefault("trace", (condition, trace(run, condition)))[1]
+assert plot_touch.main([root + "/straight", "--seed", "0"]) == 0
+condition, trace = traced["trace"]
+np.savez(root + "/touch.npz", condition=condition, **trace)
 """
 
 
@@ -323,7 +334,7 @@ def test_cylinder_run_writes_its_files_and_cost_falls(cylinder_runs):
 
     straight, _, stdout = cylinder_runs
     assert sorted(os.listdir(straight)) == ["best", "best.json", "checkpoints", "learning_curve.png", "metrics.jsonl",
-                                            "run.json"]
+                                            "run.json", "touch.png"]  # touch.png: plot_touch.py, run by the driver
     record = json.load(open(os.path.join(straight, "run.json")))
     assert record["task"] == "cylinder" and record["config"]["T"] == 20 and record["start"] == "task"
     assert record["config"]["init_var"] == pytest.approx(1e-3) and record["config"]["nu_min"] == pytest.approx(5e-3)
@@ -374,6 +385,46 @@ def test_policy_sees_the_observation_and_controllers_the_state(cylinder_runs):
                                rtol=1e-4, atol=1e-5)
     # Not trivially zero: the evaluated policy acts and the taxels of the seen rollouts read.
     assert np.abs(e["policy_train_U"]).max() > 1e-3 and e["policy_train_O"][..., 12:58].max() > 0
+
+
+def test_touch_plot_reads_the_settle_as_mujoco_c(cylinder_runs):
+    """scripts/plot_touch.py on the straight run: the summed thumb and index taxels after each
+    settle step equal MuJoCo C's settle of the same condition; the rollout's first row (the
+    reset state) reads the settle's last step; the PNG and the per-tip summary appear."""
+    straight, _, stdout = cylinder_runs
+    trace = dict(np.load(os.path.join(os.path.dirname(straight), "touch.npz")))
+    mj_model, _ = cylinder._model()
+    reference = c_reference(mj_model, trace["condition"].astype(np.float64), np.zeros((0, 6)))
+    summed = reference["settle_taxels"][:, :46].reshape(-1, 2, 23).sum(-1)
+    assert trace["settle"].shape == (cylinder.SETTLE_STEPS, 2) and trace["taxels"].shape == (21, 2)
+    assert summed.max() > 0.1  # a tip reaches the cylinder during this settle
+    # The same settle step brings each tip into contact; the impact's readings (float32
+    # MJX against float64 C, the stiffest quantity of the settle) within 10 % (measured: 6.5 %
+    # at most, 2 of 60), the settled ones within 2 % as the reset test's taxels.
+    first = lambda readings: [int(np.argmax(column > 1e-3)) if (column > 1e-3).any() else -1
+                              for column in readings.T]
+    assert first(trace["settle"]) == first(summed)
+    np.testing.assert_allclose(trace["settle"], summed, atol=1e-2, rtol=0.1)
+    np.testing.assert_allclose(trace["settle"][-5:], summed[-5:], atol=1e-2, rtol=2e-2)
+    np.testing.assert_allclose(trace["taxels"][0], trace["settle"][-1], rtol=1e-6)
+    assert trace["angle"][0] == 0.0 and np.isfinite(trace["angle"]).all()
+    assert os.path.getsize(os.path.join(straight, "touch.png")) > 10_000
+    assert "thumb tip: in contact" in stdout and "index tip: in contact" in stdout
+
+
+def test_touch_plot_refuses_other_tasks_and_keeps_an_existing_png(tmp_path, capsys):
+    from scripts import plot_touch
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"task": "finger"}))
+    with pytest.raises(SystemExit) as exit_info:
+        plot_touch.main([str(run)])
+    assert exit_info.value.code == 2 and "'finger' run; the touch plot is for cylinder runs" in capsys.readouterr().err
+    (run / "touch.png").write_bytes(b"kept")
+    with pytest.raises(SystemExit):
+        plot_touch.main([str(run)])
+    assert "already exists" in capsys.readouterr().err and (run / "touch.png").read_bytes() == b"kept"
 
 
 def test_default_start_is_the_thesis_zero_start_and_press_is_named(tmp_path):

@@ -1,0 +1,150 @@
+#!/usr/bin/env python
+"""Plot what the fingertips feel in one rollout of a cylinder run: python scripts/plot_touch.py RUN_DIR
+
+A taxel sanity check a person can read (issue: cylinder rolling): on one fresh unseen
+condition, the summed taxel readings of the thumb and index tips through the settle (the
+weak servo closing the fingers on the cylinder, read after every control step) and then
+through the global policy's mean-action rollout, above the cylinder angle with the two
+targets (+-180 deg). Contact should appear during the settle and, where the policy keeps
+rolling, stay on. Writes RUN_DIR/touch.png (never replaced unless --overwrite) and prints
+per tip the first settle step in contact and the share of control steps in contact.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int  # noqa: E402
+
+TIPS = ("thumb", "index")  # the first two tips of sim.TIP_GEOMS, the ones the policy reads
+CONTACT = 1e-3  # N summed over a tip's taxels: "in contact" for the printed summary
+
+
+def touch_trace(run, condition):
+    """{settle [S, 2], taxels [T + 1, 2] (summed per tip: N), angle [T + 1] (rad)} for one
+    condition [dC]: settle rows after each settle step, then the reset state and the state
+    after each of the policy's mean actions."""
+    import jax
+    import jax.numpy as jnp
+
+    from gpsjax import tactile
+    from gpsjax.gps import policy_network
+    from gpsjax.rollout import rollout_policy
+    from tasks import cylinder
+
+    env, T = run.problem.env, int(run.config.T)
+    mj_model, _ = cylinder._model()
+    hinge = int(mj_model.joint("cylinder_hinge").qposadr[0])
+    network = policy_network(run.state.config, env)
+    n = tactile.TAXELS_PER_TIP
+
+    def per_tip(taxels):
+        return taxels[..., :len(TIPS) * n].reshape(taxels.shape[:-1] + (len(TIPS), n)).sum(-1)
+
+    def trace(params, policy, condition):
+        settle = cylinder.settle_taxels_fn(mj_model)(params, condition)
+        noise = jnp.zeros((1, 1, T, env.dU))
+        record = lambda s: {"taxels": per_tip(s.taxels), "angle": s.data.qpos[hinge]}
+        _, states = rollout_policy(env, condition[None], lambda o: network.mean(policy, o), noise, record=record)
+        return {"settle": per_tip(settle), "taxels": states["taxels"][0, 0], "angle": states["angle"][0, 0]}
+
+    return jax.device_get(jax.jit(trace)(env.params, run.state.policy, jnp.asarray(condition)))
+
+
+def touch_figure(trace, dt: float, title: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    settle, taxels, angle = (np.asarray(trace[k]) for k in ("settle", "taxels", "angle"))
+    S, T1 = settle.shape[0], taxels.shape[0]
+    t_settle = dt * (np.arange(S) + 1 - S)  # the last settle row is the reset state at t = 0
+    t = dt * np.arange(T1)
+    figure, (touch, turn) = plt.subplots(2, 1, figsize=(7, 5), sharex=True, constrained_layout=True)
+    for tip, colour in zip(range(len(TIPS)), ("tab:blue", "tab:orange")):
+        touch.plot(np.concatenate([t_settle, t[1:]]), np.concatenate([settle[:, tip], taxels[1:, tip]]),
+                   color=colour, label=f"{TIPS[tip]} tip")
+    for axis in (touch, turn):
+        axis.axvspan(t_settle[0] - dt, 0.0, color="0.9", zorder=0)
+    touch.text(t_settle[0] - dt, touch.get_ylim()[1], " settle (servo)", va="top", fontsize=8)
+    touch.set_ylabel("summed taxels (N)")
+    touch.legend(loc="upper right", fontsize=8)
+    turn.plot(t, np.degrees(angle), color="k", label="cylinder angle")
+    for target in (180.0, -180.0):
+        turn.axhline(target, color="tab:green", linestyle="--", linewidth=1)
+    turn.set_ylabel("cylinder angle (deg)")
+    turn.set_xlabel("time (s); torque control from 0")
+    touch.set_title(title, fontsize=9)
+    return figure
+
+
+def main(argv=None) -> int:
+    parser = OneLineParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the fresh unseen condition")
+    parser.add_argument("--best", action="store_true",
+                        help="the best validation iteration's policy (best/) instead of the last")
+    parser.add_argument("--output", help="PNG path (default RUN_DIR/touch.png)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    add_compile_cache_argument(parser)
+    args = parser.parse_args(argv)
+    if not os.path.isdir(args.run_dir):
+        parser.fail(f"{args.run_dir} is not a run directory")
+    output = args.output or os.path.join(args.run_dir, "touch.png")
+    if not output.lower().endswith(".png"):
+        parser.fail(f"--output {output!r} must end in .png")
+    if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
+        parser.fail(f"the directory of --output {output!r} does not exist")
+    if os.path.exists(output) and not args.overwrite:
+        parser.fail(f"{output} already exists; pass --overwrite to replace it or choose another --output")
+
+    import numpy as np
+
+    import tasks
+    from gpsjax import checkpoint, experiment
+
+    experiment.enable_compile_cache(args.compile_cache)
+    try:
+        record = checkpoint.read_sidecar(os.path.join(args.run_dir, experiment.RUN_RECORD))
+        if not isinstance(record, dict):
+            raise experiment.RunError(f"run record in {args.run_dir} is malformed")
+        if record.get("task") != "cylinder":
+            raise experiment.RunError(f"{args.run_dir} is a {record.get('task')!r} run; the touch plot is "
+                                      f"for cylinder runs")
+        run = experiment.load_run(args.run_dir, tasks.get, best=args.best)
+    except (experiment.RunError, checkpoint.CheckpointError, ValueError) as error:
+        parser.fail(str(error))
+
+    condition = run.task.fresh_conditions(args.seed, 1)[0]
+    iteration = int(run.state.iteration)
+    print(f"cylinder run {args.run_dir} after {iteration} iterations{' (best/)' if args.best else ''}: "
+          f"settle and policy rollout on one fresh unseen condition (seed {args.seed})", flush=True)
+    trace = touch_trace(run, condition)
+    from tasks import cylinder
+
+    dt = float(run.problem.env.params.opt.timestep) * cylinder.SUBSTEPS
+    if not all(np.isfinite(np.asarray(v)).all() for v in trace.values()):
+        parser.fail("the rollout went non-finite; nothing plotted")
+    final = float(np.degrees(trace["angle"][-1]))
+    for tip, name in enumerate(TIPS):
+        touching = np.flatnonzero(trace["settle"][:, tip] > CONTACT)
+        first = f"from settle step {touching[0] + 1} of {trace['settle'].shape[0]}" if touching.size else \
+            "not during the settle"
+        share = float((trace["taxels"][1:, tip] > CONTACT).mean())
+        print(f"  {name} tip: in contact {first}; in {100 * share:.0f} % of the {trace['taxels'].shape[0] - 1} "
+              f"control steps")
+    print(f"  cylinder angle after {trace['angle'].shape[0] - 1} steps: {final:.1f} deg")
+    figure = touch_figure(trace, dt, f"{args.run_dir}, iteration {iteration}, fresh unseen condition "
+                                     f"(seed {args.seed}): final angle {final:.1f} deg")
+    figure.savefig(output, dpi=120)
+    print(f"wrote {output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
