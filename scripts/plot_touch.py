@@ -107,6 +107,7 @@ def main(argv=None) -> int:
 
     import tasks
     from gpsjax import checkpoint, experiment
+    from tasks import cylinder
 
     experiment.enable_compile_cache(args.compile_cache)
     try:
@@ -125,8 +126,6 @@ def main(argv=None) -> int:
     print(f"cylinder run {args.run_dir} after {iteration} iterations{' (best/)' if args.best else ''}: "
           f"settle and policy rollout on one fresh unseen condition (seed {args.seed})", flush=True)
     trace = touch_trace(run, condition)
-    from tasks import cylinder
-
     dt = float(run.problem.env.params.opt.timestep) * cylinder.SUBSTEPS
     if not all(np.isfinite(np.asarray(v)).all() for v in trace.values()):
         parser.fail("the rollout went non-finite; nothing plotted")
