@@ -20,6 +20,7 @@ def static(default):
 
 ALGORITHMS = ("badmm", "mdgps")
 STEP_RULES = ("anchor", "controllers")
+OBS_SCALES = ("dim", "group")
 
 
 @struct.dataclass
@@ -46,6 +47,12 @@ class GPSConfig:
     # anchor (BADMM: the local controllers; MDGPS: the linearised global policy, cbfinn's
     # rule), or "controllers", the local controllers for both algorithms.
     step_rule: str = static("anchor")
+    # The policy's input z-score: "dim", one std per observation entry (floored at 1e-3),
+    # set from the first S-step's samples and frozen (thesis code); "group", the same but
+    # entries of one ``Environment.obs_groups`` range (one fingertip's taxels) share the
+    # pooled std of the range, so a taxel that never fired in training is not scaled by
+    # 1/1e-3 when it fires later. Without groups both are the same.
+    obs_scale: str = static("dim")
 
     # --- traced: values that may change without recompiling ----------------------
     kl_step: float = 0.2  # epsilon per time step: target KL = kl_step * step_mult * T
@@ -90,6 +97,8 @@ class GPSConfig:
             problems.append(f"T must be at least 2, got {self.T}")
         if self.algorithm not in ALGORITHMS:
             problems.append(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        if self.obs_scale not in OBS_SCALES:
+            problems.append(f"obs_scale must be one of {OBS_SCALES}, got {self.obs_scale!r}")
         if self.step_rule not in STEP_RULES:
             problems.append(f"step_rule must be one of {STEP_RULES}, got {self.step_rule!r}")
         for name, (low, strict) in TRACED_RANGES.items():

@@ -29,6 +29,9 @@ class Environment:
     state(params, sim_state) -> x [dX]: the full state the local controllers see.
     observe(params, sim_state) -> o [dO]: what the global policy sees.
     clip_action(u) -> u [dU]: the actuator limits; the rollout records the clipped action.
+    obs_groups: ((start, stop), ...) disjoint ranges of o whose entries measure one quantity
+        in one unit (the taxels of one fingertip): with ``GPSConfig.obs_scale="group"`` the
+        policy's input z-score gives each range one shared scale (``gpsjax.policy``).
 
     ``Environment.create`` works dX and dO out from the functions; ``gpsjax.sim.
     make_environment`` builds one for an MJCF.
@@ -43,10 +46,14 @@ class Environment:
     dX: int = struct.field(pytree_node=False)
     dU: int = struct.field(pytree_node=False)
     dO: int = struct.field(pytree_node=False)
+    obs_groups: tuple = struct.field(pytree_node=False, default=())
+
+    def __post_init__(self):
+        check_obs_groups(self.obs_groups, self.dO)
 
     @classmethod
     def create(cls, params: Any, reset, step, state, observe=None, clip_action=None, *, dU: int,
-               condition: Any) -> "Environment":
+               condition: Any, obs_groups=()) -> "Environment":
         """An Environment whose dX and dO are read off its functions, not declared.
 
         condition: an example condition [dC] (an array, or a ``jax.ShapeDtypeStruct``):
@@ -73,7 +80,37 @@ class Environment:
         if u.shape != (dU,):
             raise ValueError(f"Environment.create: clip_action turns [{dU}] into {tuple(u.shape)}")
         return cls(params=params, reset=reset, step=step, state=state, observe=observe, clip_action=clip_action,
-                   dX=int(x.shape[0]), dU=dU, dO=int(o.shape[0]))
+                   dX=int(x.shape[0]), dU=dU, dO=int(o.shape[0]), obs_groups=normalize_obs_groups(obs_groups))
+
+
+def normalize_obs_groups(obs_groups) -> tuple:
+    """((start, stop), ...) as a tuple of int pairs (a hashable static field); slices and
+    lists are accepted. Raises a one-line ValueError for anything else."""
+    pairs = []
+    for group in obs_groups:
+        if isinstance(group, slice):
+            if group.step not in (None, 1):
+                raise ValueError(f"obs_groups: a group must be a contiguous range, got {group!r}")
+            group = (group.start or 0, group.stop)
+        try:
+            start, stop = group
+            if any(isinstance(v, bool) or int(v) != v for v in (start, stop)):
+                raise TypeError
+        except (TypeError, ValueError):
+            raise ValueError(f"obs_groups: each group must be a (start, stop) pair of ints, got {group!r}") from None
+        pairs.append((int(start), int(stop)))
+    return tuple(pairs)
+
+
+def check_obs_groups(obs_groups: tuple, dO: int) -> None:
+    """One-line ValueError unless the groups are disjoint non-empty ranges inside [0, dO)."""
+    covered = set()
+    for start, stop in obs_groups:
+        if not 0 <= start < stop <= dO:
+            raise ValueError(f"obs_groups: ({start}, {stop}) is not a non-empty range inside the {dO} observations")
+        if covered & set(range(start, stop)):
+            raise ValueError(f"obs_groups: ({start}, {stop}) overlaps another group")
+        covered |= set(range(start, stop))
 
 
 def trace_step(params, reset, step, state, observe, clip_action, dU: int, condition, *, failure: str,

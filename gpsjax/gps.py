@@ -72,7 +72,8 @@ class GPSState:
 
 
 def policy_network(config: GPSConfig, env: Environment) -> policy_lib.PolicyNetwork:
-    return policy_lib.PolicyNetwork(hidden=tuple(config.policy_hidden), action_dim=env.dU)
+    obs_groups = env.obs_groups if config.obs_scale == "group" else ()
+    return policy_lib.PolicyNetwork(hidden=tuple(config.policy_hidden), action_dim=env.dU, obs_groups=obs_groups)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))

@@ -69,11 +69,14 @@ class PolicyState:
 class PolicyNetwork:
     """Static configuration of the policy (hashable, not traced).
 
-    action_dim: dU; hidden: widths of the ReLU layers (thesis: six layers of 150).
+    action_dim: dU; hidden: widths of the ReLU layers (thesis: six layers of 150);
+    obs_groups: ((start, stop), ...) ranges of the observation whose entries share one
+    z-score scale (``pooled_std``); () gives every entry its own (the thesis).
     """
 
     action_dim: int = struct.field(pytree_node=False)
     hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(150,) * 6)
+    obs_groups: tuple = struct.field(pytree_node=False, default=())
 
     @property
     def module(self) -> MLP:
@@ -158,6 +161,23 @@ def normalize_weights(weights: jax.Array, valid: jax.Array) -> jax.Array:
     return jnp.where(valid, jnp.minimum(w, 2.0 * median), 0.0)
 
 
+def pooled_std(var: jax.Array, obs_groups: tuple) -> jax.Array:
+    """Per-entry z-score scale [dO] from per-entry variances var [dO]: sqrt(var_i) outside
+    the groups, and inside each (start, stop) group the pooled sqrt(mean var) of its
+    entries (each about its own mean), all floored at ``OBS_STD_FLOOR``.
+
+    Why pool: the taxels of one fingertip read one force in one unit, but in a few
+    training rollouts most of them never fire, and a per-entry std puts those at the
+    floor, so one later touch on them reaches |z| in the tens of thousands (measured on
+    the cylinder) and the network extrapolates wildly. A shared scale keeps a taxel's z
+    proportional to its force.
+    """
+    std = jnp.sqrt(var)
+    for start, stop in obs_groups:
+        std = std.at[start:stop].set(jnp.sqrt(jnp.mean(var[start:stop])))
+    return jnp.maximum(std, OBS_STD_FLOOR)
+
+
 def _sample_losses(
     network: PolicyNetwork,
     params: Any,
@@ -189,8 +209,9 @@ def train(
     ``num_steps`` (static) minibatches of ``batch_size`` (static) samples drawn with
     replacement from the valid samples, warm-starting from ``state.params`` and
     ``state.opt_state``. On the first call (``normalizer_frozen`` False) the observation
-    z-score is set from the valid samples (std floored at 1e-3) and frozen, so that later
-    fits and the rollouts keep seeing the same input scaling.
+    z-score is set from the valid samples (std floored at 1e-3, pooled over each of
+    ``network.obs_groups``: ``pooled_std``) and frozen, so that later fits and the
+    rollouts keep seeing the same input scaling.
 
     Args:
       obs: [S, dO] observations.
@@ -229,7 +250,7 @@ def train(
     count = jnp.maximum(num_valid, 1).astype(obs.dtype)
     mean = jnp.sum(obs, axis=0) / count
     var = jnp.sum(jnp.where(valid[:, None], (obs - mean) ** 2, 0.0), axis=0) / count
-    std = jnp.maximum(jnp.sqrt(var), OBS_STD_FLOOR)
+    std = pooled_std(var, network.obs_groups)
     set_now = jnp.logical_and(~state.normalizer_frozen, num_valid > 0)
     state = state.replace(
         obs_mean=jnp.where(set_now, mean, state.obs_mean),

@@ -23,7 +23,7 @@ from flax import struct
 from gpsjax._quiet import mjx  # MJX without its Warp probe messages
 
 from gpsjax import tactile
-from gpsjax.env import Environment
+from gpsjax.env import Environment, normalize_obs_groups
 from gpsjax.mjx_solver_patch import unrolled_solver  # noqa: F401  (re-exported: sim.unrolled_solver)
 
 from gpsjax.model import (  # noqa: F401  (re-exported: sim.load_model, sim.SCENES, ...)
@@ -254,6 +254,7 @@ def make_environment(
     pre_substep: Optional[Callable[[mjx.Model, mjx.Data], mjx.Data]] = None,
     solver_loop: str = "auto",
     unroll_substeps: int = 1,
+    obs_groups=(),
 ) -> Environment:
     """An Environment whose params are ``mjx_model``.
 
@@ -265,7 +266,8 @@ def make_environment(
     (default: u is ctrl, dU = nu); give dU with it. clip_action clips an action to the
     actuators' ctrlrange (unlimited ones: not at all), or with action_to_ctrl every entry
     to +-the model's torque limit; step applies ``control_step`` with ``substeps``,
-    ``solver_loop`` and ``unroll_substeps``.
+    ``solver_loop`` and ``unroll_substeps``. obs_groups: ranges of the observation that
+    share one input scale (``Environment``; ``taxel_obs_groups`` gives the taxels' ranges).
     """
     resolve_solver_loop(solver_loop)  # a bad name fails here, not at trace time
     reset = reset or joint_reset_fn(mj_model)
@@ -295,4 +297,12 @@ def make_environment(
     dX = int(jax.eval_shape(state, mjx_model, example).shape[0])
     dO = int(jax.eval_shape(observe, mjx_model, example).shape[0])
     return Environment(params=mjx_model, reset=reset, step=step, state=state, observe=observe,
-                       clip_action=clip_action, dX=dX, dU=int(dU), dO=dO)
+                       clip_action=clip_action, dX=dX, dU=int(dU), dO=dO,
+                       obs_groups=normalize_obs_groups(obs_groups))
+
+
+def taxel_obs_groups(first: int, num_tips: int) -> tuple:
+    """((start, stop), ...): one group of ``tactile.TAXELS_PER_TIP`` per fingertip for an
+    observation whose taxels run from index ``first``, tip after tip."""
+    n = tactile.TAXELS_PER_TIP
+    return tuple((first + i * n, first + (i + 1) * n) for i in range(num_tips))

@@ -271,7 +271,8 @@ def make_env(settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
     mj_model, mjx_model = _model()
     return sim.make_environment(mj_model, mjx_model, reset=reset_fn(mj_model, settle_steps, solver_loop),
                                 state=state_fn(mj_model), observe=sim.hand_observe_fn(mj_model),
-                                substeps=SUBSTEPS, solver_loop=solver_loop)
+                                substeps=SUBSTEPS, solver_loop=solver_loop,
+                                obs_groups=sim.taxel_obs_groups(OBS_TAXELS.start, 4))
 
 
 # --------------------------------------------------------------------------- cost, metrics
@@ -349,7 +350,7 @@ TASK = Task(
     plot_metrics=METRIC_NAMES[1:],  # one panel each, as thesis Fig. 18
     defaults=dict(iterations=80, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
-                  init_var=1e-3, nu_min=5e-3),
+                  init_var=1e-3, nu_min=5e-3, obs_scale="group"),
     render_scene="cuboid",
     render_target=render_target,
     # 2-core CPU with other jobs loading it (load ~8): first iteration 252 s (T = 10), later 12 s

@@ -250,7 +250,8 @@ def make_env(settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
     return sim.make_environment(mj_model, mjx_model, reset=reset_fn(mj_model, settle_steps, solver_loop),
                                 state=state_fn(mj_model), observe=observe_fn(mj_model), substeps=SUBSTEPS,
                                 action_to_ctrl=action_to_ctrl, dU=len(CONTROLLED),
-                                pre_substep=sim.hold_servo(mj_model, held, SETTLE_TARGET), solver_loop=solver_loop)
+                                pre_substep=sim.hold_servo(mj_model, held, SETTLE_TARGET), solver_loop=solver_loop,
+                                obs_groups=sim.taxel_obs_groups(OBS_TAXELS.start, 2))
 
 
 def angle_cost(theta):
@@ -335,7 +336,7 @@ TASK = CylinderTask(
     headline="final_angle_error_deg",
     defaults=dict(iterations=50, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
-                  init_var=1e-3, nu_min=5e-3),
+                  init_var=1e-3, nu_min=5e-3, obs_scale="group"),
     starts={"press": press_controllers},
     render_scene="cylinder",
     render_target=render_target,

@@ -158,7 +158,7 @@ def test_reset_and_first_steps_match_mujoco_c(rollout, references):
 def test_settle_holds_the_box_and_closes_the_fingers_on_it(rollout, references):
     """At the release the box is exactly at its condition's pose and at rest; >= 3 fingertips
     touch it (MuJoCo C lists the tip-box contacts) and their taxels read > 0 in MJX."""
-    _, mj_model, conds, _, out = rollout
+    env, mj_model, conds, _, out = rollout
     free = mj_model.joint("cuboid_free")
     bq, bv = free.qposadr[0], free.dofadr[0]
     for b, ref in enumerate(references):
@@ -167,6 +167,9 @@ def test_settle_holds_the_box_and_closes_the_fingers_on_it(rollout, references):
         np.testing.assert_allclose(out["reset"]["qpos"][b, bq + 3:bq + 7], quat, atol=1e-6)
         assert (out["reset"]["qvel"][b, bv:bv + 6] == 0).all() and (out["reset"]["ctrl"][b] == 0).all()
         per_tip = out["reset"]["o"][b, cuboid.OBS_TAXELS].reshape(4, 23).sum(-1)
+        # The policy's scale groups (obs_scale="group") are the four tips' taxels, tip by tip.
+        per_group = [out["reset"]["o"][b, start:stop].sum() for start, stop in env.obs_groups]
+        np.testing.assert_array_equal(per_group, per_tip)
         touching = {name for name, f in zip(sim.TIP_GEOMS, per_tip) if f > 0}
         print(f"row {b}: tips on the box (C) {sorted(ref['tips0'])}, taxel sums (MJX) {np.round(per_tip, 2)}")
         assert len(ref["tips0"]) >= 3 and ref["tips0"] <= touching

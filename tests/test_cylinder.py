@@ -130,10 +130,14 @@ def test_reset_and_rollout_match_mujoco_c(rollout, references):
 def test_settle_puts_both_tips_on_the_cylinder(rollout, references):
     """On c0 both fingertips press on the cylinder after the settle (their taxels read > 0,
     and MuJoCo C lists both tip-cylinder contacts); on the far placement only the index can."""
-    _, _, _, _, out = rollout
+    env, _, _, _, out = rollout
     o0 = out["reset"]["o"]
     thumb, index = o0[:, 12:35].sum(-1), o0[:, 35:58].sum(-1)
     assert thumb[0] > 0.1 and index[0] > 0.1  # newtons, summed over the 23 taxels
+    # The policy's scale groups (obs_scale="group") are exactly these two tips' readings,
+    # which the MJX taxels (checked against C above) fill in tip order.
+    assert env.obs_groups == ((12, 35), (35, 58))
+    np.testing.assert_array_equal(o0[:, 12:58], out["reset"]["taxels"][:, :46])
     assert {frozenset(("thumb_tip", "cylinder")), frozenset(("index_tip", "cylinder"))} <= references[0]["contacts0"]
     assert index[2] > 0.1 and thumb[2] == 0
     assert (out["taxels"][0, :, :46].reshape(T, 2, 23).sum(-1) > 0).all()  # still touching at rest

@@ -28,6 +28,7 @@ def test_create_reads_the_dimensions_off_the_functions():
     assert _linear(observe=None).dO == 3  # the policy sees the state by default
     # A ShapeDtypeStruct is enough: nothing runs.
     assert _linear(condition=jax.ShapeDtypeStruct((2,), jnp.float32)).dX == 3
+    assert _linear(obs_groups=[slice(3, 6), [0, 2]]).obs_groups == ((3, 6), (0, 2))
 
 
 @pytest.mark.parametrize("overrides, message", [
@@ -37,6 +38,10 @@ def test_create_reads_the_dimensions_off_the_functions():
     (dict(clip_action=lambda u: u[:1], step=lambda p, x, u: x), "clip_action turns [2] into (1,)"),
     (dict(reset=lambda p, c: c @ jnp.ones((3, 3))), "failed on the example condition: TypeError"),
     (dict(dU=0), "dU must be a positive int, got 0"),
+    (dict(obs_groups=[(4, 7)]), "obs_groups: (4, 7) is not a non-empty range inside the 6 observations"),
+    (dict(obs_groups=[(0, 3), slice(2, 4)]), "obs_groups: (2, 4) overlaps another group"),
+    (dict(obs_groups=[(2, 2)]), "obs_groups: (2, 2) is not a non-empty range"),
+    (dict(obs_groups=[(0, 1.5)]), "obs_groups: each group must be a (start, stop) pair of ints"),
 ])
 def test_create_gives_one_line_errors(overrides, message):
     with pytest.raises(ValueError) as error:

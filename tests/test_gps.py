@@ -180,6 +180,28 @@ def test_inner_iterations_warm_start_each_dual_search_from_the_last(monkeypatch)
     assert calls[1][0] is calls[0][1]
 
 
+@pytest.mark.parametrize("obs_scale, expected", [("dim", ()), ("group", ((0, 2), (2, 6)))])
+def test_the_s_step_scales_the_environments_groups_only_with_obs_scale_group(monkeypatch, obs_scale, expected):
+    """The policy's z-score pools the env's obs_groups only when the config asks for it (the
+    thesis' per-entry scale otherwise); traced only, nothing compiles."""
+    from gpsjax import gps
+
+    seen = []
+    real_train = gps.policy_lib.train
+
+    def spy(network, *args, **kwargs):
+        seen.append(network.obs_groups)
+        return real_train(network, *args, **kwargs)
+
+    monkeypatch.setattr(gps.policy_lib, "train", spy)
+    config = _config("badmm").replace(T=5, samples=3, policy_steps=2, obs_scale=obs_scale)
+    env = point_mass().replace(obs_groups=((0, 2), (2, 6)))
+    problem = GPSProblem(env=env, conditions=jnp.zeros((config.conditions, 2)), cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    jax.eval_shape(gps._gps_iteration, problem, state, jax.random.PRNGKey(1))
+    assert seen == [expected]
+
+
 def test_mdgps_without_an_entropy_bonus_collapses_the_policy_covariance(mdgps_run):
     """The MDGPS failure seen on finger, on a system whose optimum is known: once the step
     rule lets the KL bound grow, eta falls towards 0 and the C-step's covariance to

@@ -273,6 +273,43 @@ def test_learning_rate_and_data_are_traced_and_normaliser_is_frozen():
     np.testing.assert_array_equal(new2.obs_std, state.obs_std)
 
 
+def test_grouped_z_score_pools_each_range_and_keeps_a_silent_taxel_off_the_floor():
+    """obs_groups: the entries of a range share sqrt(mean of their variances), computed here
+    with NumPy from the valid rows; entries outside keep their own std. A "taxel" that never
+    moved in training (entry 3) gets its group's scale, so a later unit force on it has
+    |z| = 1 / pooled (about 1), where the per-entry z-score puts it at 1 / 1e-3."""
+    rng = np.random.default_rng(16)
+    S, dO, dU = 128, 6, 2
+    obs = (rng.standard_normal((S, dO)) * np.array([2.0, 0.5, 0.8, 0.0, 1.5, 3.0])).astype(np.float32)
+    u = rng.standard_normal((S, dU)).astype(np.float32)
+    prec = np.broadcast_to(np.eye(dU, dtype=np.float32), (S, dU, dU))
+    w = np.ones(S, np.float32)
+    w[:8] = 0.0
+    obs[:8] = 1e6  # invalid rows must not enter the statistics
+    groups = ((1, 4), (4, 6))
+
+    fn = jax.jit(lambda *args: P.train(*args), static_argnums=(0, 7, 8))
+    grouped = P.PolicyNetwork(action_dim=dU, hidden=(8,), obs_groups=groups)
+    state, _ = fn(grouped, grouped.init(jax.random.key(0), dO), obs, u, prec, w, jax.random.key(1), 4, 16)
+    valid = obs[8:].astype(np.float64)
+    var = valid.var(0)
+    expected = np.sqrt(var)
+    for start, stop in groups:
+        expected[start:stop] = np.sqrt(var[start:stop].mean())
+    np.testing.assert_allclose(state.obs_std, expected, rtol=1e-4)
+    np.testing.assert_allclose(state.obs_mean, valid.mean(0), rtol=1e-5, atol=1e-6)
+
+    per_entry = P.PolicyNetwork(action_dim=dU, hidden=(8,))
+    thesis, _ = fn(per_entry, per_entry.init(jax.random.key(0), dO), obs, u, prec, w, jax.random.key(1), 4, 16)
+    touch = np.zeros(dO, np.float32)
+    touch[3] = 1.0
+    z_grouped = (touch - state.obs_mean) / state.obs_std
+    z_thesis = (touch - thesis.obs_mean) / thesis.obs_std
+    assert float(thesis.obs_std[3]) == pytest.approx(P.OBS_STD_FLOOR)
+    assert abs(float(z_thesis[3])) == pytest.approx(1e3, rel=1e-3)
+    assert abs(float(z_grouped[3])) < 2.0
+
+
 def test_set_covariance_and_vmapped_mean():
     net = P.PolicyNetwork(action_dim=3, hidden=(8, 8))
     state = net.init(jax.random.key(0), 5, init_var=0.1)
