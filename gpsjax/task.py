@@ -38,7 +38,8 @@ class Task:
     render_target(mj_model, qpos [nq]) -> (ghost qpos [nq], body names or None): the goal,
     which render.py draws as a transparent ghost over each frame (qpos is the frame's, so an
     object task can keep the hand where it is and move only the object to its target; the
-    names pick the bodies whose geoms make the ghost, None: every body); cpu_compile_seconds:
+    names pick the bodies whose geoms make the ghost, None: every body); render_taxels: whether
+render.py draws the taxel readings by default (tasks whose policy feels them); cpu_compile_seconds:
     the measured compile of one GPS iteration on a 2-core CPU, for train.py's notice;
     plot_metrics: further metric names the learning-curve plot draws one panel each for."""
 
@@ -60,6 +61,8 @@ class Task:
     starts: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
     render_scene: Optional[str] = None  # scene name for sim.scene_path (rendering), if any
     render_target: Optional[Callable] = None
+    # render.py draws the taxel readings on the fingertips (its --taxels default).
+    render_taxels: bool = False
     cpu_compile_seconds: Optional[float] = None
     # Metrics drawn in panels of their own after the headline's (learning_curve.png).
     plot_metrics: tuple = ()

@@ -231,16 +231,66 @@ def _add_ghost(mj_model, ghost_data, option, scene, bodies) -> int:
     return scene.ngeom - first
 
 
+TAXEL_MIN_N = 1e-3  # readings below this are not drawn: no contact
+TAXEL_FULL_N = 1.0  # a reading of this many newtons (or more) is drawn full red and largest
+
+
+def taxel_markers(mj_model, data, readings):
+    """(position [n, 3], radius [n], rgba [n, 4]) of the taxels that read at least
+    TAXEL_MIN_N, each a dot on its fingertip's surface in the taxel's direction, from yellow
+    and small (weak) to red and large (TAXEL_FULL_N or more). readings: [n_tips * 23] in the
+    order of ``sim.TIP_GEOMS`` present in the model (``sim.read_taxels``); data has had its
+    kinematics computed."""
+    import numpy as np
+
+    from gpsjax import sim, tactile
+
+    tips = [mj_model.geom(name).id for name in sim.TIP_GEOMS if _has_geom(mj_model, name)]
+    readings = np.asarray(readings, np.float64).reshape(len(tips), tactile.TAXELS_PER_TIP)
+    positions, radii, colours = [], [], []
+    for tip, forces in zip(tips, readings):
+        centre, rotation = data.geom_xpos[tip], data.geom_xmat[tip].reshape(3, 3)
+        surface = 1.05 * float(mj_model.geom_size[tip][0])
+        for direction, force in zip(tactile.TAXEL_DIRECTIONS, forces):
+            if not force >= TAXEL_MIN_N:  # also skips NaN
+                continue
+            strength = min(force / TAXEL_FULL_N, 1.0)
+            positions.append(centre + surface * (rotation @ direction))
+            radii.append(0.0015 + 0.002 * strength)
+            colours.append((1.0, 0.9 * (1.0 - strength), 0.1, 1.0))
+    return np.reshape(positions, (-1, 3)), np.asarray(radii), np.reshape(colours, (-1, 4))
+
+
+def _has_geom(mj_model, name: str) -> bool:
+    import mujoco
+
+    return mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, name) >= 0
+
+
+def _add_markers(scene, positions, radii, colours) -> None:
+    """Appends spheres to ``scene`` (as many as it has room for)."""
+    import mujoco
+    import numpy as np
+
+    for position, radius, rgba in zip(positions, radii, colours):
+        if scene.ngeom >= scene.maxgeom:
+            return
+        mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.array([radius, 0.0, 0.0]),
+                            np.asarray(position, np.float64), np.eye(3).ravel(), np.asarray(rgba, np.float32))
+        scene.ngeom += 1
+
+
 def render_frames(mj_model, qpos, mocap_pos=None, mocap_quat=None, *, width: int = 640, height: int = 480,
                   camera: str | None = None, progress: bool = True, description: str = "rendering",
-                  target=None):
+                  target=None, taxels=None):
     """Yields uint8 frames [height, width, 3], one per row of qpos [F, nq] (with mocap_pos
     [F, nmocap, 3] and mocap_quat [F, nmocap, 4] for models with mocap bodies): sets MjData,
     runs mj_forward and renders. The offscreen GL backend must be chosen (select_gl_backend).
 
     ``target``: a task's render_target, (mj_model, qpos) -> (goal qpos, body names or None),
-    drawn as a translucent ghost in every frame. Without --camera the free camera looks
-    from FREE_VIEW (MuJoCo's default view shows the hand edge on)."""
+    drawn as a translucent ghost in every frame. ``taxels``: [F, n_tips * 23] readings drawn
+    on the fingertips (``taxel_markers``). Without --camera the free camera looks from
+    FREE_VIEW (MuJoCo's default view shows the hand edge on)."""
     import mujoco
     import numpy as np
     from tqdm import tqdm
@@ -287,6 +337,8 @@ def render_frames(mj_model, qpos, mocap_pos=None, mocap_quat=None, *, width: int
                 mujoco.mj_kinematics(mj_model, ghost)
                 bodies = None if names is None else {mj_model.body(name).id for name in names}
                 _add_ghost(mj_model, ghost, option, renderer.scene, bodies)
+            if taxels is not None:
+                _add_markers(renderer.scene, *taxel_markers(mj_model, data, taxels[f]))
             yield renderer.render()
     finally:
         renderer.close()
@@ -309,7 +361,7 @@ def write_video(path: str, frames, fps: float, overwrite: bool = False) -> int:
 def record_policy(env, network, policy, conditions, T: int):
     """Mean-action rollouts of the global policy on conditions [K, dC] (``gpsjax.rollout``,
     the loop GPS evaluates with), keeping the simulator state: a dict of arrays with
-    leading axes [K, T + 1] (qpos, mocap_pos, mocap_quat, time: the initial state, then
+    leading axes [K, T + 1] (qpos, mocap_pos, mocap_quat, time, taxels: the initial state, then
     after each action), [K, T] (X, U: state and applied action before each step, for the
     task's metrics; zero where the rollout went non-finite) and [K] (valid)."""
     import jax
@@ -320,7 +372,7 @@ def record_policy(env, network, policy, conditions, T: int):
     def snapshot(sim_state):
         data = sim_state.data
         return {"qpos": data.qpos, "mocap_pos": data.mocap_pos, "mocap_quat": data.mocap_quat,
-                "time": data.time}
+                "time": data.time, "taxels": sim_state.taxels}
 
     def recorder(env, policy, conditions):
         noise = jnp.zeros((conditions.shape[0], 1, T, env.dU))
@@ -367,6 +419,9 @@ def main(argv=None) -> int:
     parser.add_argument("--width", type=positive_int, default=640)
     parser.add_argument("--height", type=positive_int, default=480)
     parser.add_argument("--camera", help="a named camera of the scene (default: MuJoCo's free camera)")
+    parser.add_argument("--taxels", action=argparse.BooleanOptionalAction, default=None,
+                        help="draw the taxel readings on the fingertips (default: for tasks whose policy "
+                             "feels them, Task.render_taxels)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_compile_cache_argument(parser)
@@ -424,7 +479,7 @@ def main(argv=None) -> int:
 
     import numpy as np
 
-    from gpsjax import sim
+    from gpsjax import sim, tactile
     from gpsjax.gps import policy_network
 
     try:
@@ -463,10 +518,23 @@ def main(argv=None) -> int:
         print(f"clip {k + 1}: {numbers}{note}", flush=True)
 
     count = qpos.shape[0] * qpos.shape[1]
+    draw_taxels = task.render_taxels if args.taxels is None else args.taxels
+    taxels = None
+    if draw_taxels:
+        taxels = np.array(recorded["taxels"], np.float64)
+        taxels = taxels.reshape(count, taxels.shape[-1])
+        tips = sum(_has_geom(mj_model, name) for name in sim.TIP_GEOMS)
+        if taxels.shape[-1] != tips * tactile.TAXELS_PER_TIP:
+            parser.fail(f"--taxels: the task's simulator reads {taxels.shape[-1]} taxels, the scene "
+                        f"{task.render_scene!r} has {tips} fingertips")
+        for k, step in enumerate(diverged):  # frames held at the last finite state: its taxels too
+            if step is not None:
+                held = k * (T + 1) + max(step - 1, 0)
+                taxels[k * (T + 1) + step:(k + 1) * (T + 1)] = taxels[held]
     frames = render_frames(mj_model, qpos.reshape(count, mj_model.nq), mocap_pos.reshape(count, mj_model.nmocap, 3),
                            mocap_quat.reshape(count, mj_model.nmocap, 4),
                            width=args.width, height=args.height, camera=args.camera,
-                           progress=not args.no_progress, target=task.render_target)
+                           progress=not args.no_progress, target=task.render_target, taxels=taxels)
     try:
         count = write_video(output, frames, fps, args.overwrite)
     except EnvironmentProblem as error:
@@ -474,6 +542,9 @@ def main(argv=None) -> int:
     except FileExistsError as error:
         parser.fail(str(error))
     ghost = "; the target is the green ghost" if task.render_target is not None else ""
+    if taxels is not None:
+        ghost += (f"; taxels reading >= {TAXEL_MIN_N:g} N are dots on the fingertips, yellow to red at "
+                  f"{TAXEL_FULL_N:g} N")
     print(f"wrote {output}: {args.conditions} clips x {T + 1} frames = {count} frames, {args.width}x{args.height}, "
           f"{fps:g} fps ({fps / real_fps:.2g}x real time), OpenGL {backend}{ghost}")
     return 0

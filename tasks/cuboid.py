@@ -353,6 +353,7 @@ TASK = Task(
                   init_var=1e-3, nu_min=5e-3, obs_scale="group"),
     render_scene="cuboid",
     render_target=render_target,
+    render_taxels=True,
     # 2-core CPU with other jobs loading it (load ~8): first iteration 252 s (T = 10), later 12 s
     cpu_compile_seconds=240.0,
 )

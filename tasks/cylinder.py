@@ -340,6 +340,7 @@ TASK = CylinderTask(
     starts={"press": press_controllers},
     render_scene="cylinder",
     render_target=render_target,
+    render_taxels=True,
     # 2-core CPU with other jobs loading it (load ~7): first iteration 212 s (T = 20), later 13 s
     cpu_compile_seconds=210.0,
 )

@@ -266,6 +266,41 @@ def test_render_shows_the_stripe_and_its_target_ghost():
     assert (greener[1] & red[1]).sum() > 2 * (greener[0] & red[0]).sum() + 10
 
 
+def test_render_draws_the_taxel_readings_on_the_fingertips():
+    """render.py's taxel dots: one per taxel that reads >= TAXEL_MIN_N, on the surface of its
+    own fingertip (distance from the tip centre 1.05 radius, checked per tip from MuJoCo's
+    geom poses), and drawn (the frame changes there, in warm colours)."""
+    from scripts import render
+
+    if render._probe(os.environ.get("MUJOCO_GL", "").strip().lower() or "egl") is not None:
+        pytest.skip("no offscreen OpenGL here")
+    render.select_gl_backend()
+    mj_model = render.lit_model(sim.scene_path("cylinder"))
+    tips = [name for name in sim.TIP_GEOMS if mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, name) >= 0]
+    readings = np.zeros((len(tips), tactile.TAXELS_PER_TIP))
+    readings[0] = np.linspace(0.0, 2.0, tactile.TAXELS_PER_TIP)  # thumb: the first reads 0, the rest > 0
+    readings[1, :5] = [5e-4, 0.2, 0.5, np.nan, 1.0]  # index: below the threshold, and a NaN, are not drawn
+    data = mujoco.MjData(mj_model)
+    mujoco.mj_forward(mj_model, data)
+    positions, radii, rgba = render.taxel_markers(mj_model, data, readings.ravel())
+    assert len(positions) == (tactile.TAXELS_PER_TIP - 1) + 3 and len(radii) == len(rgba) == len(positions)
+    for tip, rows in ((tips[0], slice(0, 22)), (tips[1], slice(22, 25))):
+        geom = mj_model.geom(tip).id
+        distance = np.linalg.norm(positions[rows] - data.geom_xpos[geom], axis=-1)
+        np.testing.assert_allclose(distance, 1.05 * mj_model.geom_size[geom][0], rtol=1e-6)
+    assert rgba[21, 1] < rgba[0, 1]  # stronger readings are redder
+
+    qpos = mj_model.qpos0[None]
+    mocap = mj_model.body_pos[mj_model.body("cylinder_base").id][None, None]
+    quat = np.array([[[1.0, 0.0, 0.0, 0.0]]])
+    full = np.full((1, readings.size), 2.0)
+    plain, dotted = (np.asarray(next(render.render_frames(mj_model, qpos, mocap, quat, width=160, height=120,
+                                                           progress=False, taxels=t)), int) for t in (None, full))
+    changed = np.abs(dotted - plain).sum(-1) > 60
+    assert changed.sum() > 20
+    assert (dotted[changed, 0] > dotted[changed, 2] + 60).mean() > 0.6  # red / yellow (some specular white)
+
+
 # --------------------------------------------------------------------------- end to end
 # scripts/train.py three times in one child process (so one compile serves all three, as
 # in test_finger): a straight run, and a run stopped after 2 iterations then resumed. The

@@ -124,9 +124,10 @@ def test_render_script_on_a_finger_run(finger_run, capsys):
     import imageio.v3 as iio
 
     assert render.main([finger_run, "--conditions", "2", "--seed", "5", "--width", "96", "--height", "72",
-                        "--output", os.path.join(finger_run, "policy.gif"), "--no-progress"]) == 0
+                        "--output", os.path.join(finger_run, "policy.gif"), "--no-progress", "--taxels"]) == 0
     out = capsys.readouterr().out
     assert "wrote" in out and "clip 2: final_joint_error_deg=" in out and "green ghost" in out
+    assert "taxels reading >= 0.001 N are dots on the fingertips" in out  # on request also for finger
     video = iio.imread(os.path.join(finger_run, "policy.gif"), index=None)
     # 2 clips x (T + 1) frames; pillow merges identical consecutive frames, and the
     # untrained policy moves the hand, so none are.
