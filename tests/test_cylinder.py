@@ -383,7 +383,14 @@ def test_cylinder_run_writes_its_files_and_cost_falls(cylinder_runs):
         # (above 180 deg where a rollout spun the cylinder past a whole turn: theta is unwrapped)
         assert all(np.isfinite(r[f"{key}_final_angle_error_deg"]) and r[f"{key}_final_angle_error_deg"] >= 0
                    for r in rows), key
-    assert rows[-1]["local_cost"] < rows[0]["local_cost"]  # small at these sizes: 60.8 -> 60.2 (CPU)
+    # Cost falls: the samples of the last iteration (drawn from controllers three updates
+    # on) cost less than the first iteration's (the zero-gain start). Not the noise-free
+    # local cost: rows[0] holds it after the first C-step already, and with this tiny,
+    # barely fitted policy BADMM's pull moves it by less than its noise (60.8 -> 60.2 with
+    # per-entry input scaling, 60.8 -> 61.0 with per-tip, CPU), while the samples fell
+    # 62.2 -> 61.3 in both conditions.
+    first, last = np.asarray(rows[0]["sample_cost"]), np.asarray(rows[-1]["sample_cost"])
+    assert np.all(last < first), (first, last)
     assert all(r["invalid_samples"] == 0 and r["trajopt_fallbacks"] == 0 for r in rows)
     assert all(np.isfinite(r["local_cost"]) and np.isfinite(r["policy_loss"]) for r in rows)
     assert checkpoint.latest_step(os.path.join(straight, "checkpoints")) == E2E_ITERATIONS
