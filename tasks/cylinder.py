@@ -78,21 +78,26 @@ Differences from the thesis code, and why:
     ``sim.with_mocap_pose`` makes it, so that a condition's placement takes effect as in
     MuJoCo C (tests/test_sim.py, tests/test_cylinder.py compare the two).
 
-GPS settings that differ from the thesis code (the finger task's, carried over;
-docs/results.md has three seeds with them and a run with the thesis' values beside):
+GPS settings that differ from the thesis code (the first two are the finger task's,
+carried over; docs/results.md has runs with them and with the thesis' values beside):
   * init_var = 1e-3 (thesis 1e-4): exploration std 0.03 N m against our +-0.7 N m range.
   * nu_min = 5e-3 (thesis: no floor): keeps BADMM's policy-KL term tying the local
     controllers to the policy (finger lost its generality without it).
-``--set init_var=1e-4 --set nu_min=1e-6`` restores the thesis values.
+  * obs_scale = "group" (thesis code: a z-score per input entry): each fingertip's 23
+    taxels share one input scale, set at the first S-step, so a taxel that never fired
+    in the first rollouts is not divided by the 1e-3 std floor (with the per-entry
+    scale such taxels reached |z| = 85,355 on unseen placements).
+``--set init_var=1e-4 --set nu_min=1e-6 --set obs_scale=dim`` restores the thesis values.
 
 Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) is the
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
 on the cylinder as in the settle), for comparison, not measured yet.
 
-Results (docs/results.md; 2-core CPU, 2026-12-18, three seeds x 50 iterations): the local
-controllers end at 6-47 deg (thesis 17.73), the global policy at 29-37 seen (thesis 21.98)
-but 109-373 unseen (thesis 49.71; 84-98 at the best/ iteration): the policy does not yet
-generalise beyond its 4 training conditions.
+Results (docs/results.md; 2-core CPU, 2026-12-18, 50 iterations): the local controllers
+end at 3-14 deg over their last ten iterations (thesis 17.73); the global policy does not
+yet generalise reliably beyond its 4 training conditions: with the per-tip scale, unseen
+49.7 and 313 deg over the last ten iterations of seeds 0 and 1 (thesis 49.71; 136-210
+with the per-entry scale, three seeds), 19.2 and 119 at the best/ iteration.
 """
 
 from __future__ import annotations
