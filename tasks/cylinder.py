@@ -93,8 +93,9 @@ Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) i
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
 on the cylinder as in the settle), for comparison, not measured yet.
 
-Results (docs/results.md; 2-core CPU, 2026-12-18, 50 iterations): the local controllers
-end at 3-14 deg over their last ten iterations (thesis 17.73); the global policy does not
+Results (docs/results.md; 2-core CPU, 2026-12-18, 50 iterations): in the four runs with
+the per-tip scale the local controllers end at 3-14 deg over their last ten iterations
+(thesis 17.73); the global policy does not
 yet generalise reliably beyond its 4 training conditions: with the per-tip scale, unseen
 49.7 and 313 deg over the last ten iterations of seeds 0 and 1 (thesis 49.71; 136-210
 with the per-entry scale, three seeds), 19.2 and 119 at the best/ iteration.

@@ -387,8 +387,8 @@ def test_cylinder_run_writes_its_files_and_cost_falls(cylinder_runs):
     # on) cost less than the first iteration's (the zero-gain start). Not the noise-free
     # local cost: rows[0] holds it after the first C-step already, and with this tiny,
     # barely fitted policy BADMM's pull moves it by less than its noise (60.8 -> 60.2 with
-    # per-entry input scaling, 60.8 -> 61.0 with per-tip, CPU), while the samples fell
-    # 62.2 -> 61.3 in both conditions.
+    # per-entry input scaling, 60.8 -> 61.0 with per-tip, CPU), while the samples fell in
+    # both conditions (61.97 -> 60.94 and 62.36 -> 61.61).
     first, last = np.asarray(rows[0]["sample_cost"]), np.asarray(rows[-1]["sample_cost"])
     assert np.all(last < first), (first, last)
     assert all(r["invalid_samples"] == 0 and r["trajopt_fallbacks"] == 0 for r in rows)
