@@ -217,6 +217,7 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
     pending = dispatch(run.state, start) if start < run.iterations else None
     for iteration in range(start, run.iterations):
         state, metrics, evaluation = pending
+        wait_interruptibly((metrics, evaluation))
         row = {"iteration": iteration}
         row.update({k: to_plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
         row.update(evaluation_summary(run.task, evaluation, num_validation))
@@ -269,6 +270,15 @@ def plot_due(directory: str, iteration: int, iterations: int, now: Optional[floa
     if due:
         _LAST_PLOT[directory] = now
     return due
+
+
+def wait_interruptibly(tree, poll_s: float = 0.05) -> None:
+    """Waits until every array of ``tree`` is computed, in short sleeps: a Ctrl-C lands
+    within ``poll_s``. (A blocking ``device_get`` holds the signal back until the program
+    ends, a whole cuboid iteration on a CPU: a minute between Ctrl-C and its answer.)"""
+    leaves = [leaf for leaf in jax.tree.leaves(tree) if isinstance(leaf, jax.Array)]
+    while not all(leaf.is_ready() for leaf in leaves):
+        time.sleep(poll_s)
 
 
 @contextlib.contextmanager

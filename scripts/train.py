@@ -23,6 +23,7 @@ from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative
 # added), and the speed figures in docs/ were measured without them: off until measured,
 # then on if cheap (scripts/repeatability.py measures both). The one place to change.
 DETERMINISTIC_DEFAULT = False
+INTERRUPTED = 130  # the shell's status for a death by SIGINT (128 + 2)
 
 
 # Which flag sets which field, to name it when it disagrees with --set or a stored run.
@@ -46,13 +47,13 @@ def main(argv=None) -> int:
         output = where.get("output")
         if output is None or not os.path.exists(os.path.join(output, "run.json")):
             print("interrupted before training started", file=sys.stderr, flush=True)
-            return 130
+            return INTERRUPTED
         from gpsjax import checkpoint
 
         done = checkpoint.latest_step(os.path.join(output, "checkpoints")) or 0
         print(f"interrupted after iteration {done}; resume with --resume --output {output}",
               file=sys.stderr, flush=True)
-        return 130
+        return INTERRUPTED
 
 
 def _main(argv, where: dict) -> int:
@@ -194,4 +195,12 @@ if __name__ == "__main__":
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if status == INTERRUPTED:
+        # The next iteration may still be running (its program was dispatched before the
+        # Ctrl-C): the interpreter's exit would wait for it, up to a minute for a cuboid
+        # iteration on a CPU. Everything kept is already whole on disk (no file work runs
+        # outside interrupts_deferred, and checkpoints are written synchronously).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
     sys.exit(status)

@@ -274,7 +274,7 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
     directory = str(tmp_path / "interrupted")
     command = [sys.executable, os.path.join(ROOT, "scripts", "train.py"), "--task", "pointmass", "--horizon", "5",
                "--samples", "2", "--conditions", "2", "--iterations", "60", "--test-conditions", "2",
-               "--validation-conditions", "1", "--set", "policy_steps=5", "--no-progress", "--output", directory,
+               "--validation-conditions", "1", "--set", "policy_steps=60000", "--no-progress", "--output", directory,
                "--compile-cache", ""]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     # With default_sigint's handler here the child starts with SIGINT at SIG_DFL (exec
@@ -285,12 +285,18 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
         for line in process.stdout:
             if line.startswith("iteration 2:"):
                 break
+        # Now iteration 3 is running (60k Adam steps: seconds); the answer must not wait
+        # for it, neither inside the wait for its result nor at the interpreter's exit.
         process.send_signal(signal.SIGINT)
+        sent = time.perf_counter()
         out, err = process.communicate(timeout=120)
+        answered = time.perf_counter() - sent
     finally:
         if process.poll() is None:
             process.kill()
     assert process.returncode == 130, err
+    iteration_seconds = experiment.read_metrics(directory)[1]["seconds"]
+    assert answered < 0.5 * iteration_seconds, (answered, iteration_seconds)
     assert "Traceback" not in err and "Event loop" not in err, err
     done = checkpoint.latest_step(_checkpoints(directory))
     assert done >= 2
