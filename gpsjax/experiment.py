@@ -272,7 +272,7 @@ def plot_due(directory: str, iteration: int, iterations: int, now: Optional[floa
     return due
 
 
-def wait_interruptibly(tree, poll_s: float = 0.05) -> None:
+def wait_interruptibly(tree, poll_s: float = 0.01) -> None:
     """Waits until every array of ``tree`` is computed, in short sleeps: a Ctrl-C lands
     within ``poll_s``. (A blocking ``device_get`` holds the signal back until the program
     ends, a whole cuboid iteration on a CPU: a minute between Ctrl-C and its answer.)"""
