@@ -72,6 +72,9 @@ class GPSConfig:
     # Decoupled (AdamW) weight decay in the S-step; the thesis has none (facts §5), cbfinn's
     # default is 0.005 (as an L2 term).
     policy_weight_decay: float = 0.0
+    # Fraction (0-1) of an S-step's last Adam steps whose parameters are averaged into the
+    # fitted policy (Polyak-Ruppert; ``policy.train``). The thesis keeps the last step's: 0.
+    policy_averaging: float = 0.0
     policy_init_var: float = 0.1
     nu_init: float = 0.01  # BADMM policy weight nu_0 (facts §5)
     lagrange_rate: float = 0.0  # BADMM dual rate alpha (facts §5: 0, lambda stays 0)
@@ -105,6 +108,9 @@ class GPSConfig:
             value = getattr(self, name)
             if _is_concrete_number(value) and not _in_range(value, low, strict):
                 problems.append(f"{name} must be a finite number {'>' if strict else '>='} {low:g}, got {value!r}")
+        if _is_concrete_number(self.policy_averaging) and not (
+                _in_range(self.policy_averaging, 0, False) and self.policy_averaging <= 1):
+            problems.append(f"policy_averaging must be a number in [0, 1], got {self.policy_averaging!r}")
         if _is_concrete_number(self.noise_smoothing_sigma) and not _in_range(self.noise_smoothing_sigma, 0, False):
             problems.append(f"noise_smoothing_sigma must be a finite number >= 0, got {self.noise_smoothing_sigma!r}")
         for low, high in (("min_step_mult", "max_step_mult"), ("eta_min", "eta_max"), ("nu_min", "nu_max")):

@@ -338,7 +338,7 @@ def _s_step(problem: GPSProblem, config: GPSConfig, policy_state, controllers: L
     policy_state, train_metrics = policy_lib.train(
         network, policy_state, samples.O.reshape(S, -1), targets.reshape(S, dU),
         precision.reshape(S, dU, dU), weights.reshape(S), key, config.policy_steps, config.policy_batch,
-        config.policy_weight_decay)
+        config.policy_weight_decay, config.policy_averaging)
     cov = policy_lib.policy_covariance(controllers.inv_cov, nu, diagonal=config.diagonal_policy_cov)
     return SStep(policy=policy_lib.set_covariance(policy_state, cov), metrics=train_metrics)
 

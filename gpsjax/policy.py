@@ -202,6 +202,7 @@ def train(
     num_steps: int,
     batch_size: int,
     weight_decay: float | jax.Array = 0.0,
+    average_fraction: float | jax.Array = 0.0,
 ) -> tuple[PolicyState, dict[str, jax.Array]]:
     """Fits mu^pi by precision-weighted regression (thesis section 3.5.1).
 
@@ -222,6 +223,11 @@ def train(
       key: PRNG key for the minibatches.
       weight_decay: [] decoupled weight decay (AdamW): each applied step also moves every
         parameter by -learning_rate * weight_decay * theta. 0 (the thesis) is plain Adam.
+      average_fraction: [] in [0, 1]: the fitted parameters are the mean of the parameters
+        after each of the last ``round(average_fraction * num_steps)`` steps (Polyak-Ruppert
+        iterate averaging), not the last step's, so the minibatch noise of the final steps
+        does not decide the policy; Adam goes on from the last step's moments. 0 (the
+        thesis) keeps the last step's parameters.
 
     Returns:
       The new state (Sigma^pi untouched: see ``policy_covariance``) and metrics:
@@ -273,8 +279,11 @@ def train(
         )
         return jnp.mean(w[idx] * losses)
 
-    def step(carry, step_key):
-        params, opt_state, skipped = carry
+    first_averaged = num_steps - jnp.round(average_fraction * num_steps).astype(jnp.int32)
+
+    def step(carry, inputs):
+        params, opt_state, skipped, average, averaged = carry
+        step_key, index = inputs
         pos = jax.random.randint(step_key, (batch_size,), 0, jnp.maximum(num_valid, 1))
         loss, grads = jax.value_and_grad(batch_loss)(params, order[pos])
         finite = jnp.isfinite(loss) & jnp.all(
@@ -295,14 +304,20 @@ def train(
             (new_params, new_opt_state),
             (params, opt_state),
         )
-        return (params, opt_state, skipped + (~finite).astype(jnp.int32)), None
+        include = index >= first_averaged
+        averaged = averaged + include.astype(jnp.int32)
+        # Running mean: average += (params - average) / n over the included steps.
+        rate = jnp.where(include, 1.0 / jnp.maximum(averaged, 1), 0.0)
+        average = jax.tree.map(lambda a, p: a + rate * (p - a), average, params)
+        return (params, opt_state, skipped + (~finite).astype(jnp.int32), average, averaged), None
 
     initial_loss = full_loss(state.params)
-    (params, opt_state, skipped), _ = jax.lax.scan(
+    (params, opt_state, skipped, average, averaged), _ = jax.lax.scan(
         step,
-        (state.params, state.opt_state, jnp.zeros((), jnp.int32)),
-        jax.random.split(key, num_steps),
+        (state.params, state.opt_state, jnp.zeros((), jnp.int32), state.params, jnp.zeros((), jnp.int32)),
+        (jax.random.split(key, num_steps), jnp.arange(num_steps)),
     )
+    params = jax.tree.map(lambda a, p: jnp.where(averaged > 0, a, p), average, params)
     state = state.replace(params=params, opt_state=opt_state)
     metrics = {
         "initial_loss": initial_loss,

@@ -352,3 +352,32 @@ def test_weight_decay_shrinks_what_the_data_do_not_constrain_by_the_closed_form(
     np.testing.assert_allclose(first_kernel(decayed)[2], k0[2] * (1 - lr * wd) ** steps, rtol=1e-4, atol=1e-7)
     assert np.abs(k0[2]).max() > 0.1 and (1 - lr * wd) ** steps < 0.25  # a visible shrink
     assert float(metrics["final_loss"]) < 0.2 * float(metrics["initial_loss"])
+
+
+def test_iterate_averaging_is_the_mean_of_the_last_steps_parameters():
+    """With one valid sample every minibatch is that sample, so a run of n steps is the
+    first n steps of a longer one: the averaged fit of N steps must equal the mean of the
+    parameters after steps N-m+1 .. N, each taken from its own plain run of that length."""
+    rng = np.random.default_rng(2)
+    S, dO, dU, N, m = 16, 3, 2, 8, 3
+    obs = rng.standard_normal((S, dO)).astype(np.float32)
+    u = rng.standard_normal((S, dU)).astype(np.float32)
+    prec = np.broadcast_to(np.eye(dU, dtype=np.float32), (S, dU, dU))
+    weights = np.zeros(S, np.float32)
+    weights[5] = 1.0
+    net = P.PolicyNetwork(action_dim=dU, hidden=(8,))
+    state0 = net.init(jax.random.key(0), dO, learning_rate=5e-2)
+    ends = [train(net, state0, obs, u, prec, weights, jax.random.key(n), n, 4)[0].params
+            for n in range(N - m + 1, N + 1)]
+    expected = jax.tree.map(lambda *p: np.mean(np.stack(p), axis=0), *ends)
+    averaged, _ = train(net, state0, obs, u, prec, weights, jax.random.key(9), N, 4, 0.0, m / N)
+    jax.tree.map(lambda a, e: np.testing.assert_allclose(a, e, rtol=1e-5, atol=1e-6), averaged.params, expected)
+    # The parameters did move over those steps (the mean is not the last step's), and the
+    # optimiser state goes on from the last step, as in a plain run of N steps.
+    last = ends[-1]
+    assert max(float(np.max(np.abs(a - b))) for a, b in
+               zip(jax.tree.leaves(averaged.params), jax.tree.leaves(last))) > 1e-3
+    plain, _ = train(net, state0, obs, u, prec, weights, jax.random.key(9), N, 4)
+    jax.tree.map(np.testing.assert_array_equal, averaged.opt_state, plain.opt_state)
+    # 0 keeps the last step's parameters exactly.
+    jax.tree.map(np.testing.assert_array_equal, plain.params, last)

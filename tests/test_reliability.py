@@ -322,6 +322,7 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
     (["--set", "policy_lr=nan"], "policy_lr must be a finite number > 0"),
     (["--set", "nu_decrease=0"], "nu_decrease must be a finite number > 0"),
     (["--set", "eta_min=1e20"], "eta_min (1e+20) must not exceed eta_max"),
+    (["--set", "policy_averaging=1.5"], "policy_averaging must be a number in [0, 1], got 1.5"),
     (["--set", "obs_scale=tip"], "obs_scale must be one of ('dim', 'group'), got 'tip'"),
     (["--conditions", "2", "--set", "conditions=3"], "--conditions 2 and --set conditions=3 disagree"),
     (["--horizon", "5", "--set", "T=6"], "--horizon 5 and --set T=6 disagree"),
