@@ -128,6 +128,15 @@ def prepare_directory(run: Run, resume: bool) -> int:
                            f"another --output")
         saved = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
         saved.setdefault("start", "task")  # runs recorded before starts were selectable
+        if isinstance(saved.get("config"), dict):
+            # A field added to GPSConfig since the run was recorded takes its default, as
+            # the checkpoint's restore does (checkpoint._added_config_fields): a run made
+            # before an upgrade stays resumable. Unreadable values stay as stored, and the
+            # comparison below names them.
+            try:
+                saved["config"] = _plain(GPSConfig.from_dict(saved["config"]).to_dict())
+            except (TypeError, ValueError):
+                pass
         mine = run.record
         for key in ("task", "seed", "start", "config", "test_conditions", "validation_conditions"):
             if saved.get(key, 0) != _plain(mine[key]):

@@ -354,3 +354,18 @@ def test_resume_flag_that_disagrees_with_the_stored_run_is_named(straight, capsy
         assert exit_info.value.code == 2
         assert message in _one_line(capsys)
     assert open(os.path.join(straight, "metrics.jsonl")).read() == before
+
+
+def test_run_recorded_before_a_config_field_existed_resumes_with_its_default(copy, capsys):
+    """An upgrade that adds a GPSConfig field must not strand the runs made before it:
+    their run.json lacks the field, the checkpoint restore already fills it in, and the
+    record comparison must as well (it refused such a run: 'policy_averaging: None stored')."""
+    directory = copy()
+    path = os.path.join(directory, "run.json")
+    record = checkpoint.read_sidecar(path)
+    for name in ("policy_averaging", "obs_scale"):
+        del record["config"][name]
+    checkpoint.write_sidecar(path, record)
+    assert train.main(["--resume", "--output", directory, "--no-progress"]) == 0
+    config = checkpoint.read_sidecar(path)["config"]
+    assert config["policy_averaging"] == 0.0 and config["obs_scale"] == "dim"
