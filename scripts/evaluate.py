@@ -7,11 +7,17 @@ roll out on the run's own training conditions (the local controllers exist only 
 those), "global policy, unseen" on --conditions fresh ones drawn with --seed from a
 stream that training, its per-iteration test set and its validation set never use. Each
 row names its conditions, so the fixed training rows are not read as fresh results.
+
+--per-condition FILE.csv also writes one row per unseen condition: its index, the
+condition's values as the task samples them (``c0``, ``c1``, ...: e.g. the cuboid's 16
+joint angles, box position and roll / pitch / yaw), its cost, whether it diverged, and
+each task metric, to see which starts the policy fails on.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import sys
 
@@ -30,10 +36,15 @@ def main(argv=None) -> int:
                         help="seed of the fresh unseen conditions (not of the training rows)")
     parser.add_argument("--best", action="store_true",
                         help="the best validation iteration's policy (best/) instead of the last")
+    parser.add_argument("--per-condition", metavar="CSV",
+                        help="also write one row per unseen condition (its values, cost, diverged, each metric) "
+                             "to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
     if not os.path.isdir(args.run_dir):
         parser.fail(f"{args.run_dir} is not a run directory")
+    if args.per_condition and os.path.exists(args.per_condition):
+        parser.fail(f"{args.per_condition} exists; choose another --per-condition file")
 
     import jax.numpy as jnp
     import numpy as np
@@ -68,7 +79,37 @@ def main(argv=None) -> int:
         line = f"{label:24s} {sources[key]:>12s} {summary[f'{key}_cost']:10.4g}"
         line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
         print(line + f" {summary[f'{key}_invalid']:9d}")
+    if args.per_condition:
+        rows = per_condition_rows(run.task, conditions, result["policy_test"], result["policy_test_cost"])
+        write_new_csv(args.per_condition, rows)
+        print(f"per-condition rows: {args.per_condition}")
     return 0
+
+
+def per_condition_rows(task, conditions, samples, costs) -> list[dict]:
+    """One dict per condition: index, its values c0.., cost, diverged (0 / 1) and the
+    task's metrics of that condition's noise-free rollout (samples: [P, 1, T, ...])."""
+    import jax
+    import numpy as np
+
+    samples = jax.device_get(samples)
+    metrics = task.metrics(np.asarray(samples.X[:, 0]), np.asarray(samples.U[:, 0]))
+    valid = np.asarray(samples.valid).reshape(len(conditions), -1).all(axis=1)
+    rows = []
+    for i, values in enumerate(np.asarray(conditions)):
+        row = {"condition": i, **{f"c{j}": float(v) for j, v in enumerate(values)}}
+        row.update(cost=float(np.asarray(costs)[i]), diverged=int(not valid[i]))
+        row.update({name: float(np.asarray(v)[i]) for name, v in metrics.items()})
+        rows.append(row)
+    return rows
+
+
+def write_new_csv(path: str, rows: list[dict]) -> None:
+    """Writes rows to a file that must not exist yet (never overwrites a result)."""
+    with open(path, "x", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 if __name__ == "__main__":

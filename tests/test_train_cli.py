@@ -114,6 +114,31 @@ def test_evaluate_script_prints_table(runs, capsys):
     assert rows["global policy, unseen"] == ["5", "unseen"]
 
 
+def test_evaluate_per_condition_rows_are_the_fresh_conditions_and_average_to_the_table(runs, capsys, tmp_path):
+    straight, _ = runs
+    path = str(tmp_path / "unseen.csv")
+    assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3", "--per-condition", path]) == 0
+    out = capsys.readouterr().out
+    import csv
+
+    rows = list(csv.DictReader(open(path)))
+    fresh = tasks.get("pointmass").fresh_conditions(3, 5)
+    assert [int(r["condition"]) for r in rows] == list(range(5))
+    np.testing.assert_allclose([[float(r[f"c{j}"]) for j in range(fresh.shape[1])] for r in rows], fresh, rtol=1e-6)
+    unseen = next(line for line in out.splitlines() if line.startswith("global policy, unseen")).split()
+    # Columns: label (3 words), conditions (2), cost, final_distance, diverged.
+    assert np.mean([float(r["cost"]) for r in rows]) == pytest.approx(float(unseen[5]), rel=1e-3)
+    assert np.mean([float(r["final_distance"]) for r in rows]) == pytest.approx(float(unseen[6]), rel=1e-3)
+    assert sum(int(r["diverged"]) for r in rows) == int(unseen[7])
+    # Never overwritten: a second call with the same file is refused before evaluating.
+    before = open(path).read()
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([straight, "--per-condition", path])
+    assert exit_info.value.code == 2
+    assert f"{path} exists" in capsys.readouterr().err
+    assert open(path).read() == before
+
+
 @pytest.mark.parametrize("args, message", [
     (["--task", "juggling"], "unknown task"),
     (["--iterations", "0"], "positive"),
