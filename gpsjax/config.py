@@ -104,13 +104,14 @@ class GPSConfig:
             problems.append(f"obs_scale must be one of {OBS_SCALES}, got {self.obs_scale!r}")
         if self.step_rule not in STEP_RULES:
             problems.append(f"step_rule must be one of {STEP_RULES}, got {self.step_rule!r}")
-        for name, (low, strict) in TRACED_RANGES.items():
+        for name, (low, strict, *high) in TRACED_RANGES.items():
             value = getattr(self, name)
-            if _is_concrete_number(value) and not _in_range(value, low, strict):
+            if not _is_concrete_number(value):
+                continue
+            if high and not (_in_range(value, low, strict) and value <= high[0]):
+                problems.append(f"{name} must be a number in [{low:g}, {high[0]:g}], got {value!r}")
+            elif not high and not _in_range(value, low, strict):
                 problems.append(f"{name} must be a finite number {'>' if strict else '>='} {low:g}, got {value!r}")
-        if _is_concrete_number(self.policy_averaging) and not (
-                _in_range(self.policy_averaging, 0, False) and self.policy_averaging <= 1):
-            problems.append(f"policy_averaging must be a number in [0, 1], got {self.policy_averaging!r}")
         if _is_concrete_number(self.noise_smoothing_sigma) and not _in_range(self.noise_smoothing_sigma, 0, False):
             problems.append(f"noise_smoothing_sigma must be a finite number >= 0, got {self.noise_smoothing_sigma!r}")
         for low, high in (("min_step_mult", "max_step_mult"), ("eta_min", "eta_max"), ("nu_min", "nu_max")):
@@ -138,7 +139,7 @@ class GPSConfig:
         return cls(**values)
 
 
-# Every traced field: (lower bound, strictly above it?). All must also be finite: an inf
+# Every traced field: (lower bound, strictly above it?[, inclusive upper bound]). All must also be finite: an inf
 # or NaN here runs to the end with rc 0 and learns nothing (init_var=inf drops every
 # policy sample, policy_lr=inf gives a NaN loss, a negative prior strength or
 # regularisation fails every fit), so it is refused where the config is built.
@@ -151,6 +152,7 @@ TRACED_RANGES = {
     "nu_init": (0, True), "lagrange_rate": (0, False),
     "policy_kl_target": (0, True), "nu_increase": (1, False), "nu_decrease": (0, True),
     "nu_min": (0, True), "nu_max": (0, True), "entropy_bonus": (0, False),
+    "policy_averaging": (0, False, 1),
 }
 
 

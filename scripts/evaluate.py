@@ -95,11 +95,13 @@ def per_condition_rows(task, conditions, samples, costs) -> list[dict]:
     samples = jax.device_get(samples)
     metrics = task.metrics(np.asarray(samples.X[:, 0]), np.asarray(samples.U[:, 0]))
     valid = np.asarray(samples.valid).reshape(len(conditions), -1).all(axis=1)
+    costs = np.asarray(costs)
+    metrics = {name: np.asarray(values) for name, values in metrics.items()}
     rows = []
     for i, values in enumerate(np.asarray(conditions)):
         row = {"condition": i, **{f"c{j}": float(v) for j, v in enumerate(values)}}
-        row.update(cost=float(np.asarray(costs)[i]), diverged=int(not valid[i]))
-        row.update({name: float(np.asarray(v)[i]) for name, v in metrics.items()})
+        row.update(cost=float(costs[i]), diverged=int(not valid[i]))
+        row.update({name: float(v[i]) for name, v in metrics.items()})
         rows.append(row)
     return rows
 

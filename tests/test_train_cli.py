@@ -4,6 +4,7 @@ Runs scripts/train.py in-process on the point-mass task (so compiled programs ar
 shared with the other tests); the finger task end to end lives in test_finger.py.
 """
 
+import csv
 import json
 import os
 
@@ -119,8 +120,6 @@ def test_evaluate_per_condition_rows_are_the_fresh_conditions_and_average_to_the
     path = str(tmp_path / "unseen.csv")
     assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3", "--per-condition", path]) == 0
     out = capsys.readouterr().out
-    import csv
-
     rows = list(csv.DictReader(open(path)))
     fresh = tasks.get("pointmass").fresh_conditions(3, 5)
     assert [int(r["condition"]) for r in rows] == list(range(5))
