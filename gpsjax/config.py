@@ -21,6 +21,7 @@ def static(default):
 ALGORITHMS = ("badmm", "mdgps")
 STEP_RULES = ("anchor", "controllers")
 OBS_SCALES = ("dim", "group")
+CONDITION_SAMPLINGS = ("random", "stratified")  # gpsjax.task.Task.training_conditions
 
 
 @struct.dataclass
@@ -53,6 +54,11 @@ class GPSConfig:
     # pooled std of the range, so a taxel that never fired in training is not scaled by
     # 1/1e-3 when it fires later. Without groups both are the same.
     obs_scale: str = static("dim")
+    # How the N training conditions are drawn from the task's distribution (read where a
+    # run is built, not by the iteration): "random", independently (the thesis);
+    # "stratified", a Latin hypercube of the same distribution (``gpsjax.task.StratifiedDraws``).
+    # Unseen and validation conditions are always independent draws.
+    condition_sampling: str = static("random")
 
     # --- traced: values that may change without recompiling ----------------------
     kl_step: float = 0.2  # epsilon per time step: target KL = kl_step * step_mult * T
@@ -102,6 +108,8 @@ class GPSConfig:
             problems.append(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
         if self.obs_scale not in OBS_SCALES:
             problems.append(f"obs_scale must be one of {OBS_SCALES}, got {self.obs_scale!r}")
+        if self.condition_sampling not in CONDITION_SAMPLINGS:
+            problems.append(f"condition_sampling must be one of {CONDITION_SAMPLINGS}, got {self.condition_sampling!r}")
         if self.step_rule not in STEP_RULES:
             problems.append(f"step_rule must be one of {STEP_RULES}, got {self.step_rule!r}")
         for name, (low, strict, *high) in TRACED_RANGES.items():

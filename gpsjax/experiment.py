@@ -146,7 +146,7 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     if validation_conditions < 0:
         raise RunError(f"validation conditions must be non-negative, got {validation_conditions}")
     env = environment(task)
-    conditions = jnp.asarray(task.training_conditions(seed, config.conditions))
+    conditions = jnp.asarray(task.training_conditions(seed, config.conditions, config.condition_sampling))
     tests = task.test_conditions(seed, test_conditions)
     validation = task.validation_conditions(seed, validation_conditions)
     problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost)

@@ -10,10 +10,12 @@ and a user's own task is just another ``Task``.
 from __future__ import annotations
 
 import dataclasses
+import statistics
 from typing import Callable, Mapping, Optional
 
 import numpy as np
 
+from gpsjax.config import CONDITION_SAMPLINGS
 from gpsjax.cost import CostFn
 from gpsjax.env import Environment
 from gpsjax.types import LinearGaussianController
@@ -67,8 +69,16 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
     # Metrics drawn in panels of their own after the headline's (learning_curve.png).
     plot_metrics: tuple = ()
 
-    def training_conditions(self, seed: int, n: int) -> np.ndarray:
-        return self.sample_conditions(np.random.default_rng([seed, 0]), n)
+    def training_conditions(self, seed: int, n: int, sampling: str = "random") -> np.ndarray:
+        """[n, dC]. ``sampling`` "random": n independent draws (the thesis); "stratified":
+        the same stream made a Latin hypercube (``StratifiedDraws``), so that n = 4 training
+        conditions cannot all fall in one corner of the range an unseen condition comes from."""
+        rng = np.random.default_rng([seed, 0])
+        if sampling == "random":
+            return self.sample_conditions(rng, n)
+        if sampling == "stratified":
+            return self.sample_conditions(StratifiedDraws(rng, n), n)
+        raise ValueError(f"condition sampling must be one of {CONDITION_SAMPLINGS}, got {sampling!r}")
 
     def test_conditions(self, seed: int, n: int) -> np.ndarray:
         # A different stream from training: "unseen" conditions are never trained on.
@@ -82,3 +92,52 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
         # A fourth stream, for evaluate.py and render.py after training: with any seed,
         # never a run's training, test or validation conditions.
         return self.sample_conditions(np.random.default_rng([seed, 2]), n)
+
+
+_NORMAL = statistics.NormalDist()
+
+
+class StratifiedDraws:
+    """Stands in for the ``np.random.Generator`` a task's ``sample_conditions(rng, n)``
+    draws from, and makes each of its draws of n values a Latin hypercube sample: every
+    column of a draw [n, ...] holds exactly one value in each of the n equally likely
+    strata of its distribution (a uniform's n equal intervals, a normal's n quantile bins),
+    the strata matched across columns by independent random permutations, each value
+    uniform within its stratum. Every single value keeps the task's distribution; what
+    changes is that n values of a column cannot bunch: of 4 independent uniform draws the
+    span max - min is 60 % of the range on average and can be far less (the cuboid's seed-1
+    training rolls spanned 26 % of theirs, and the boxes it dropped lay outside that span),
+    while stratified it is at least 50 % and 75 % on average.
+
+    Only ``uniform``, ``standard_normal`` and ``normal`` are provided, each with a size whose
+    leading dimension is n; a sampler that draws anything else is refused by name rather
+    than silently left unstratified."""
+
+    def __init__(self, rng: np.random.Generator, n: int):
+        self._rng, self._n = rng, n
+
+    def _probabilities(self, size) -> np.ndarray:
+        """[*size] values in (0, 1), a Latin hypercube along the leading axis."""
+        shape = (size,) if np.isscalar(size) else tuple(size)
+        if not shape or shape[0] != self._n:
+            raise ValueError(f"stratified condition sampling needs draws of {self._n} values "
+                             f"along the first axis, got size {size!r}")
+        columns = int(np.prod(shape[1:], dtype=int))
+        strata = np.stack([self._rng.permutation(self._n) for _ in range(columns)], axis=-1)
+        within = self._rng.random((self._n, columns))
+        return ((strata + within) / self._n).reshape(shape)
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        return np.asarray(low) + (np.asarray(high) - np.asarray(low)) * self._probabilities(size)
+
+    def standard_normal(self, size=None):
+        # (0, 1) open: random() may return 0, which inv_cdf refuses; nudge it in by a hair.
+        p = np.clip(self._probabilities(size), 1e-12, 1 - 1e-12)
+        return np.vectorize(_NORMAL.inv_cdf, otypes=[float])(p)
+
+    def normal(self, loc=0.0, scale=1.0, size=None):
+        return np.asarray(loc) + np.asarray(scale) * self.standard_normal(size)
+
+    def __getattr__(self, name):
+        raise AttributeError(f"stratified condition sampling supports uniform, standard_normal and "
+                             f"normal draws; this task's sample_conditions uses rng.{name}")
