@@ -59,6 +59,10 @@ class GPSConfig:
     # "stratified", a Latin hypercube of the same distribution (``gpsjax.task.StratifiedDraws``).
     # Unseen and validation conditions are always independent draws.
     condition_sampling: str = static("random")
+    # Fraction (0-1) of an S-step's last Adam steps whose parameters are averaged into the
+    # fitted policy (Polyak-Ruppert; ``policy.train``). The thesis keeps the last step's: 0.
+    # Static so that 0 compiles no running mean at all (a change recompiles once).
+    policy_averaging: float = static(0.0)
 
     # --- traced: values that may change without recompiling ----------------------
     kl_step: float = 0.2  # epsilon per time step: target KL = kl_step * step_mult * T
@@ -78,9 +82,6 @@ class GPSConfig:
     # Decoupled (AdamW) weight decay in the S-step; the thesis has none (facts §5), cbfinn's
     # default is 0.005 (as an L2 term).
     policy_weight_decay: float = 0.0
-    # Fraction (0-1) of an S-step's last Adam steps whose parameters are averaged into the
-    # fitted policy (Polyak-Ruppert; ``policy.train``). The thesis keeps the last step's: 0.
-    policy_averaging: float = 0.0
     policy_init_var: float = 0.1
     nu_init: float = 0.01  # BADMM policy weight nu_0 (facts §5)
     lagrange_rate: float = 0.0  # BADMM dual rate alpha (facts §5: 0, lambda stays 0)
@@ -112,7 +113,7 @@ class GPSConfig:
             problems.append(f"condition_sampling must be one of {CONDITION_SAMPLINGS}, got {self.condition_sampling!r}")
         if self.step_rule not in STEP_RULES:
             problems.append(f"step_rule must be one of {STEP_RULES}, got {self.step_rule!r}")
-        for name, (low, strict, *high) in TRACED_RANGES.items():
+        for name, (low, strict, *high) in {**TRACED_RANGES, **STATIC_RANGES}.items():
             value = getattr(self, name)
             if not _is_concrete_number(value):
                 continue
@@ -160,8 +161,9 @@ TRACED_RANGES = {
     "nu_init": (0, True), "lagrange_rate": (0, False),
     "policy_kl_target": (0, True), "nu_increase": (1, False), "nu_decrease": (0, True),
     "nu_min": (0, True), "nu_max": (0, True), "entropy_bonus": (0, False),
-    "policy_averaging": (0, False, 1),
 }
+# Static numeric fields with a range: (lower, strictly above?, inclusive upper).
+STATIC_RANGES = {"policy_averaging": (0, False, 1)}
 
 
 def _is_concrete_number(value) -> bool:

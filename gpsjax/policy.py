@@ -227,7 +227,8 @@ def train(
         after each of the last ``round(average_fraction * num_steps)`` steps (Polyak-Ruppert
         iterate averaging), not the last step's, so the minibatch noise of the final steps
         does not decide the policy; Adam goes on from the last step's moments. 0 (the
-        thesis) keeps the last step's parameters.
+        thesis) keeps the last step's parameters; a concrete (Python) 0 builds the loop
+        without the running mean.
 
     Returns:
       The new state (Sigma^pi untouched: see ``policy_covariance``) and metrics:
@@ -279,6 +280,9 @@ def train(
         )
         return jnp.mean(w[idx] * losses)
 
+    # A concrete 0 (GPSConfig.policy_averaging is static) compiles no running mean at all,
+    # so the thesis' S-step pays nothing for the option.
+    averaging = not (isinstance(average_fraction, (int, float)) and average_fraction == 0)
     first_averaged = num_steps - jnp.round(average_fraction * num_steps).astype(jnp.int32)
 
     def step(carry, inputs):
@@ -304,20 +308,23 @@ def train(
             (new_params, new_opt_state),
             (params, opt_state),
         )
-        include = index >= first_averaged
-        averaged = averaged + include.astype(jnp.int32)
-        # Running mean: average += (params - average) / n over the included steps.
-        rate = jnp.where(include, 1.0 / jnp.maximum(averaged, 1), 0.0)
-        average = jax.tree.map(lambda a, p: a + rate * (p - a), average, params)
+        if averaging:
+            include = index >= first_averaged
+            averaged = averaged + include.astype(jnp.int32)
+            # Running mean: average += (params - average) / n over the included steps.
+            rate = jnp.where(include, 1.0 / jnp.maximum(averaged, 1), 0.0)
+            average = jax.tree.map(lambda a, p: a + rate * (p - a), average, params)
         return (params, opt_state, skipped + (~finite).astype(jnp.int32), average, averaged), None
 
     initial_loss = full_loss(state.params)
     (params, opt_state, skipped, average, averaged), _ = jax.lax.scan(
         step,
-        (state.params, state.opt_state, jnp.zeros((), jnp.int32), state.params, jnp.zeros((), jnp.int32)),
+        (state.params, state.opt_state, jnp.zeros((), jnp.int32), state.params if averaging else (),
+         jnp.zeros((), jnp.int32)),
         (jax.random.split(key, num_steps), jnp.arange(num_steps)),
     )
-    params = jax.tree.map(lambda a, p: jnp.where(averaged > 0, a, p), average, params)
+    if averaging:
+        params = jax.tree.map(lambda a, p: jnp.where(averaged > 0, a, p), average, params)
     state = state.replace(params=params, opt_state=opt_state)
     metrics = {
         "initial_loss": initial_loss,

@@ -379,5 +379,15 @@ def test_iterate_averaging_is_the_mean_of_the_last_steps_parameters():
                zip(jax.tree.leaves(averaged.params), jax.tree.leaves(last))) > 1e-3
     plain, _ = train(net, state0, obs, u, prec, weights, jax.random.key(9), N, 4)
     jax.tree.map(np.testing.assert_array_equal, averaged.opt_state, plain.opt_state)
-    # 0 keeps the last step's parameters exactly.
+    # 0 keeps the last step's parameters exactly, traced or not; a concrete 0 (the static
+    # config field's) builds the Adam loop without the running mean's carry.
     jax.tree.map(np.testing.assert_array_equal, plain.params, last)
+    traced_zero, _ = train(net, state0, obs, u, prec, weights, jax.random.key(9), N, 4, 0.0, 0.0)
+    jax.tree.map(np.testing.assert_array_equal, traced_zero.params, plain.params)
+
+    def loop_carry(fraction):
+        jaxpr = jax.make_jaxpr(lambda: P.train(net, state0, obs, u, prec, weights, jax.random.key(9), N, 4,
+                                               0.0, fraction))()
+        return max(e.params["num_carry"] for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan")
+
+    assert loop_carry(0.5) - loop_carry(0) >= len(jax.tree.leaves(state0.params))
