@@ -195,15 +195,19 @@ def _shape_mismatch(metadata: Any, abstract: Any) -> Optional[str]:
     return None
 
 
-def _added_config_fields(metadata: Any, abstract: Any) -> list[str]:
-    """Config fields of the template that the checkpoint lacks, when nothing else is
-    missing: fields added to GPSConfig after the checkpoint was written. They take the
-    template's value (run.json's config, else the field's default, which is the
-    behaviour the run had), so a run from before such a field can still be resumed."""
+def _config_field_changes(metadata: Any, abstract: Any) -> tuple[list[str], list[str]]:
+    """(added, dropped): traced config fields of the template that the checkpoint lacks
+    (fields added to GPSConfig after it was written) and stored config leaves the template
+    lacks (fields since removed or made static), when nothing but config leaves differs.
+    Added fields take the template's value (run.json's config, else the field's default,
+    the behaviour the run had); dropped ones live in run.json's config, which the template
+    was built from. Either way a run from before the change can still be resumed."""
     stored = {_path_name(p) for p, _ in jax.tree_util.tree_leaves_with_path(metadata)}
-    missing = [_path_name(p) for p, _ in jax.tree_util.tree_leaves_with_path(abstract)
-               if _path_name(p) not in stored]
-    return missing if all(name.startswith("config/") for name in missing) else []
+    wanted = {_path_name(p) for p, _ in jax.tree_util.tree_leaves_with_path(abstract)}
+    added, dropped = sorted(wanted - stored), sorted(stored - wanted)
+    if all(name.startswith("config/") for name in added + dropped):
+        return added, dropped
+    return [], []
 
 
 def _without(tree: Any, names: list[str]) -> Any:
@@ -212,7 +216,8 @@ def _without(tree: Any, names: list[str]) -> Any:
 
 def _restore_without(manager, step: int, metadata: Any, template: Any) -> Any:
     """Restores the stored arrays as stored, then places them into ``template``'s
-    structure by name; leaves the checkpoint lacks keep the template's value."""
+    structure by name; leaves the checkpoint lacks keep the template's value, stored
+    leaves the template lacks are left out."""
     stored_abstract = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype), metadata)
     raw = manager.restore(step, args=ocp.args.StandardRestore(stored_abstract))
     by_name = {_path_name(p): leaf for p, leaf in jax.tree_util.tree_leaves_with_path(raw)}
@@ -289,12 +294,12 @@ def restore(directory: str, template: Any, step: int | None = None) -> tuple[int
     try:
         with _manager(directory) as manager:
             metadata = manager.item_metadata(step)
-            added = _added_config_fields(metadata, abstract)
+            added, dropped = _config_field_changes(metadata, abstract)
             mismatch = _shape_mismatch(metadata, _without(abstract, added))
             if mismatch is not None:
                 raise CheckpointError(f"checkpoint {step} in {directory} {mismatch}: it was saved "
                                       f"with another config (an edited run.json?)")
-            if added:
+            if added or dropped:
                 restored = _restore_without(manager, step, metadata, template)
             else:
                 restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))

@@ -1,4 +1,4 @@
-"""Checkpoint restore across a GPSConfig that gained a field (plain pytrees, no MJX)."""
+"""Checkpoint restore across a GPSConfig that gained or lost a traced field (plain pytrees, no MJX)."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -23,6 +23,24 @@ def test_a_config_field_added_since_the_save_takes_the_templates_value(tmp_path)
     np.testing.assert_array_equal(restored["x"], [10.0, 11.0, 12.0])
     assert float(restored["config"]["policy_lr"]) == pytest.approx(1.5e-3)
     assert float(restored["config"]["policy_weight_decay"]) == 0.0
+
+
+def test_a_config_field_no_longer_traced_is_left_out(tmp_path):
+    """A field that was a traced leaf when the run was saved and is static (or gone) now,
+    as policy_averaging became, does not block the restore: the rest comes back whole."""
+    saved = _tree(policy_lr=1.5e-3, policy_averaging=0.0)
+    saved["x"] = saved["x"] + 10.0
+    checkpoint.save(str(tmp_path), 1, saved)
+    step, restored = checkpoint.restore(str(tmp_path), _tree(policy_lr=0.0))
+    assert step == 1 and set(restored["config"]) == {"policy_lr"}
+    np.testing.assert_array_equal(restored["x"], [10.0, 11.0, 12.0])
+    assert float(restored["config"]["policy_lr"]) == pytest.approx(1.5e-3)
+    # Only config leaves may go: a stored array the run no longer has is still refused.
+    extra = _tree(policy_lr=1e-3)
+    extra["y"] = jnp.zeros(2)
+    checkpoint.save(str(tmp_path / "other"), 1, extra)
+    with pytest.raises(checkpoint.CheckpointError, match="does not match this run"):
+        checkpoint.restore(str(tmp_path / "other"), _tree(policy_lr=0.0))
 
 
 def test_any_other_missing_array_is_still_refused(tmp_path):
