@@ -83,7 +83,9 @@ def main(argv=None) -> int:
     _train([*args.flags, "--iterations", n, "--output", a])
     _train([*args.flags, "--iterations", n, "--output", b])
     _train([*args.flags, "--iterations", str(args.split), "--output", resumed])
-    _train(["--resume", "--iterations", n, "--output", resumed])
+    # The ops choice is a process setting, not part of run.json: the resume must repeat it.
+    ops = [flag for flag in args.flags if flag in ("--deterministic", "--no-deterministic")]
+    _train(["--resume", *ops, "--iterations", n, "--output", resumed])
     rows_a = _rows(a)
     report = {
         "flags": args.flags,
