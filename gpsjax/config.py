@@ -1,8 +1,9 @@
 """GPS configuration: one frozen pytree whose shape-changing fields are static.
 
 ``GPSConfig`` is a ``flax.struct.dataclass``: fields marked ``static`` live in the
-pytree's treedef (changing them changes array shapes and recompiles, by necessity);
-every other field is a traced leaf, so a caller can change step sizes, prior strengths
+pytree's treedef (changing them recompiles: they set array shapes, or choose the
+program's structure, e.g. the algorithm, the input scale, the S-step's averaging, or are
+read only where a run is built, as ``condition_sampling``); every other field is a traced leaf, so a caller can change step sizes, prior strengths
 or learning rates between iterations without a recompile.
 """
 
@@ -61,7 +62,7 @@ class GPSConfig:
     condition_sampling: str = static("random")
     # Fraction (0-1) of an S-step's last Adam steps whose parameters are averaged into the
     # fitted policy (Polyak-Ruppert; ``policy.train``). The thesis keeps the last step's: 0.
-    # Static so that 0 compiles no running mean at all (a change recompiles once).
+    # Static so that at 0 the Adam loop is built without the running mean (a change recompiles).
     policy_averaging: float = static(0.0)
 
     # --- traced: values that may change without recompiling ----------------------

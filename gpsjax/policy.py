@@ -280,9 +280,9 @@ def train(
         )
         return jnp.mean(w[idx] * losses)
 
-    # A concrete 0 (GPSConfig.policy_averaging is static) compiles no running mean at all,
-    # so the thesis' S-step pays nothing for the option.
-    averaging = not (isinstance(average_fraction, (int, float)) and average_fraction == 0)
+    # A concrete 0 (GPSConfig.policy_averaging is static) builds the loop without the
+    # running mean and its copy of the parameters, so the thesis' S-step does not carry it.
+    averaging = isinstance(average_fraction, jax.Array) or float(average_fraction) != 0
     first_averaged = num_steps - jnp.round(average_fraction * num_steps).astype(jnp.int32)
 
     def step(carry, inputs):

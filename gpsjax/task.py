@@ -71,7 +71,8 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
 
     def training_conditions(self, seed: int, n: int, sampling: str = "random") -> np.ndarray:
         """[n, dC]. ``sampling`` "random": n independent draws (the thesis); "stratified":
-        the same stream made a Latin hypercube (``StratifiedDraws``), so that n = 4 training
+        a Latin hypercube of the same distribution, drawn from the same seed stream (other
+        values than the random draws; ``StratifiedDraws``), so that n = 4 training
         conditions cannot all fall in one corner of the range an unseen condition comes from."""
         rng = np.random.default_rng([seed, 0])
         if sampling == "random":
@@ -118,7 +119,7 @@ class StratifiedDraws:
 
     def _probabilities(self, size) -> np.ndarray:
         """[*size] values in (0, 1), a Latin hypercube along the leading axis."""
-        shape = (size,) if np.isscalar(size) else tuple(size)
+        shape = () if size is None else (size,) if np.isscalar(size) else tuple(size)
         if not shape or shape[0] != self._n:
             raise ValueError(f"stratified condition sampling needs draws of {self._n} values "
                              f"along the first axis, got size {size!r}")

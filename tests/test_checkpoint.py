@@ -39,8 +39,10 @@ def test_a_config_field_no_longer_traced_is_left_out(tmp_path):
     extra = _tree(policy_lr=1e-3)
     extra["y"] = jnp.zeros(2)
     checkpoint.save(str(tmp_path / "other"), 1, extra)
-    with pytest.raises(checkpoint.CheckpointError, match="does not match this run"):
+    with pytest.raises(checkpoint.CheckpointError, match="holds an array y that this run does not have"):
         checkpoint.restore(str(tmp_path / "other"), _tree(policy_lr=0.0))
+    with pytest.raises(checkpoint.CheckpointError, match="holds an array y"):  # with an added field too
+        checkpoint.restore(str(tmp_path / "other"), _tree(policy_lr=0.0, policy_weight_decay=0.0))
 
 
 def test_any_other_missing_array_is_still_refused(tmp_path):

@@ -93,7 +93,18 @@ def test_task_training_conditions_stratified(name):
         ranges = cylinder.TRAIN_RANGE
         placement = stratified[:, -2:]
     else:
+        # The joint angles are normal draws clipped inside the ranges: the unclipped ones
+        # keep one per quantile stratum of N(target, INITIAL_VARIANCE).
+        from tasks import finger
         ranges, placement = (), stratified[:, :0]
+        z = (stratified.astype(np.float64) - finger.target()) / np.sqrt(finger.INITIAL_VARIANCE)
+        bins = np.floor(np.vectorize(NORMAL.cdf)(z) * 4).astype(int)
+        limits = finger.joint_ranges()
+        inside = ((stratified > limits[:, 0] + finger.LIMIT_MARGIN + 1e-6)
+                  & (stratified < limits[:, 1] - finger.LIMIT_MARGIN - 1e-6))
+        for column in range(16):
+            kept = bins[inside[:, column], column]
+            assert len(set(kept)) == len(kept), column
     for column, (low, high) in enumerate(ranges):
         if high > low:
             assert np.array_equal(_strata((placement[:, column:column + 1] - low) / (high - low), 4),
