@@ -395,7 +395,7 @@ def _iteration_metrics(state: GPSState, samples: Samples, sample_costs, c_step: 
         "eta_iterations": search.iterations,
         "eta_converged": search.converged,
         "pd_repairs": search.repairs,  # eta raised because Q_uu was not PD
-        "trajopt_fallbacks": jnp.sum(search.fallback),  # non-finite solve: kept the anchor
+        "trajopt_fallbacks": jnp.sum(search.fallback),  # non-finite or non-PD solve: kept the anchor
         "policy_kl": policy_kl.sum(-1),  # [N]
         # [N] RMS exploration std of the new controllers (action units): shows when the
         # max-entropy temperature (eta + nu + entropy_bonus) has shrunk the sampling noise.

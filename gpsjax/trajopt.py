@@ -51,8 +51,8 @@ class SearchInfo:
     converged: jax.Array  # bool: |KL - target| within tolerance
     inactive: jax.Array  # bool: KL below target already at eta_min (accepted)
     saturated: jax.Array  # bool: KL above target even at eta_max
-    non_pd: jax.Array  # bool: the returned controller came from a non-PD pass
-    fallback: jax.Array  # bool: nothing finite was found; the anchor was returned
+    non_pd: jax.Array  # bool: the selected pass was non-PD (so the anchor was returned)
+    fallback: jax.Array  # bool: no finite PD pass was selected; the anchor was returned
 
 
 def _tree_where(cond: jax.Array, on_true, on_false):
@@ -191,8 +191,14 @@ def dual_search_eta(
       evaluated ``hi`` point (smallest eta known to satisfy the constraint) when there
       is one.
 
-    The result is always finite: if even the selected solution is not, the anchor itself
-    is returned with ``eta = eta_max`` and ``kl = 0`` (``info['fallback']``).
+    The result is always finite and PD: if the selected solution is not finite, or came
+    from a pass whose Q_uu needed a repair (which only says "raise eta": it is the
+    solution of a shifted problem, and one at eta_max is round-off, not a controller),
+    the anchor itself is returned with ``eta = eta_max`` and ``kl = 0``
+    (``info['fallback']``). The anchor is what the solution tends to as eta grows. Before
+    this rule a cylinder condition whose search saturated with a repaired pass at
+    eta = 1e16 took a controller with K up to 27 and covariance eigenvalues of 2e-35, and
+    its policy KL was NaN from then on.
 
     Args:
       cost, dynamics: the condition's quadratic cost and linear-Gaussian dynamics.
@@ -261,20 +267,20 @@ def dual_search_eta(
     # Unconverged: the smallest eta known to satisfy the constraint, when there is one.
     settled = end.converged | end.inactive | end.saturated
     chosen = _tree_where(~settled & end.has_feasible, end.feasible, end.last)
-    finite = jnp.isfinite(chosen.kl) & jnp.isfinite(chosen.log_eta)
+    usable = jnp.isfinite(chosen.kl) & jnp.isfinite(chosen.log_eta) & ~chosen.non_pd
     for leaf in jax.tree.leaves(chosen.controller):
-        finite = finite & jnp.all(jnp.isfinite(leaf))
-    controller = _tree_where(finite, chosen.controller, anchor)
-    eta = jnp.where(finite, jnp.exp(chosen.log_eta), jnp.asarray(eta_max, dtype))
-    kl = jnp.where(finite, chosen.kl, zero)
+        usable = usable & jnp.all(jnp.isfinite(leaf))
+    controller = _tree_where(usable, chosen.controller, anchor)
+    eta = jnp.where(usable, jnp.exp(chosen.log_eta), jnp.asarray(eta_max, dtype))
+    kl = jnp.where(usable, chosen.kl, zero)
     info = SearchInfo(
         iterations=end.it,
         repairs=end.repairs,
         converged=end.converged,
         inactive=end.inactive,
         saturated=end.saturated,
-        non_pd=chosen.non_pd & finite,
-        fallback=~finite,
+        non_pd=chosen.non_pd,
+        fallback=~usable,
     )
     return controller, eta, kl, info
 

@@ -161,6 +161,30 @@ def test_dual_search_repairs_indefinite_cost():
     assert not bool(non_pd)
 
 
+def test_dual_search_never_returns_a_repaired_pass():
+    """A cost so concave in u that Q_uu is PD only for eta > 10 (Q_uu = (Cuu + eta P) /
+    (eta + ...) with Cuu = -10 I, P = I): with eta_max = 1 every pass needs a repair and the
+    search saturates; the repaired controller solves a shifted problem, so the anchor must
+    come back (flagged as a fallback), not it. With eta_max = 1e3 a PD solution exists and
+    is returned."""
+    cost, dyn, anchor = make_problem(4)
+    Cm = np.asarray(cost.Cm).copy()
+    Cm[:, DX:, DX:] = -10 * np.eye(DU)
+    Cm[:, :DX, DX:] = Cm[:, DX:, :DX] = 0.0
+    cost = cost.replace(Cm=jnp.asarray(Cm))
+    anchor = LinearGaussianController.from_cov(anchor.K + 0.3, anchor.k + 0.1, jnp.tile(jnp.eye(DU), (T, 1, 1)))
+    _, non_pd = backward(plain_augmented(cost, jnp.float32(1.0), anchor), dyn)
+    assert bool(non_pd)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e-3, 0.1, eta_max=1.0)
+    assert bool(info.saturated) and bool(info.non_pd) and bool(info.fallback)
+    jax.tree.map(np.testing.assert_array_equal, ctrl, anchor)
+    assert float(eta) == pytest.approx(1.0) and float(kl) == 0.0
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 0.05, 0.1, eta_max=1e6)
+    assert bool(info.converged) and not bool(info.non_pd | info.fallback) and float(eta) > 10.0
+    assert np.all(np.linalg.eigvalsh(np.asarray(ctrl.cov)) > 0)
+    assert 0.045 <= total_kl(ctrl, anchor, dyn) <= 0.055
+
+
 def test_dual_search_falls_back_to_anchor_on_nonfinite_dynamics():
     cost, dyn, anchor = make_problem(5)
     dyn = dyn.replace(Fm=dyn.Fm.at[3, 0, 0].set(jnp.nan))
