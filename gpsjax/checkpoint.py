@@ -195,28 +195,21 @@ def _shape_mismatch(metadata: Any, abstract: Any) -> Optional[str]:
     return None
 
 
-def _config_field_changes(metadata: Any, abstract: Any) -> tuple[list[str], list[str]]:
-    """(added, dropped): traced config fields of the template that the checkpoint lacks
-    (fields added to GPSConfig after it was written) and stored config leaves the template
-    lacks (fields since removed or made static). Any other difference is refused by the
-    caller (``_shape_mismatch``, ``_extra_array``).
+def _leaf_differences(metadata: Any, abstract: Any) -> tuple[list[str], list[str], Optional[str]]:
+    """(added, dropped, extra): traced config fields of the template that the checkpoint
+    lacks (fields added to GPSConfig after it was written), stored config leaves the
+    template lacks (fields since removed or made static), and a one-line reason naming a
+    stored array outside config/ that the template lacks (None if there is none).
     Added fields take the template's value (run.json's config, else the field's default,
     the behaviour the run had); dropped ones live in run.json's config, which the template
-    was built from. Either way a run from before the change can still be resumed."""
+    was built from. Either way a run from before the change can still be resumed; an extra
+    array is refused (as is a missing one outside config/, by ``_shape_mismatch``)."""
     stored = {_path_name(p) for p, _ in jax.tree_util.tree_leaves_with_path(metadata)}
     wanted = {_path_name(p) for p, _ in jax.tree_util.tree_leaves_with_path(abstract)}
     config = lambda names: sorted(name for name in names if name.startswith("config/"))
-    return config(wanted - stored), config(stored - wanted)
-
-
-def _extra_array(metadata: Any, abstract: Any) -> Optional[str]:
-    """Names the first stored array outside config/ that the template lacks, if any."""
-    wanted = {_path_name(p) for p, _ in jax.tree_util.tree_leaves_with_path(abstract)}
-    for path, _ in jax.tree_util.tree_leaves_with_path(metadata):
-        name = _path_name(path)
-        if name not in wanted and not name.startswith("config/"):
-            return f"holds an array {name} that this run does not have"
-    return None
+    others = sorted(name for name in stored - wanted if not name.startswith("config/"))
+    extra = f"holds an array {others[0]} that this run does not have" if others else None
+    return config(wanted - stored), config(stored - wanted), extra
 
 
 def _without(tree: Any, names: list[str]) -> Any:
@@ -303,8 +296,8 @@ def restore(directory: str, template: Any, step: int | None = None) -> tuple[int
     try:
         with _manager(directory) as manager:
             metadata = manager.item_metadata(step)
-            added, dropped = _config_field_changes(metadata, abstract)
-            mismatch = _shape_mismatch(metadata, _without(abstract, added)) or _extra_array(metadata, abstract)
+            added, dropped, extra = _leaf_differences(metadata, abstract)
+            mismatch = _shape_mismatch(metadata, _without(abstract, added)) or extra
             if mismatch is not None:
                 raise CheckpointError(f"checkpoint {step} in {directory} {mismatch}: it was saved "
                                       f"with another config (an edited run.json?)")

@@ -130,7 +130,7 @@ def prepare_directory(run: Run, resume: bool) -> int:
         saved.setdefault("start", "task")  # runs recorded before starts were selectable
         if isinstance(saved.get("config"), dict):
             # A field added to GPSConfig since the run was recorded takes its default, as
-            # the checkpoint's restore does (checkpoint._config_field_changes): a run made
+            # the checkpoint's restore does (checkpoint._leaf_differences): a run made
             # before an upgrade stays resumable. Unreadable values stay as stored, and the
             # comparison below names them.
             try:
