@@ -8,10 +8,13 @@ those), "global policy, unseen" on --conditions fresh ones drawn with --seed fro
 stream that training, its per-iteration test set and its validation set never use. Each
 row names its conditions, so the fixed training rows are not read as fresh results.
 
---per-condition FILE.csv also writes one row per unseen condition: its index, the
-condition's values as the task samples them (``c0``, ``c1``, ...: e.g. the cuboid's 16
-joint angles, box position and roll / pitch / yaw), its cost, whether it diverged, and
-each task metric, to see which starts the policy fails on.
+--per-condition FILE.csv also writes one row per rollout of the table: which rollouts
+(``rollouts``: local = a training condition's local controller, policy_seen = the policy
+on a training condition, policy_unseen = the policy on a fresh condition), the
+condition's index among those, its values as the task samples them (``c0``, ``c1``, ...:
+e.g. the cuboid's 16 joint angles, box position and roll / pitch / yaw), its cost,
+whether it diverged, and each task metric: to see which starts the policy fails on, and
+which training condition a run has not learned.
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ def main(argv=None) -> int:
     parser.add_argument("--best", action="store_true",
                         help="the best validation iteration's policy (best/) instead of the last")
     parser.add_argument("--per-condition", metavar="CSV",
-                        help="also write one row per unseen condition (its values, cost, diverged, each metric) "
+                        help="also write one row per rollout of the table (local and policy on each training "
+                             "condition, policy on each unseen one: its values, cost, diverged, each metric) "
                              "to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
@@ -80,7 +84,12 @@ def main(argv=None) -> int:
         line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
         print(line + f" {summary[f'{key}_invalid']:9d}")
     if args.per_condition:
-        rows = per_condition_rows(run.task, conditions, result["policy_test"], result["policy_test_cost"])
+        training = np.asarray(run.problem.conditions)
+        rows = []
+        for label, key, values in (("local", "local", training), ("policy_seen", "policy_train", training),
+                                   ("policy_unseen", "policy_test", conditions)):
+            rows += [{"rollouts": label, **row}
+                     for row in per_condition_rows(run.task, values, result[key], result[f"{key}_cost"])]
         write_new_csv(args.per_condition, rows)
         print(f"per-condition rows: {args.per_condition}")
     return 0

@@ -115,20 +115,32 @@ def test_evaluate_script_prints_table(runs, capsys):
     assert rows["global policy, unseen"] == ["5", "unseen"]
 
 
-def test_evaluate_per_condition_rows_are_the_fresh_conditions_and_average_to_the_table(runs, capsys, tmp_path):
+def test_evaluate_per_condition_rows_are_the_table_rollouts_and_average_to_the_table(runs, capsys, tmp_path):
     straight, _ = runs
-    path = str(tmp_path / "unseen.csv")
+    path = str(tmp_path / "rollouts.csv")
     assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3", "--per-condition", path]) == 0
     out = capsys.readouterr().out
     rows = list(csv.DictReader(open(path)))
-    fresh = tasks.get("pointmass").fresh_conditions(3, 5)
-    assert [int(r["condition"]) for r in rows] == list(range(5))
-    np.testing.assert_allclose([[float(r[f"c{j}"]) for j in range(fresh.shape[1])] for r in rows], fresh, rtol=1e-6)
-    unseen = next(line for line in out.splitlines() if line.startswith("global policy, unseen")).split()
-    # Columns: label (3 words), conditions (2), cost, final_distance, diverged.
-    assert np.mean([float(r["cost"]) for r in rows]) == pytest.approx(float(unseen[5]), rel=1e-3)
-    assert np.mean([float(r["final_distance"]) for r in rows]) == pytest.approx(float(unseen[6]), rel=1e-3)
-    assert sum(int(r["diverged"]) for r in rows) == int(unseen[7])
+    task = tasks.get("pointmass")
+    # The run's training conditions (seed 0, 4 of them) for the two seen rows, fresh ones for the unseen.
+    expected = {"local": task.training_conditions(0, 4), "policy_seen": task.training_conditions(0, 4),
+                "policy_unseen": task.fresh_conditions(3, 5)}
+    assert [r["rollouts"] for r in rows] == ["local"] * 4 + ["policy_seen"] * 4 + ["policy_unseen"] * 5
+    labels = {"local": "local controllers", "policy_seen": "global policy, seen",
+              "policy_unseen": "global policy, unseen"}
+    for name, conditions in expected.items():
+        group = [r for r in rows if r["rollouts"] == name]
+        assert [int(r["condition"]) for r in group] == list(range(len(conditions)))
+        np.testing.assert_allclose([[float(r[f"c{j}"]) for j in range(conditions.shape[1])] for r in group],
+                                   conditions, rtol=1e-6)
+        line = next(line for line in out.splitlines() if line.startswith(labels[name]))
+        # Columns: label, conditions (2 words), cost, final_distance, diverged.
+        cost, distance, diverged = line[24:].split()[2:5]
+        assert np.mean([float(r["cost"]) for r in group]) == pytest.approx(float(cost), rel=1e-3)
+        assert np.mean([float(r["final_distance"]) for r in group]) == pytest.approx(float(distance), rel=1e-3)
+        assert sum(int(r["diverged"]) for r in group) == int(diverged)
+    # The local and policy rows of one training condition are different rollouts, not copies.
+    assert [r["cost"] for r in rows[:4]] != [r["cost"] for r in rows[4:8]]
     # Never overwritten: a second call with the same file is refused before evaluating.
     before = open(path).read()
     with pytest.raises(SystemExit) as exit_info:
