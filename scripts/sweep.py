@@ -9,7 +9,13 @@ Each --run NAME=FLAGS starts ``scripts/train.py --no-progress --output OUTPUT/NA
 each process gets an equal slice of its memory). When all have ended, OUTPUT/summary.md
 holds one row per run: the first and the last iteration's local / seen / unseen headline
 metric and unseen cost, the counted failures over the run, wall clock and exit status;
-OUTPUT/summary.json the same numbers. Runs keep their own files (metrics.jsonl, plot).
+OUTPUT/summary.json the same numbers, and OUTPUT/curves.png the runs' learning curves side
+by side (local / seen / unseen headline metric per iteration, one line per run). Runs keep
+their own files (metrics.jsonl, plot).
+
+    python scripts/sweep.py --output tables/finger --existing runs/a --existing runs/b
+
+tabulates and plots runs made earlier (each named by its directory) without starting any.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ def summarise(directory: str, name: str, returncode: int, seconds: float) -> dic
     import tasks
     from gpsjax import experiment
 
-    row = {"run": name, "returncode": returncode, "wall_seconds": round(seconds, 1)}
+    row = {"run": name, "returncode": returncode, "wall_seconds": None if seconds is None else round(seconds, 1)}
     try:
         record = json.load(open(os.path.join(directory, experiment.RUN_RECORD)))
         task = tasks.get(record["task"])
@@ -89,12 +95,76 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def curves_figure(directories: dict[str, str]):
+    """One panel per table column (local, seen, unseen), one line per run: the headline
+    metric per iteration, log scale (the finger's errors span 20 deg to 0.05)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import tasks
+    from gpsjax import experiment
+
+    figure, axes = plt.subplots(1, 3, figsize=(15, 4.2), sharey=True)
+    headlines = set()
+    for name, directory in directories.items():
+        try:
+            record = json.load(open(os.path.join(directory, experiment.RUN_RECORD)))
+            rows = experiment.read_metrics(directory)
+        except (OSError, ValueError, experiment.RunError):
+            continue
+        headline = tasks.get(record["task"]).headline
+        headlines.add(headline)
+        for axis, key in zip(axes, ("local", "policy_train", "policy_test")):
+            axis.plot([r["iteration"] + 1 for r in rows], [r[f"{key}_{headline}"] for r in rows], label=name)
+    for axis, (key, label) in zip(axes, experiment.CURVES):
+        axis.set_title(label)
+        axis.set_xlabel("iteration")
+        axis.set_yscale("log")
+        axis.grid(alpha=0.3, which="both")
+    axes[0].set_ylabel(" / ".join(sorted(headlines)))
+    axes[-1].legend(fontsize=7)
+    figure.tight_layout()
+    return figure
+
+
+def write_summary(output: str, rows: list[dict], directories: dict[str, str]) -> str:
+    """summary.json, summary.md and curves.png in ``output``; returns the table's text."""
+    with open(os.path.join(output, "summary.json"), "w") as handle:
+        json.dump(rows, handle, indent=1)
+    text = table(rows)
+    with open(os.path.join(output, "summary.md"), "w") as handle:
+        handle.write(text + "\n")
+    figure = curves_figure(directories)
+    figure.savefig(os.path.join(output, "curves.png"), dpi=110)
+    return text
+
+
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", required=True, help="directory for the runs and the summary")
     parser.add_argument("--run", action="append", default=[], metavar="NAME=FLAGS", help="repeatable")
+    parser.add_argument("--existing", action="append", default=[], metavar="RUN_DIR",
+                        help="tabulate and plot a run made earlier (repeatable; instead of --run)")
     parser.add_argument("--timeout", type=float, default=None, help="seconds before every run still going is stopped")
     args = parser.parse_args(argv)
+    if args.existing:
+        if args.run:
+            parser.fail("give either --run or --existing, not both")
+        directories = {os.path.basename(os.path.normpath(d)): d for d in args.existing}
+        if len(directories) != len(args.existing):
+            parser.fail("--existing run directories must have distinct names")
+        missing = [d for d in args.existing if not os.path.isfile(os.path.join(d, "metrics.jsonl"))]
+        if missing:
+            parser.fail(f"{missing[0]} is not a run directory (no metrics.jsonl)")
+        if os.path.exists(os.path.join(args.output, "summary.md")):
+            parser.fail(f"{args.output} already holds a summary; choose another --output")
+        os.makedirs(args.output, exist_ok=True)
+        # The exit status of an earlier run is not known here: "-" in the table.
+        rows = [summarise(d, name, "-", None) for name, d in directories.items()]
+        print(write_summary(args.output, rows, directories))
+        return 0
     try:
         runs = [parse_run(text) for text in args.run]
     except ValueError as error:
@@ -133,12 +203,7 @@ def main(argv=None) -> int:
                 print(f"{name}: exit {process.returncode} after {ended[name][1]:.0f} s", flush=True)
         time.sleep(1.0)
     rows = [summarise(os.path.join(args.output, name), name, *ended[name]) for name in names]
-    with open(os.path.join(args.output, "summary.json"), "w") as handle:
-        json.dump(rows, handle, indent=1)
-    text = table(rows)
-    with open(os.path.join(args.output, "summary.md"), "w") as handle:
-        handle.write(text + "\n")
-    print(text)
+    print(write_summary(args.output, rows, {name: os.path.join(args.output, name) for name in names}))
     return 0 if all(r["returncode"] == 0 for r in rows) else 1
 
 

@@ -65,3 +65,25 @@ def test_repeatability_names_every_differing_metric_but_seconds():
     assert repeatability.differing_metrics(a, b) == ["iteration 0: eta"]
     assert repeatability.differing_metrics(a, a[:1]) == ["2 rows against 1"]
     assert repeatability.differing_metrics(a, [dict(r, seconds=0.0) for r in a]) == []
+
+
+def test_existing_runs_are_tabulated_and_plotted_without_starting_any(tmp_path, capsys):
+    first, second = str(tmp_path / "a"), str(tmp_path / "b")
+    _fake_run(first, [_row(0, 1.0, 0), _row(1, 0.5, 0)], best_iteration=1)
+    _fake_run(second, [_row(0, 2.0, 0), _row(1, 0.1, 1)], best_iteration=0)
+    output = str(tmp_path / "table")
+    assert sweep.main(["--output", output, "--existing", first, "--existing", second]) == 0
+    text = open(os.path.join(output, "summary.md")).read()
+    assert "| a | mdgps | zero | 4 | 3 | 2 | 1 -> 0.5 | 2 -> 1 | 3 -> 1.5 |" in text
+    assert "| b | mdgps | zero | 4 | 3 | 2 | 2 -> 0.1 |" in text and "trajopt_fallbacks 1" in text
+    assert [r["run"] for r in json.load(open(os.path.join(output, "summary.json")))] == ["a", "b"]
+    with open(os.path.join(output, "curves.png"), "rb") as handle:
+        assert handle.read(8) == b"\x89PNG\r\n\x1a\n"
+    assert not os.path.exists(os.path.join(output, "a"))  # nothing was trained
+    # A second call would overwrite the table: refused in one line.
+    with pytest.raises(SystemExit) as exit_info:
+        sweep.main(["--output", output, "--existing", first])
+    assert exit_info.value.code == 2 and "already holds a summary" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sweep.main(["--output", str(tmp_path / "t2"), "--existing", str(tmp_path / "none")])
+    assert "not a run directory" in capsys.readouterr().err
