@@ -39,20 +39,30 @@ def parse_run(text: str) -> tuple[str, list[str]]:
     return name, shlex.split(flags)
 
 
-def summarise(directory: str, name: str, returncode: int, seconds: float) -> dict:
-    """First and last metrics row of one run, reduced to what a results table shows."""
+def read_run(directory: str):
+    """(task, run record, metrics rows) of a run directory, or None where it has no
+    readable record or no metrics row yet."""
     import tasks
     from gpsjax import experiment
 
-    row = {"run": name, "returncode": returncode, "wall_seconds": None if seconds is None else round(seconds, 1)}
     try:
         record = json.load(open(os.path.join(directory, experiment.RUN_RECORD)))
         task = tasks.get(record["task"])
         rows = experiment.read_metrics(directory)
     except (OSError, ValueError, KeyError, experiment.RunError):
+        return None
+    return (task, record, rows) if rows else None
+
+
+def summarise(directory: str, name: str, returncode: int, seconds: float) -> dict:
+    """First and last metrics row of one run, reduced to what a results table shows."""
+    from gpsjax import experiment
+
+    row = {"run": name, "returncode": returncode, "wall_seconds": None if seconds is None else round(seconds, 1)}
+    loaded = read_run(directory)
+    if loaded is None:
         return row
-    if not rows:
-        return row
+    task, record, rows = loaded
     headline = task.headline
     row.update(task=record["task"], seed=record["seed"], start=record.get("start", "task"),
                algorithm=record["config"]["algorithm"], conditions=record["config"]["conditions"],
@@ -103,27 +113,18 @@ def curves_figure(directories: dict[str, str]):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import tasks
     from gpsjax import experiment
 
-    figure, axes = plt.subplots(1, 3, figsize=(15, 4.2), sharey=True)
-    headlines = set()
-    for name, directory in directories.items():
-        try:
-            record = json.load(open(os.path.join(directory, experiment.RUN_RECORD)))
-            rows = experiment.read_metrics(directory)
-        except (OSError, ValueError, experiment.RunError):
-            continue
-        headline = tasks.get(record["task"]).headline
-        headlines.add(headline)
-        for axis, key in zip(axes, ("local", "policy_train", "policy_test")):
-            axis.plot([r["iteration"] + 1 for r in rows], [r[f"{key}_{headline}"] for r in rows], label=name)
+    figure, axes = plt.subplots(1, len(experiment.CURVES), figsize=(15, 4.2), sharey=True)
+    runs = {name: loaded for name, directory in directories.items() if (loaded := read_run(directory)) is not None}
     for axis, (key, label) in zip(axes, experiment.CURVES):
+        for name, (task, _, rows) in runs.items():
+            axis.plot([r["iteration"] + 1 for r in rows], [r[f"{key}_{task.headline}"] for r in rows], label=name)
         axis.set_title(label)
         axis.set_xlabel("iteration")
         axis.set_yscale("log")
         axis.grid(alpha=0.3, which="both")
-    axes[0].set_ylabel(" / ".join(sorted(headlines)))
+    axes[0].set_ylabel(" / ".join(sorted({task.headline for task, _, _ in runs.values()})))
     axes[-1].legend(fontsize=7)
     figure.tight_layout()
     return figure
@@ -150,12 +151,14 @@ def main(argv=None) -> int:
     parser.add_argument("--timeout", type=float, default=None, help="seconds before every run still going is stopped")
     args = parser.parse_args(argv)
     if args.existing:
+        from gpsjax import experiment
+
         if args.run:
             parser.fail("give either --run or --existing, not both")
         directories = {os.path.basename(os.path.normpath(d)): d for d in args.existing}
         if len(directories) != len(args.existing):
             parser.fail("--existing run directories must have distinct names")
-        missing = [d for d in args.existing if not os.path.isfile(os.path.join(d, "metrics.jsonl"))]
+        missing = [d for d in args.existing if not os.path.isfile(os.path.join(d, experiment.METRICS))]
         if missing:
             parser.fail(f"{missing[0]} is not a run directory (no metrics.jsonl)")
         if os.path.exists(os.path.join(args.output, "summary.md")):
