@@ -68,7 +68,7 @@ def summarise(directory: str, name: str, returncode: int, seconds: float) -> dic
                algorithm=record["config"]["algorithm"], conditions=record["config"]["conditions"],
                iterations=len(rows), headline=headline)
     for label, r in (("first", rows[0]), ("last", rows[-1])):
-        for key in ("local", "policy_train", "policy_test"):
+        for key, _ in experiment.CURVES:
             row[f"{label}_{key}"] = r.get(f"{key}_{headline}")
         row[f"{label}_policy_test_cost"] = r.get("policy_test_cost")
     # The problem counters the progress line shows (experiment.problems), summed over the run.
