@@ -38,6 +38,9 @@ class GPSConfig:
     policy_buffer: int = static(150)
     em_iterations: int = static(10)
     eta_iterations: int = static(50)  # max dual-search steps (facts §6: <= 50)
+    # eta values per dual-search round, evaluated at once (1: the thesis' sequential search;
+    # K > 1 trades K-fold work per round for fewer sequential rounds, which pays on a GPU)
+    eta_candidates: int = static(1)
     inner_iterations: int = static(1)  # BADMM inner loop (facts §5: 1)
     policy_hidden: tuple = static((150,) * 6)
     policy_steps: int = static(4000)  # Adam steps per S-step (thesis code: 10k)
@@ -100,7 +103,7 @@ class GPSConfig:
         problems = []
         for name in ("T", "conditions", "samples", "dynamics_clusters", "dynamics_buffer",
                      "policy_clusters", "policy_buffer", "em_iterations", "eta_iterations",
-                     "inner_iterations", "policy_steps", "policy_batch"):
+                     "eta_candidates", "inner_iterations", "policy_steps", "policy_batch"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 problems.append(f"{name} must be a positive integer, got {value!r}")

@@ -313,7 +313,8 @@ def _c_step(config: GPSConfig, cost, dynamics, anchor, step_mult, eta_init, nu=N
     def per_condition(c, d, a, target, eta0, n, p, lam):
         return trajopt.dual_search_eta(c, d, a, target, eta0, nu=n, policy=p, lagrange=lam,
                                        entropy_bonus=config.entropy_bonus, eta_min=config.eta_min,
-                                       eta_max=config.eta_max, max_iterations=config.eta_iterations)
+                                       eta_max=config.eta_max, max_iterations=config.eta_iterations,
+                                       candidates=config.eta_candidates)
 
     axes = (0, 0, 0, 0, 0, None if nu is None else 0, None if policy is None else 0,
             None if lagrange is None else 0)

@@ -171,6 +171,7 @@ def dual_search_eta(
     eta_max: float = 1e16,
     tolerance: float = 0.1,
     max_iterations: int = 50,
+    candidates: int = 1,
 ):
     """Dual search over eta so that ``KL(new || anchor) ~= kl_target`` (thesis eq. 13).
 
@@ -187,9 +188,20 @@ def dual_search_eta(
     * Stops when ``|KL - kl_target| <= tolerance * kl_target`` (converged), when the
       constraint is inactive (KL below target already at ``eta_min``: accepted), when
       eta reaches ``eta_max`` with KL still above target (saturated), when the bracket
-      collapses, or after ``max_iterations`` evaluations. Unconverged, it returns the
+      collapses, or after ``max_iterations`` rounds. Unconverged, it returns the
       evaluated ``hi`` point (smallest eta known to satisfy the constraint) when there
       is one.
+
+    With ``candidates = K > 1`` each round evaluates K values of eta at once (one vmapped
+    backward + forward pass instead of K sequential ones; on a GPU, where a pass of T tiny
+    steps is latency-bound, K cost about as much as one): the warm start and
+    0.5, 1, 2, 4, ... decades either side of it in the first round; K decades beyond the
+    known end while only one end is known; inside the bracket, the interpolated point of the
+    sequential rule plus K - 1 evenly spaced points, so that the bracket shrinks by K or
+    more per round. The bracket then takes the largest eta whose KL was too big and the
+    smallest whose KL was within the target, and among points within tolerance the one
+    nearest the target is kept. Same stopping rules and fallback; ``info.iterations``
+    counts rounds (sequential passes), ``info.repairs`` every non-PD evaluation.
 
     The result is always finite and PD: if the selected solution is not finite, or came
     from a pass whose Q_uu needed a repair (which only says "raise eta": it is the
@@ -208,6 +220,8 @@ def dual_search_eta(
       nu, policy, lagrange, entropy_bonus: augmentation terms, see ``augmented_cost``.
       eta_min, eta_max, tolerance, max_iterations: search settings (Python numbers or
         traced scalars, so changing them does not recompile under jit).
+      candidates: static number K of eta values evaluated per round (1: the sequential
+        search).
 
     Returns:
       ``(controller, eta, kl, info)``; eta [], kl [] the KL of the returned controller;
@@ -218,6 +232,8 @@ def dual_search_eta(
     dtype = jnp.result_type(*jax.tree.leaves((cost, dynamics, anchor, policy)))
     cast = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, dtype), tree)
     cost, dynamics, anchor, policy, nu, lagrange = cast((cost, dynamics, anchor, policy, nu, lagrange))
+    if not isinstance(candidates, int) or candidates < 1:
+        raise ValueError(f"candidates must be a positive integer, got {candidates!r}")
     log_min = jnp.log(jnp.asarray(eta_min, dtype))
     log_max = jnp.log(jnp.asarray(eta_max, dtype))
     tolerance = jnp.asarray(tolerance, dtype)
@@ -227,37 +243,59 @@ def dual_search_eta(
     log_eta0 = jnp.where(jnp.isfinite(log_eta0), log_eta0, 0.0)
     entropy_bonus = jnp.asarray(entropy_bonus, dtype)
     solve = lambda le: _solve_at_eta(le, cost, dynamics, anchor, nu, policy, lagrange, entropy_bonus)
+    # One candidate is solved without vmap, so the sequential search keeps its exact numbers.
+    solve_all = (lambda points: jax.tree.map(lambda a: a[None], solve(points[0]))) if candidates == 1 \
+        else jax.vmap(solve)
     zero = jnp.asarray(0.0, dtype)
     empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(solve, log_eta0)[0])
     nothing = _Evaluation(empty, log_eta0, zero, jnp.asarray(False))
-    false = jnp.asarray(False)
+    false, true_ = jnp.asarray(False), jnp.asarray(True)
+    first_offsets = jnp.asarray(_first_round_offsets(candidates), dtype) * _LOG10
 
     def body(carry: _SearchCarry) -> _SearchCarry:
-        controller, kl, non_pd = solve(carry.log_eta)
-        evaluated = _Evaluation(controller, carry.log_eta, jnp.where(jnp.isfinite(kl) & ~non_pd, kl, zero), non_pd)
-        kl_ok = jnp.isfinite(kl) & ~non_pd
-        too_big = ~kl_ok | (evaluated.kl > kl_target)  # eta too small: raise it
-        f = jnp.log(jnp.maximum(evaluated.kl, jnp.finfo(dtype).tiny)) - log_target
-        within = kl_ok & (jnp.abs(evaluated.kl - kl_target) <= tolerance * kl_target)
-        inactive = ~within & ~too_big & (carry.log_eta <= log_min + _SNAP)
-        saturated = ~within & too_big & (carry.log_eta >= log_max - _SNAP)
-        bracket = _narrow(carry.bracket, carry.log_eta, f, too_big, kl_ok)
+        first = ~(carry.bracket.has_lo | carry.bracket.has_hi)
+        points = jnp.where(first, jnp.clip(log_eta0 + first_offsets, log_min, log_max),
+                           _round_points(carry.bracket, candidates, log_min, log_max))  # [K]
+        controllers, kls, non_pd = solve_all(points)
+        kl_ok = jnp.isfinite(kls) & ~non_pd
+        kls = jnp.where(kl_ok, kls, zero)
+        too_big = ~kl_ok | (kls > kl_target)  # eta too small: raise it
+        f = jnp.log(jnp.maximum(kls, jnp.finfo(dtype).tiny)) - log_target
+        within = kl_ok & (jnp.abs(kls - kl_target) <= tolerance * kl_target)
+        # The bracket's new ends: the largest eta with KL too big, the smallest within it.
+        i_lo = jnp.argmax(jnp.where(too_big, points, -jnp.inf))
+        i_hi = jnp.argmin(jnp.where(too_big, jnp.inf, points))
+        new_lo = too_big[i_lo] & (~carry.bracket.has_lo | (points[i_lo] > carry.bracket.lo))
+        new_hi = ~too_big[i_hi] & (~carry.bracket.has_hi | (points[i_hi] < carry.bracket.hi))
+        bracket = carry.bracket
+        bracket = _narrow(bracket, points[i_lo], f[i_lo], true_, kl_ok[i_lo], where=new_lo)
+        bracket = _narrow(bracket, points[i_hi], f[i_hi], false, kl_ok[i_hi], where=new_hi)
+        any_within = jnp.any(within)
+        at_min = ~too_big & (points <= log_min + _SNAP)
+        at_max = too_big & (points >= log_max - _SNAP)
+        inactive = ~any_within & jnp.any(at_min)
+        saturated = ~any_within & ~inactive & jnp.any(at_max)
+        # The round's evaluation that the search would return if it stopped here.
+        i_chosen = jnp.select(
+            [any_within, inactive, saturated, new_hi],
+            [jnp.argmin(jnp.where(within, jnp.abs(f), jnp.inf)), jnp.argmax(at_min), jnp.argmax(at_max), i_hi],
+            i_lo)
+        evaluation = lambda i: _Evaluation(jax.tree.map(lambda a: a[i], controllers), points[i], kls[i], non_pd[i])
         it = carry.it + 1
         collapsed = bracket.has_lo & bracket.has_hi & (bracket.hi - bracket.lo <= _SNAP)
         return _SearchCarry(
             it=it,
-            repairs=carry.repairs + non_pd.astype(jnp.int32),
-            log_eta=_next_log_eta(bracket, log_min, log_max),
+            repairs=carry.repairs + jnp.sum(non_pd.astype(jnp.int32)),
             bracket=bracket,
-            done=within | inactive | saturated | collapsed | (it >= max_iterations),
-            converged=within, inactive=inactive, saturated=saturated,
-            last=evaluated,
-            feasible=_tree_where(~too_big, evaluated, carry.feasible),
-            has_feasible=carry.has_feasible | ~too_big,
+            done=any_within | inactive | saturated | collapsed | (it >= max_iterations),
+            converged=any_within, inactive=inactive, saturated=saturated,
+            last=evaluation(i_chosen),
+            feasible=_tree_where(new_hi, evaluation(i_hi), carry.feasible),
+            has_feasible=carry.has_feasible | new_hi,
         )
 
     start = _SearchCarry(
-        it=jnp.asarray(0, jnp.int32), repairs=jnp.asarray(0, jnp.int32), log_eta=log_eta0,
+        it=jnp.asarray(0, jnp.int32), repairs=jnp.asarray(0, jnp.int32),
         bracket=_Bracket(lo=log_min, hi=log_max, has_lo=false, has_hi=false, f_lo=zero, f_lo_known=false, f_hi=zero),
         done=false, converged=false, inactive=false, saturated=false,
         last=nothing, feasible=nothing, has_feasible=false,
@@ -318,7 +356,6 @@ class _Bracket:
 class _SearchCarry:
     it: jax.Array
     repairs: jax.Array
-    log_eta: jax.Array  # the next point to evaluate
     bracket: _Bracket
     done: jax.Array
     converged: jax.Array
@@ -329,9 +366,10 @@ class _SearchCarry:
     has_feasible: jax.Array
 
 
-def _narrow(bracket: _Bracket, log_eta, f, too_big, kl_ok) -> _Bracket:
-    """The bracket with log_eta as its new lo (KL too big) or hi."""
-    return _Bracket(
+def _narrow(bracket: _Bracket, log_eta, f, too_big, kl_ok, where=True) -> _Bracket:
+    """The bracket with log_eta as its new lo (KL too big) or hi; unchanged where
+    ``where`` is False."""
+    narrowed = _Bracket(
         lo=jnp.where(too_big, log_eta, bracket.lo),
         hi=jnp.where(too_big, bracket.hi, log_eta),
         has_lo=bracket.has_lo | too_big,
@@ -340,6 +378,38 @@ def _narrow(bracket: _Bracket, log_eta, f, too_big, kl_ok) -> _Bracket:
         f_lo_known=jnp.where(too_big, kl_ok, bracket.f_lo_known),
         f_hi=jnp.where(too_big, bracket.f_hi, f),
     )
+    return _tree_where(where, narrowed, bracket)
+
+
+def _first_round_offsets(candidates: int) -> list:
+    """Decades from the warm start for the first round: 0, -0.5, 0.5, -1, 1, -2, 2, ..."""
+    offsets, scale = [0.0], 0.5
+    while len(offsets) < candidates:
+        offsets += [-scale, scale]
+        scale *= 2
+    return offsets[:candidates]
+
+
+def _snap_to_bounds(log_eta, log_min, log_max):
+    snap = jnp.asarray(_SNAP, log_min.dtype)
+    log_eta = jnp.where(log_max - log_eta <= snap, log_max, log_eta)
+    return jnp.where(log_eta - log_min <= snap, log_min, log_eta)
+
+
+def _round_points(bracket: _Bracket, candidates: int, log_min, log_max):
+    """The [K] log(eta) points of a round after the first: K = 1 is the sequential rule
+    (``_next_log_eta``); otherwise 1..K decades beyond the one known end, or the
+    interpolated point and K - 1 evenly spaced points inside a known bracket."""
+    if candidates == 1:
+        return _next_log_eta(bracket, log_min, log_max)[None]
+    steps = _LOG10 * jnp.arange(1, candidates + 1, dtype=log_min.dtype)
+    up = _snap_to_bounds(jnp.minimum(bracket.lo + steps, log_max), log_min, log_max)
+    down = _snap_to_bounds(jnp.maximum(bracket.hi - steps, log_min), log_min, log_max)
+    fractions = jnp.arange(1, candidates, dtype=log_min.dtype) / candidates
+    inside = jnp.concatenate([_next_log_eta(bracket, log_min, log_max)[None],
+                              bracket.lo + fractions * (bracket.hi - bracket.lo)])
+    both = bracket.has_lo & bracket.has_hi
+    return jnp.clip(jnp.where(both, inside, jnp.where(bracket.has_lo, up, down)), log_min, log_max)
 
 
 def _next_log_eta(bracket: _Bracket, log_min, log_max):

@@ -40,8 +40,16 @@ def main(argv=None) -> int:
     parser.add_argument("--test-conditions", type=positive_int, default=100)
     parser.add_argument("--repeat", type=positive_int, default=3)
     parser.add_argument("--phases", action="store_true", help="time each phase of the iteration apart")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a GPSConfig field, as train.py does (e.g. --set eta_candidates=8)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
+    from gpsjax import experiment
+
+    try:
+        args.overrides = experiment.parse_overrides(args.set)
+    except experiment.RunError as error:
+        parser.fail(str(error))
     if args.phases:
         return phases_main(args)
 
@@ -49,13 +57,13 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import tasks
-    from gpsjax import experiment
     from gpsjax.gps import evaluate, gps_iteration
 
     device = jax.devices()[0].device_kind
     rows = []
     for n in args.conditions:
-        overrides = dict(conditions=n, samples=args.samples, T=args.horizon, policy_steps=args.policy_steps)
+        overrides = dict(args.overrides, conditions=n, samples=args.samples, T=args.horizon,
+                         policy_steps=args.policy_steps)
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions)
         tests = jnp.asarray(run.test_conditions)
         state = run.state
@@ -156,8 +164,9 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
     c_step = phase("C-step (dual search)", lambda *a: gps._c_step(*a, **extra), config, cost, dynamics, anchor,
                    step_mult, state.eta)
     passes = np.asarray(c_step.search.iterations)
+    per_round = "" if config.eta_candidates == 1 else f" (each {config.eta_candidates} eta values at once)"
     rows[-1]["sequential"] = (f"{passes.max()} (mean {passes.mean():.1f}) backward + forward passes of "
-                              f"{T} steps")
+                              f"{T} steps{per_round}")
     nu = state.nu if badmm else jnp.ones_like(state.nu)
     lagrange = state.lagrange if badmm else jnp.zeros_like(state.lagrange)
     s_step = phase("S-step (policy training)", gps._s_step, problem, config, state.policy, c_step.controllers,
@@ -217,13 +226,15 @@ def phases_main(args) -> int:
     device = jax.devices()[0].device_kind
     all_rows = []
     for n in args.conditions:
-        overrides = dict(conditions=n, samples=args.samples, T=args.horizon, policy_steps=args.policy_steps)
+        overrides = dict(args.overrides, conditions=n, samples=args.samples, T=args.horizon,
+                         policy_steps=args.policy_steps)
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions,
                                    validation_conditions=20)
         with tempfile.TemporaryDirectory() as directory:
             rows = time_phases(run, args.repeat, os.path.join(directory, "run"))
         head = (f"{args.task}, {device}, N x M = {n} x {args.samples}, T = {run.config.T}, "
-                f"{run.config.algorithm}, policy steps {run.config.policy_steps}, mean of {args.repeat}")
+                f"{run.config.algorithm}, policy steps {run.config.policy_steps}, mean of {args.repeat}"
+                + "".join(f", {k} = {v}" for k, v in args.overrides.items()))
         print(f"\n{head}\n\n| phase | s | compile s | sequential work |\n|---|---|---|---|")
         device_phases = [r for r in rows if not r["phase"].startswith(("whole", "metrics", "files", "  "))]
         for r in rows:

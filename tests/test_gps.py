@@ -78,12 +78,24 @@ def mdgps_run():
     return problem, state, history, variances + [_policy_variance(state)]
 
 
-@pytest.mark.parametrize("algorithm", ["badmm", "mdgps"])
-def test_reaches_the_optimal_cost_and_generalises(algorithm, badmm_run, mdgps_run):
+@pytest.fixture(scope="module")
+def parallel_eta_run():
+    """BADMM whose dual search evaluates 8 values of eta per round (issue 16's lever)."""
+    return _train("badmm", eta_candidates=8)
+
+
+@pytest.mark.parametrize("algorithm", ["badmm", "mdgps", "badmm, 8 eta per round"])
+def test_reaches_the_optimal_cost_and_generalises(algorithm, request):
     if algorithm == "badmm":
-        (problem, state, history), _ = badmm_run
+        (problem, state, history), _ = request.getfixturevalue("badmm_run")
+    elif algorithm == "mdgps":
+        problem, state, history, _ = request.getfixturevalue("mdgps_run")
     else:
-        problem, state, history, _ = mdgps_run
+        problem, state, history = request.getfixturevalue("parallel_eta_run")
+        # Fewer sequential search rounds than the thesis' one-eta-per-pass search needed.
+        (_, _, sequential), _ = request.getfixturevalue("badmm_run")
+        rounds = lambda h: np.mean([np.mean(m["eta_iterations"]) for m in h])
+        assert rounds(history) < 0.6 * rounds(sequential), (rounds(history), rounds(sequential))
     T = state.config.T
     optimum = _optimum(problem.conditions, T)
     unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 16))

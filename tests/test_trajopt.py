@@ -37,15 +37,20 @@ def random_controller(rng):
     return builders.jax_controller(builders.random_controller(rng, T, DX, DU))
 
 
-@jax.jit
-def _search(cost, dyn, anchor, kl_target, eta_init, eta_max):
-    return trajopt.dual_search_eta(cost, dyn, anchor, kl_target, eta_init, eta_max=eta_max)
+@functools.partial(jax.jit, static_argnames="candidates")
+def _search(cost, dyn, anchor, kl_target, eta_init, eta_max, candidates):
+    return trajopt.dual_search_eta(cost, dyn, anchor, kl_target, eta_init, eta_max=eta_max,
+                                   candidates=candidates)
 
 
-def search(cost, dyn, anchor, kl_target, eta_init, eta_max=1e16):
-    """One compiled dual search for every test (settings are traced arguments)."""
+def search(cost, dyn, anchor, kl_target, eta_init, eta_max=1e16, candidates=1):
+    """One compiled dual search per candidate count (settings are traced arguments)."""
     f32 = jnp.float32
-    return _search(cost, dyn, anchor, f32(kl_target), f32(eta_init), f32(eta_max))
+    return _search(cost, dyn, anchor, f32(kl_target), f32(eta_init), f32(eta_max), candidates)
+
+
+# The sequential search, and the parallel one that evaluates 4 values of eta per round.
+CANDIDATES = pytest.mark.parametrize("candidates", [1, 4])
 
 
 backward = jax.jit(lqr.backward_pass)
@@ -95,12 +100,13 @@ def test_augmented_cost_matches_log_densities(badmm):
         trajopt.augmented_cost(cost, 1.0, anchor, nu=jnp.ones(T))
 
 
-def test_dual_search_meets_kl_target_and_cost_falls_with_target():
+@CANDIDATES
+def test_dual_search_meets_kl_target_and_cost_falls_with_target(candidates):
     cost, dyn, anchor = make_problem(1)
     anchor_cost = float(expected_total(anchor, dyn, cost))
     costs, etas = [], []
     for target in (0.05, 0.5, 5.0):
-        ctrl, eta, kl, info = search(cost, dyn, anchor, target, 1.0)
+        ctrl, eta, kl, info = search(cost, dyn, anchor, target, 1.0, candidates=candidates)
         assert bool(info.converged) and not bool(info.inactive | info.saturated)
         assert abs(float(kl) - target) <= 0.1 * target
         # The reported KL is the KL of the returned controller, which is the LQR
@@ -113,33 +119,36 @@ def test_dual_search_meets_kl_target_and_cost_falls_with_target():
         costs.append(float(expected_total(ctrl, dyn, cost)))
         etas.append(float(eta))
         # Warm-starting from the answer needs a single evaluation.
-        _, eta_w, _, info_w = search(cost, dyn, anchor, target, eta)
+        _, eta_w, _, info_w = search(cost, dyn, anchor, target, eta, candidates=candidates)
         assert int(info_w.iterations) == 1 and float(eta_w) == pytest.approx(float(eta))
     assert anchor_cost > costs[0] > costs[1] > costs[2]
     assert etas[0] > etas[1] > etas[2]
 
 
-def test_dual_search_inactive_constraint_accepts_eta_min():
+@CANDIDATES
+def test_dual_search_inactive_constraint_accepts_eta_min(candidates):
     cost, dyn, anchor = make_problem(2)
-    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e6, 1.0)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e6, 1.0, candidates=candidates)
     assert bool(info.inactive) and not bool(info.converged)
     assert float(eta) == pytest.approx(1e-8, rel=1e-3)
     assert 0 < float(kl) < 1e6
-    ctrl5, _, _, info5 = search(cost, dyn, anchor, 5.0, 1.0)
+    ctrl5, _, _, info5 = search(cost, dyn, anchor, 5.0, 1.0, candidates=candidates)
     assert bool(info5.converged)
     assert float(expected_total(ctrl, dyn, cost)) < float(expected_total(ctrl5, dyn, cost))
 
 
-def test_dual_search_saturates_at_eta_max():
+@CANDIDATES
+def test_dual_search_saturates_at_eta_max(candidates):
     cost, dyn, anchor = make_problem(3)
-    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e-6, 1.0, eta_max=10.0)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e-6, 1.0, eta_max=10.0, candidates=candidates)
     assert bool(info.saturated) and not bool(info.converged)
     assert float(eta) == pytest.approx(10.0, rel=1e-3)
     assert float(kl) > 1e-6
     assert np.all(np.isfinite(ctrl.K))
 
 
-def test_dual_search_repairs_indefinite_cost():
+@CANDIDATES
+def test_dual_search_repairs_indefinite_cost(candidates):
     cost, dyn, anchor = make_problem(4)
     Cm = np.asarray(cost.Cm).copy()
     Cm[:, DX:, DX:] = -np.eye(DU)  # concave in u: only the KL term can make Q_uu PD
@@ -150,7 +159,7 @@ def test_dual_search_repairs_indefinite_cost():
     assert bool(non_pd_low)
 
     target = 0.5
-    ctrl, eta, kl, info = search(cost, dyn, anchor, target, 1e-6)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, target, 1e-6, candidates=candidates)
     for leaf in jax.tree.leaves(ctrl):
         assert np.all(np.isfinite(leaf))
     assert np.all(np.linalg.eigvalsh(np.asarray(ctrl.cov)) > 0)
@@ -161,7 +170,8 @@ def test_dual_search_repairs_indefinite_cost():
     assert not bool(non_pd)
 
 
-def test_dual_search_never_returns_a_repaired_pass():
+@CANDIDATES
+def test_dual_search_never_returns_a_repaired_pass(candidates):
     """A cost so concave in u that Q_uu is PD only for eta > 10 (Q_uu = (Cuu + eta P) /
     (eta + ...) with Cuu = -10 I, P = I): with eta_max = 1 every pass needs a repair and the
     search saturates; the repaired controller solves a shifted problem, so the anchor must
@@ -175,24 +185,57 @@ def test_dual_search_never_returns_a_repaired_pass():
     anchor = LinearGaussianController.from_cov(anchor.K + 0.3, anchor.k + 0.1, jnp.tile(jnp.eye(DU), (T, 1, 1)))
     _, non_pd = backward(plain_augmented(cost, jnp.float32(1.0), anchor), dyn)
     assert bool(non_pd)
-    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e-3, 0.1, eta_max=1.0)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 1e-3, 0.1, eta_max=1.0, candidates=candidates)
     assert bool(info.saturated) and bool(info.non_pd) and bool(info.fallback)
     jax.tree.map(np.testing.assert_array_equal, ctrl, anchor)
     assert float(eta) == pytest.approx(1.0) and float(kl) == 0.0
-    ctrl, eta, kl, info = search(cost, dyn, anchor, 0.05, 0.1, eta_max=1e6)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 0.05, 0.1, eta_max=1e6, candidates=candidates)
     assert bool(info.converged) and not bool(info.non_pd | info.fallback) and float(eta) > 10.0
     assert np.all(np.linalg.eigvalsh(np.asarray(ctrl.cov)) > 0)
     assert 0.045 <= total_kl(ctrl, anchor, dyn) <= 0.055
 
 
-def test_dual_search_falls_back_to_anchor_on_nonfinite_dynamics():
+@CANDIDATES
+def test_dual_search_falls_back_to_anchor_on_nonfinite_dynamics(candidates):
     cost, dyn, anchor = make_problem(5)
     dyn = dyn.replace(Fm=dyn.Fm.at[3, 0, 0].set(jnp.nan))
-    ctrl, eta, kl, info = search(cost, dyn, anchor, 0.5, 1.0)
+    ctrl, eta, kl, info = search(cost, dyn, anchor, 0.5, 1.0, candidates=candidates)
     assert bool(info.fallback)
     np.testing.assert_array_equal(ctrl.K, anchor.K)
     np.testing.assert_array_equal(ctrl.cov, anchor.cov)
     assert np.isfinite(float(eta)) and float(kl) == 0.0
+
+
+def test_parallel_search_meets_the_same_targets_in_fewer_rounds():
+    """Evaluating 8 values of eta per round ends in the same state (converged, inactive or
+    saturated) as the sequential search on every problem, its controller is the LQR
+    solution at its eta with the KL it reports, and it needs at most half the rounds in
+    total (rounds are the sequential passes a GPU waits for)."""
+    rounds = {1: 0, 8: 0}
+    for seed in range(3):
+        cost, dyn, anchor = make_problem(seed)
+        for target, eta0, eta_max in ((0.05, 1e-6, 1e16), (0.5, 1.0, 1e16), (5.0, 1e4, 1e16),
+                                      (1e6, 1e4, 1e16), (1e-6, 1e-6, 10.0)):
+            results = {K: search(cost, dyn, anchor, target, eta0, eta_max, candidates=K) for K in rounds}
+            flags = {K: [bool(getattr(r[3], f)) for f in ("converged", "inactive", "saturated", "fallback")]
+                     for K, r in results.items()}
+            assert flags[8] == flags[1], (seed, target, flags)
+            ctrl, eta, kl, info = results[8]
+            if bool(info.converged):
+                assert abs(float(kl) - target) <= 0.1 * target
+            assert abs(total_kl(ctrl, anchor, dyn) - float(kl)) <= 1e-3 * max(float(kl), 1.0)
+            ref, non_pd = backward(plain_augmented(cost, eta, anchor), dyn)
+            assert not bool(non_pd)
+            np.testing.assert_allclose(ctrl.K, ref.K, rtol=1e-3, atol=1e-5)
+            for K, r in results.items():
+                rounds[K] += int(r[3].iterations)
+    assert 2 * rounds[8] <= rounds[1], rounds
+
+
+def test_candidates_must_be_a_positive_integer():
+    cost, dyn, anchor = make_problem(0)
+    with pytest.raises(ValueError, match="candidates"):
+        trajopt.dual_search_eta(cost, dyn, anchor, 0.5, 1.0, candidates=0)
 
 
 def test_vmap_over_conditions_matches_per_condition_calls():
