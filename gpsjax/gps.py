@@ -417,11 +417,25 @@ def _iteration_metrics(state: GPSState, samples: Samples, sample_costs, c_step: 
 
 
 def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
+    new_state, metrics, _ = _iterate(problem, state, key)
+    return new_state, metrics
+
+
+def _gps_iteration_evaluating(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditions: jax.Array):
+    return _iterate(problem, state, key, test_conditions)
+
+
+def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditions: Optional[jax.Array] = None):
+    """One iteration (Figure 2); with ``test_conditions`` [P, dC] also the evaluation of
+    the state it starts from, simulated in the same batch as its samples."""
     config = state.config
     sample_key, dynamics_key, policy_prior_key, train_key = jax.random.split(key, 4)
 
     # 1. Sample the local controllers on every condition.
-    samples = _sample(problem, config, state.controllers, sample_key)
+    if test_conditions is None:
+        samples, evaluation = _sample(problem, config, state.controllers, sample_key), None
+    else:
+        samples, evaluation = _sample_and_evaluate(problem, state, sample_key, test_conditions)
     sample_costs = trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)  # [N, M]
 
     # 2. Quadratic cost expansion along the samples (autodiff).
@@ -493,7 +507,7 @@ def _gps_iteration(problem: GPSProblem, state: GPSState, key: jax.Array):
         previous=PreviousIteration(anchor=anchor, dynamics=dynamics, cost=cost,
                                    available=jnp.ones((), bool)),
     )
-    return new_state, metrics
+    return new_state, metrics, evaluation
 
 
 gps_iteration = jax.jit(_gps_iteration)
@@ -510,26 +524,36 @@ def _evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     All N + N + P rollouts run as one batch (a rollout's wall time on a GPU hardly
     depends on the batch size, so three separate calls would cost three times as much).
     Returns a dict of Samples (each with M = 1) and their total costs [N or P]."""
-    env = problem.env
-    network = policy_network(state.config, env)
-    N, T, dU = state.config.conditions, state.config.T, env.dU
-    P = test_conditions.shape[0]
-    conditions = jnp.concatenate([problem.conditions, problem.conditions, test_conditions.astype(problem.conditions.dtype)])
-    # Per-rollout arguments: the condition's local controller for the first N rows; the
-    # policy rows carry a zero controller that is never used.
-    zero_controller = jax.tree.map(lambda a: jnp.zeros((N + P,) + a.shape[1:], a.dtype), state.controllers)
-    controllers = jax.tree.map(lambda a, z: jnp.concatenate([a, z]), state.controllers, zero_controller)
-    use_policy = jnp.arange(2 * N + P) >= N
+    network = policy_network(state.config, problem.env)
+    conditions, controllers, use_policy = _evaluation_rows(problem, state, test_conditions)
+    N, T, dU = state.config.conditions, state.config.T, problem.env.dU
 
     def act(args, t, x, o, eps):
         controller, policy_row = args
         del eps
         return jnp.where(policy_row, network.mean(state.policy, o), controller.K[t] @ x + controller.k[t])
 
-    samples = rollout(env, conditions, act, jnp.zeros((2 * N + P, 1, T, dU)), (controllers, use_policy))
+    samples = rollout(problem.env, conditions, act, jnp.zeros((conditions.shape[0], 1, T, dU)),
+                      (controllers, use_policy))
+    return _evaluation_result(problem, samples, N)
+
+
+def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
+    """The 2N + P evaluation rollouts: conditions [2N + P, dC], controllers (the local ones
+    for the first N rows, zeros never used on the policy rows) and the policy-row flags."""
+    N, P = state.config.conditions, test_conditions.shape[0]
+    conditions = jnp.concatenate([problem.conditions, problem.conditions, test_conditions.astype(problem.conditions.dtype)])
+    zero_controller = jax.tree.map(lambda a: jnp.zeros((N + P,) + a.shape[1:], a.dtype), state.controllers)
+    controllers = jax.tree.map(lambda a, z: jnp.concatenate([a, z]), state.controllers, zero_controller)
+    return conditions, controllers, jnp.arange(2 * N + P) >= N
+
+
+def _evaluation_result(problem: GPSProblem, samples: Samples, N: int) -> dict:
+    """Samples [2N + P, 1, ...] of the evaluation rows -> evaluate's dict."""
     costs = jnp.where(samples.valid[:, 0], trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)[:, 0],
                       jnp.inf)
-    parts = {"local": slice(0, N), "policy_train": slice(N, 2 * N), "policy_test": slice(2 * N, 2 * N + P)}
+    rows_total = samples.valid.shape[0]
+    parts = {"local": slice(0, N), "policy_train": slice(N, 2 * N), "policy_test": slice(2 * N, rows_total)}
     result = {}
     for name, rows in parts.items():
         result[name] = jax.tree.map(lambda a: a[rows], samples)
@@ -537,4 +561,44 @@ def _evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     return result
 
 
+def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditions: jax.Array):
+    """``_sample`` of the state's controllers and ``_evaluate`` of the state as one batch of
+    N M + 2N + P rollouts (issue 16: one MJX rollout per iteration instead of two). Each
+    row is its own condition with one sample; the sampling rows add the exploration noise,
+    the evaluation rows act with the mean (local rows) or the policy's mean (policy rows).
+    Returns (Samples [N, M, ...], evaluate's dict)."""
+    config, env = state.config, problem.env
+    network = policy_network(config, env)
+    N, M, T, dU = config.conditions, config.samples, config.T, env.dU
+    noise = exploration_noise(key, (N, M, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
+    eval_conditions, eval_controllers, eval_policy = _evaluation_rows(problem, state, test_conditions)
+    repeat = lambda a: jnp.repeat(a, M, axis=0)  # condition n's M sampling rows
+    conditions = jnp.concatenate([repeat(problem.conditions), eval_conditions])
+    controllers = jax.tree.map(lambda a, b: jnp.concatenate([repeat(a), b]), state.controllers, eval_controllers)
+    rows = conditions.shape[0]
+    use_policy = jnp.concatenate([jnp.zeros(N * M, bool), eval_policy])
+    noisy = jnp.arange(rows) < N * M
+    all_noise = jnp.concatenate([noise.reshape(N * M, 1, T, dU), jnp.zeros((rows - N * M, 1, T, dU), noise.dtype)])
+
+    def act(args, t, x, o, eps):
+        controller, policy_row, noisy_row = args
+        local = jnp.where(noisy_row, controller.K[t] @ x + controller.k[t] + controller.chol[t] @ eps,
+                          controller.K[t] @ x + controller.k[t])
+        return jnp.where(policy_row, network.mean(state.policy, o), local)
+
+    every = rollout(env, conditions, act, all_noise, (controllers, use_policy, noisy))
+    head = lambda a: a[:N * M].reshape((N, M) + a.shape[2:])
+    samples = jax.tree.map(head, every)
+    evaluation = _evaluation_result(problem, jax.tree.map(lambda a: a[N * M:], every), N)
+    return samples, evaluation
+
+
 evaluate = jax.jit(_evaluate)
+
+gps_iteration_evaluating = jax.jit(_gps_iteration_evaluating)
+gps_iteration_evaluating.__doc__ = """``gps_iteration`` and ``evaluate`` of the state it starts from, in one program:
+(problem, state, key, test_conditions [P, dC]) -> (state, metrics, evaluation of the
+input state). The iteration's samples and the evaluation rollouts are one MJX batch
+(issue 16's lever: one rollout per iteration instead of two); the new state and metrics
+are those of ``gps_iteration`` with the same key. A loop using it evaluates each state
+one call late and needs one ``evaluate`` after its last iteration."""

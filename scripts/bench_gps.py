@@ -5,7 +5,9 @@
     python scripts/bench_gps.py --task finger --phases
 
 Compile time is reported separately; steady-state times are the mean of --repeat
-iterations after the first, each ended with block_until_ready.
+iterations after the first, each ended with block_until_ready. Beside them the same
+iteration and evaluation as one program whose samples and evaluation rollouts are one
+batch (``gps_iteration_evaluating``).
 
 --phases times each phase of one iteration as its own compiled program, fed with the
 previous phase's outputs (after one real iteration, so buffers and priors hold data):
@@ -57,7 +59,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import tasks
-    from gpsjax.gps import evaluate, gps_iteration
+    from gpsjax.gps import evaluate, gps_iteration, gps_iteration_evaluating
 
     device = jax.devices()[0].device_kind
     rows = []
@@ -83,18 +85,31 @@ def main(argv=None) -> int:
             began = time.perf_counter()
             jax.block_until_ready(evaluate(run.problem, state, tests))
             eval_times.append(time.perf_counter() - began)
+        # The same iteration and evaluation as one program sharing one rollout (issue 16).
+        began = time.perf_counter()
+        jax.block_until_ready(gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(0), tests))
+        fused_first = time.perf_counter() - began
+        fused_times = []
+        for i in range(args.repeat):
+            began = time.perf_counter()
+            fused_state, _, evaluation = gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(i + 1), tests)
+            jax.block_until_ready((fused_state, evaluation))
+            fused_times.append(time.perf_counter() - began)
         row = {"task": args.task, "device": device, "conditions": n, "samples": args.samples,
                "T": run.config.T, "policy_steps": run.config.policy_steps,
                "first_iteration_s": first, "iteration_s": sum(times) / len(times),
                "first_evaluation_s": first_eval, "evaluation_s": sum(eval_times) / len(eval_times),
+               "fused_first_s": fused_first, "fused_s": sum(fused_times) / len(fused_times),
                "compiles": gps_iteration._cache_size()}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    print(f"\n| task | device | N x M | T | policy steps | 1st iteration (incl. compile) s | iteration s | evaluation s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"\n| task | device | N x M | T | policy steps | 1st iteration (incl. compile) s | iteration s | "
+          f"evaluation s | iteration + evaluation, one rollout: 1st s | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['task']} | {r['device']} | {r['conditions']} x {r['samples']} | {r['T']} | {r['policy_steps']} | "
-              f"{r['first_iteration_s']:.1f} | {r['iteration_s']:.3f} | {r['evaluation_s']:.3f} |")
+              f"{r['first_iteration_s']:.1f} | {r['iteration_s']:.3f} | {r['evaluation_s']:.3f} | "
+              f"{r['fused_first_s']:.1f} | {r['fused_s']:.3f} |")
     if args.json:
         with open(args.json, "w") as handle:
             json.dump(rows, handle, indent=2)

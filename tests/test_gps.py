@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from gpsjax.config import GPSConfig
-from gpsjax.gps import GPSProblem, evaluate, gps_iteration, init_gps_state, place_state
+from gpsjax.gps import (GPSProblem, evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state,
+                        place_state)
 from systems import lqr_optimum, point_mass, point_mass_cost
 from tasks import pointmass
 
@@ -115,6 +116,28 @@ def test_reaches_the_optimal_cost_and_generalises(algorithm, request):
     # Cost fell; nothing diverged or needed a fallback.
     assert history[-1]["sample_cost"].mean() < 0.5 * history[0]["sample_cost"].mean()
     assert all(h["invalid_samples"] == 0 and h["trajopt_fallbacks"] == 0 for h in history)
+
+
+def test_one_rollout_for_samples_and_evaluation_matches_the_two_programs(badmm_run):
+    """gps_iteration_evaluating simulates the iteration's samples and the evaluation of the
+    state it starts from as one batch: its evaluation equals ``evaluate`` of that state,
+    its samples those of ``gps_iteration`` with the same key (their costs), and the state
+    it returns performs as gps_iteration's does (batching changes float rounding only)."""
+    (problem, state, _), _ = badmm_run
+    unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 16))
+    key = jax.random.PRNGKey(99)
+    fused_state, fused_metrics, fused_evaluation = gps_iteration_evaluating(problem, state, key, unseen)
+    new_state, metrics = gps_iteration(problem, state, key)
+    evaluation = evaluate(problem, state, unseen)
+    for name in ("local", "policy_train", "policy_test"):
+        np.testing.assert_allclose(fused_evaluation[f"{name}_cost"], evaluation[f"{name}_cost"], rtol=1e-5)
+        np.testing.assert_allclose(fused_evaluation[name].X, evaluation[name].X, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(fused_metrics["sample_cost"], metrics["sample_cost"], rtol=1e-5)
+    assert int(fused_metrics["invalid_samples"]) == int(metrics["invalid_samples"]) == 0
+    after_fused, after = evaluate(problem, fused_state, unseen), evaluate(problem, new_state, unseen)
+    for name in ("local_cost", "policy_train_cost", "policy_test_cost"):
+        np.testing.assert_allclose(after_fused[name], after[name], rtol=1e-2)
+    assert gps_iteration_evaluating._cache_size() == 1
 
 
 def test_compiles_once_across_iterations_and_hyperparameters(badmm_run):
