@@ -36,7 +36,8 @@ import numpy as np
 
 from gpsjax import checkpoint
 from gpsjax.config import GPSConfig, to_plain
-from gpsjax.gps import GPSProblem, GPSState, evaluate, gps_iteration, init_gps_state, place_state
+from gpsjax.gps import (GPSProblem, GPSState, evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state,
+                        place_state)
 from gpsjax.task import Task
 
 # Re-exported: callers use them as gpsjax.experiment.<name>.
@@ -186,13 +187,20 @@ def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     return summary
 
 
-def iterate(run: Run, start: int) -> Iterable[dict]:
+def iterate(run: Run, start: int, one_rollout: bool = False) -> Iterable[dict]:
     """Runs iterations start..iterations-1, saving after each; yields each metrics row.
 
     On an accelerator the next iteration is dispatched (JAX runs it asynchronously) before
     this one's checkpoint, metrics line and plot are written, so the file work overlaps
     the device's; on CPU it is dispatched after them.
-    ``seconds`` in a row is the wall-clock time between consecutive rows."""
+    ``seconds`` in a row is the wall-clock time between consecutive rows.
+
+    ``one_rollout``: one program per iteration (``gps_iteration_evaluating``), whose
+    samples and the evaluation of the state it starts from are one MJX batch, so a
+    state's evaluation arrives with the next iteration: row k is written once iteration
+    k + 1 is done, and the run ends with one iteration computed only for the evaluation
+    of its last state. Same files and resume; numbers equal to the two-program loop's up
+    to float rounding."""
     base_key = jax.random.PRNGKey(run.seed)
     num_validation = int(run.validation_conditions.shape[0])
     # Validation rows ride in the unseen-test batch: one rollout call either way.
@@ -202,6 +210,10 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
     # with best/ and the metrics on resume).
     record = read_best(run.directory) if start > 0 else None
     best = record["score"] if record is not None else np.inf
+
+    if one_rollout:
+        yield from _iterate_one_rollout(run, start, tests, num_validation, best)
+        return
 
     def dispatch(state, iteration):
         # The key depends only on (seed, iteration), so a resumed run draws what an
@@ -230,6 +242,38 @@ def iterate(run: Run, start: int) -> Iterable[dict]:
             best = record_iteration(run, iteration, state, row, best)
         if not overlap and iteration + 1 < run.iterations:
             pending = dispatch(state, iteration + 1)
+        yield row
+
+
+def _iterate_one_rollout(run: Run, start: int, tests, num_validation: int, best: float) -> Iterable[dict]:
+    """``iterate`` with one program per iteration (see its docstring). ``following`` is
+    the call for the next iteration, which brings the evaluation of ``state``."""
+    base_key = jax.random.PRNGKey(run.seed)
+
+    def call(state, iteration):
+        return gps_iteration_evaluating(run.problem, state, jax.random.fold_in(base_key, iteration), tests)
+
+    overlap = jax.default_backend() != "cpu"  # as in iterate: never two programs in flight on CPU
+    began = time.perf_counter()
+    # Its evaluation is of the state the run starts from, already recorded (or never needed).
+    current = call(run.state, start) if start < run.iterations else None
+    following = None
+    for iteration in range(start, run.iterations):
+        state, metrics, _ = current
+        if following is None:
+            following = call(state, iteration + 1)
+        evaluation = following[2]
+        wait_interruptibly((metrics, evaluation))
+        row = {"iteration": iteration}
+        row.update({k: to_plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
+        row.update(evaluation_summary(run.task, evaluation, num_validation))
+        ahead = call(following[0], iteration + 2) if overlap and iteration + 1 < run.iterations else None
+        now = time.perf_counter()
+        row["seconds"] = now - began
+        began = now
+        with interrupts_deferred():
+            best = record_iteration(run, iteration, state, row, best)
+        current, following = following, ahead
         yield row
 
 

@@ -88,6 +88,10 @@ def _main(argv, where: dict) -> int:
                         help="deterministic GPU ops (XLA_FLAGS=--xla_gpu_deterministic_ops=true, appended to "
                              "any XLA_FLAGS given): same seed, same GPU, same numbers, resume included; "
                              "CPU runs repeat without it (default: %(default)s)")
+    parser.add_argument("--one-rollout", action="store_true",
+                        help="one program per iteration: its samples and the previous state's evaluation "
+                             "simulated as one batch (issue 16; equal numbers up to float rounding, one extra "
+                             "iteration's work at the end; default: two programs)")
     args = parser.parse_args(argv)
     # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
     set_deterministic_gpu_ops(args.deterministic)
@@ -137,7 +141,7 @@ def _main(argv, where: dict) -> int:
     bar = tqdm(total=run.iterations, initial=start, unit="it", disable=args.no_progress, dynamic_ncols=True,
                smoothing=0, desc="compiling")
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
-    for row in experiment.iterate(run, start):
+    for row in experiment.iterate(run, start, one_rollout=args.one_rollout):
         rows.append(row)
         cached = ""
         if cache is not None:

@@ -58,6 +58,44 @@ def test_resume_reproduces_an_uninterrupted_run(runs):
             np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
 
 
+@pytest.fixture(scope="module")
+def one_rollout_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("one-rollout")
+    straight, resumed = str(root / "straight"), str(root / "resumed")
+    assert _train("--iterations", "3", "--output", straight, "--one-rollout") == 0
+    assert _train("--iterations", "2", "--output", resumed, "--one-rollout") == 0
+    assert _train("--iterations", "3", "--output", resumed, "--resume", "--one-rollout") == 0
+    return straight, resumed
+
+
+def test_one_rollout_rows_evaluate_their_own_checkpoint_and_resume_equally(one_rollout_runs, runs):
+    """With --one-rollout a state's evaluation comes from the next iteration's program, so
+    each metrics row must still describe its own checkpoint: row k's numbers equal
+    ``evaluate`` of checkpoint k + 1; a resumed run equals an uninterrupted one; and it
+    learns as the two-program loop does (same rows, same falling cost)."""
+    from gpsjax import experiment
+    from gpsjax.gps import evaluate, place_state
+
+    straight, resumed = one_rollout_runs
+    a, b = metric_rows(straight), metric_rows(resumed)
+    assert [r["iteration"] for r in a] == [r["iteration"] for r in b] == [0, 1, 2]
+    for row_a, row_b in zip(a, b):
+        for key in row_a:
+            np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
+    run = experiment.load_run(straight, tasks.get)
+    tests = np.concatenate([run.test_conditions, run.validation_conditions])
+    for step in (1, 3):
+        _, state = checkpoint.restore(os.path.join(straight, "checkpoints"), run.state, step)
+        evaluation = evaluate(run.problem, place_state(state), tests)
+        summary = experiment.evaluation_summary(run.task, evaluation, int(run.validation_conditions.shape[0]))
+        for key, value in summary.items():
+            np.testing.assert_allclose(a[step - 1][key], value, rtol=1e-4, atol=1e-6, err_msg=f"{key} at {step}")
+    two_programs = metric_rows(runs[0])[:3]
+    assert set(a[0]) == set(two_programs[0])
+    assert a[-1]["local_cost"] < a[0]["local_cost"]
+    np.testing.assert_allclose(a[0]["sample_cost"], two_programs[0]["sample_cost"], rtol=1e-5)
+
+
 def test_best_holds_the_lowest_validation_iteration(runs, capsys):
     straight, resumed = runs
     for directory in (straight, resumed):
