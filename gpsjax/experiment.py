@@ -253,7 +253,10 @@ def _iterate_one_rollout(run: Run, start: int, tests, num_validation: int, best:
     def call(state, iteration):
         return gps_iteration_evaluating(run.problem, state, jax.random.fold_in(base_key, iteration), tests)
 
-    overlap = jax.default_backend() != "cpu"  # as in iterate: never two programs in flight on CPU
+    # As in iterate: on CPU the next call is dispatched only after the file work. (The first
+    # two calls are queued together, but the second consumes the first's state, as the
+    # default loop's evaluate consumes its iteration's: they cannot run side by side.)
+    overlap = jax.default_backend() != "cpu"
     began = time.perf_counter()
     # Its evaluation is of the state the run starts from, already recorded (or never needed).
     current = call(run.state, start) if start < run.iterations else None

@@ -566,6 +566,8 @@ def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditi
     N M + 2N + P rollouts (issue 16: one MJX rollout per iteration instead of two). Each
     row is its own condition with one sample; the sampling rows add the exploration noise,
     the evaluation rows act with the mean (local rows) or the policy's mean (policy rows).
+    Under vmap both branches are computed on every row, so the policy network also runs
+    on the N M sampling rows (one small MLP per step beside the physics).
     Returns (Samples [N, M, ...], evaluate's dict)."""
     config, env = state.config, problem.env
     network = policy_network(config, env)
@@ -601,4 +603,4 @@ gps_iteration_evaluating.__doc__ = """``gps_iteration`` and ``evaluate`` of the 
 input state). The iteration's samples and the evaluation rollouts are one MJX batch
 (issue 16's lever: one rollout per iteration instead of two); the new state and metrics
 are those of ``gps_iteration`` with the same key. A loop using it evaluates each state
-one call late and needs one ``evaluate`` after its last iteration."""
+one call late, so its last state needs one more call (or an ``evaluate``)."""

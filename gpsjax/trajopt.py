@@ -197,11 +197,13 @@ def dual_search_eta(
     steps is latency-bound, K cost about as much as one): the warm start and
     0.5, 1, 2, 4, ... decades either side of it in the first round; K decades beyond the
     known end while only one end is known; inside the bracket, the interpolated point of the
-    sequential rule plus K - 1 evenly spaced points, so that the bracket shrinks by K or
-    more per round. The bracket then takes the largest eta whose KL was too big and the
-    smallest whose KL was within the target, and among points within tolerance the one
-    nearest the target is kept. Same stopping rules and fallback; ``info.iterations``
-    counts rounds (sequential passes), ``info.repairs`` every non-PD evaluation.
+    sequential rule plus K - 1 evenly spaced points (K evenly spaced ones where lo's KL is
+    unknown), so that the bracket shrinks by K or more per round. The bracket then takes
+    the smallest eta whose KL met the target and the largest below it whose KL was too big,
+    and among points within tolerance the one nearest the target is kept; the search is
+    saturated only where no eta is known to meet the target. Same stopping rules and
+    fallback; ``info.iterations`` counts rounds (sequential passes), ``info.repairs`` the
+    non-PD evaluations (a point clipped to a bound twice counted once).
 
     The result is always finite and PD: if the selected solution is not finite, or came
     from a pass whose Q_uu needed a repair (which only says "raise eta": it is the
@@ -256,17 +258,21 @@ def dual_search_eta(
         first = ~(carry.bracket.has_lo | carry.bracket.has_hi)
         points = jnp.where(first, jnp.clip(log_eta0 + first_offsets, log_min, log_max),
                            _round_points(carry.bracket, candidates, log_min, log_max))  # [K]
-        controllers, kls, non_pd = solve_all(points)
-        kl_ok = jnp.isfinite(kls) & ~non_pd
-        kls = jnp.where(kl_ok, kls, zero)
+        controllers, raw_kls, non_pd = solve_all(points)
+        kl_ok = jnp.isfinite(raw_kls) & ~non_pd
+        kls = jnp.where(kl_ok, raw_kls, zero)
         too_big = ~kl_ok | (kls > kl_target)  # eta too small: raise it
         f = jnp.log(jnp.maximum(kls, jnp.finfo(dtype).tiny)) - log_target
         within = kl_ok & (jnp.abs(kls - kl_target) <= tolerance * kl_target)
-        # The bracket's new ends: the largest eta with KL too big, the smallest within it.
-        i_lo = jnp.argmax(jnp.where(too_big, points, -jnp.inf))
+        # The bracket's new ends: the smallest eta within the target, and the largest below
+        # it whose KL was too big (a too-big point above a feasible one, where the KL was not
+        # monotone in eta or a pass near eta_max failed in round-off, says nothing).
         i_hi = jnp.argmin(jnp.where(too_big, jnp.inf, points))
-        new_lo = too_big[i_lo] & (~carry.bracket.has_lo | (points[i_lo] > carry.bracket.lo))
         new_hi = ~too_big[i_hi] & (~carry.bracket.has_hi | (points[i_hi] < carry.bracket.hi))
+        hi_now = jnp.where(new_hi, points[i_hi], jnp.where(carry.bracket.has_hi, carry.bracket.hi, jnp.inf))
+        below = too_big & (points < hi_now)
+        i_lo = jnp.argmax(jnp.where(below, points, -jnp.inf))
+        new_lo = below[i_lo] & (~carry.bracket.has_lo | (points[i_lo] > carry.bracket.lo))
         bracket = carry.bracket
         bracket = _narrow(bracket, points[i_lo], f[i_lo], true_, kl_ok[i_lo], where=new_lo)
         bracket = _narrow(bracket, points[i_hi], f[i_hi], false, kl_ok[i_hi], where=new_hi)
@@ -274,18 +280,22 @@ def dual_search_eta(
         at_min = ~too_big & (points <= log_min + _SNAP)
         at_max = too_big & (points >= log_max - _SNAP)
         inactive = ~any_within & jnp.any(at_min)
-        saturated = ~any_within & ~inactive & jnp.any(at_max)
+        # Saturated only where no eta is known to meet the target.
+        saturated = ~any_within & ~inactive & jnp.any(at_max) & ~new_hi & ~carry.bracket.has_hi
         # The round's evaluation that the search would return if it stopped here.
         i_chosen = jnp.select(
             [any_within, inactive, saturated, new_hi],
             [jnp.argmin(jnp.where(within, jnp.abs(f), jnp.inf)), jnp.argmax(at_min), jnp.argmax(at_max), i_hi],
             i_lo)
-        evaluation = lambda i: _Evaluation(jax.tree.map(lambda a: a[i], controllers), points[i], kls[i], non_pd[i])
+        # The raw KL, so that a non-finite one is caught as unusable below.
+        evaluation = lambda i: _Evaluation(jax.tree.map(lambda a: a[i], controllers), points[i], raw_kls[i], non_pd[i])
+        # A point clipped to a bound more than once is one evaluation, one repair.
+        first_of_its_value = ~jnp.any(jnp.tril(points[:, None] == points[None, :], k=-1), axis=1)
         it = carry.it + 1
         collapsed = bracket.has_lo & bracket.has_hi & (bracket.hi - bracket.lo <= _SNAP)
         return _SearchCarry(
             it=it,
-            repairs=carry.repairs + jnp.sum(non_pd.astype(jnp.int32)),
+            repairs=carry.repairs + jnp.sum((non_pd & first_of_its_value).astype(jnp.int32)),
             bracket=bracket,
             done=any_within | inactive | saturated | collapsed | (it >= max_iterations),
             converged=any_within, inactive=inactive, saturated=saturated,
@@ -329,8 +339,8 @@ _SNAP = 1e-4
 
 @struct.dataclass
 class _Evaluation:
-    """One backward pass of the search: its controller, log(eta), KL (0 where not finite)
-    and whether Q_uu needed repair."""
+    """One backward pass of the search: its controller, log(eta), KL (as computed: a
+    non-finite one makes the evaluation unusable) and whether Q_uu needed repair."""
 
     controller: LinearGaussianController
     log_eta: jax.Array
@@ -362,7 +372,7 @@ class _SearchCarry:
     inactive: jax.Array
     saturated: jax.Array
     last: _Evaluation
-    feasible: _Evaluation  # the last evaluation at or below the target
+    feasible: _Evaluation  # the evaluation at the bracket's hi: the smallest eta known to meet the target
     has_feasible: jax.Array
 
 
@@ -405,9 +415,13 @@ def _round_points(bracket: _Bracket, candidates: int, log_min, log_max):
     steps = _LOG10 * jnp.arange(1, candidates + 1, dtype=log_min.dtype)
     up = _snap_to_bounds(jnp.minimum(bracket.lo + steps, log_max), log_min, log_max)
     down = _snap_to_bounds(jnp.maximum(bracket.hi - steps, log_min), log_min, log_max)
+    width = bracket.hi - bracket.lo
     fractions = jnp.arange(1, candidates, dtype=log_min.dtype) / candidates
-    inside = jnp.concatenate([_next_log_eta(bracket, log_min, log_max)[None],
-                              bracket.lo + fractions * (bracket.hi - bracket.lo)])
+    interpolated = jnp.concatenate([_next_log_eta(bracket, log_min, log_max)[None], bracket.lo + fractions * width])
+    # Without lo's KL the sequential rule bisects, which one of the K - 1 evenly spaced
+    # points already is for even K: then K evenly spaced points instead.
+    sections = bracket.lo + jnp.arange(1, candidates + 1, dtype=log_min.dtype) / (candidates + 1) * width
+    inside = jnp.where(bracket.f_lo_known, interpolated, sections)
     both = bracket.has_lo & bracket.has_hi
     return jnp.clip(jnp.where(both, inside, jnp.where(bracket.has_lo, up, down)), log_min, log_max)
 

@@ -64,8 +64,7 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind
     rows = []
     for n in args.conditions:
-        overrides = dict(args.overrides, conditions=n, samples=args.samples, T=args.horizon,
-                         policy_steps=args.policy_steps)
+        overrides = _overrides(args, n)
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions)
         tests = jnp.asarray(run.test_conditions)
         state = run.state
@@ -114,6 +113,12 @@ def main(argv=None) -> int:
         with open(args.json, "w") as handle:
             json.dump(rows, handle, indent=2)
     return 0
+
+
+def _overrides(args, conditions: int) -> dict:
+    """--set's fields, then the explicit flags that were given."""
+    flags = dict(conditions=conditions, samples=args.samples, T=args.horizon, policy_steps=args.policy_steps)
+    return {**args.overrides, **{k: v for k, v in flags.items() if v is not None}}
 
 
 def _timed(fn, repeat: int, *args, **kwargs):
@@ -241,8 +246,7 @@ def phases_main(args) -> int:
     device = jax.devices()[0].device_kind
     all_rows = []
     for n in args.conditions:
-        overrides = dict(args.overrides, conditions=n, samples=args.samples, T=args.horizon,
-                         policy_steps=args.policy_steps)
+        overrides = _overrides(args, n)
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions,
                                    validation_conditions=20)
         with tempfile.TemporaryDirectory() as directory:

@@ -91,7 +91,8 @@ def _main(argv, where: dict) -> int:
     parser.add_argument("--one-rollout", action="store_true",
                         help="one program per iteration: its samples and the previous state's evaluation "
                              "simulated as one batch (issue 16; equal numbers up to float rounding, one extra "
-                             "iteration's work at the end; default: two programs)")
+                             "iteration's work at the end; a run may be resumed with or without it; "
+                             "default: two programs)")
     args = parser.parse_args(argv)
     # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
     set_deterministic_gpu_ops(args.deterministic)

@@ -232,6 +232,44 @@ def test_parallel_search_meets_the_same_targets_in_fewer_rounds():
     assert 2 * rounds[8] <= rounds[1], rounds
 
 
+def _synthetic_solver(kl_of_eta, non_pd_of_log_eta=lambda log_eta: False):
+    """A stand-in for the backward pass whose KL is a given function of eta (the anchor
+    shifted by log eta as its controller), to put the search's logic in cases a real LQR
+    reaches only by round-off."""
+    def solve(log_eta, cost, dynamics, anchor, *rest):
+        controller = jax.tree.map(lambda a: a + 0.0 * log_eta, anchor).replace(k=anchor.k + log_eta)
+        return controller, kl_of_eta(jnp.exp(log_eta)), jnp.asarray(non_pd_of_log_eta(log_eta))
+    return solve
+
+
+@pytest.mark.parametrize("candidates", [1, 3, 4, 8])
+def test_a_failed_pass_at_eta_max_does_not_saturate_a_search_that_met_the_target(monkeypatch, candidates):
+    """KL = 1 / eta, and only the pass at eta_max = 1e4 needs a repair (round-off). From a
+    warm start near eta_max, K > 1 puts a first-round point at eta_max beside feasible
+    ones: the search must still converge at eta = 1 / target = 1000, not call itself
+    saturated and fall back to the anchor."""
+    log_max = float(np.log(np.float32(1e4)))
+    monkeypatch.setattr(trajopt, "_solve_at_eta", _synthetic_solver(lambda eta: 1.0 / eta,
+                                                                    lambda le: le >= log_max - 1e-3))
+    cost, dyn, anchor = make_problem(0)
+    ctrl, eta, kl, info = trajopt.dual_search_eta(cost, dyn, anchor, 1e-3, 10 ** 3.6, eta_max=1e4,
+                                                  candidates=candidates)
+    assert bool(info.converged) and not bool(info.saturated | info.fallback)
+    assert abs(float(kl) - 1e-3) <= 1e-4 and float(kl) == pytest.approx(1.0 / float(eta), rel=1e-4)
+    np.testing.assert_allclose(ctrl.k, anchor.k + np.log(float(eta)), rtol=1e-5)
+
+
+@pytest.mark.parametrize("candidates", [1, 4])
+def test_a_non_finite_kl_is_never_returned(monkeypatch, candidates):
+    """Every pass PD with a finite controller but a NaN KL: the search saturates, and what
+    comes back is the anchor with kl = 0, flagged as a fallback, not the last controller."""
+    monkeypatch.setattr(trajopt, "_solve_at_eta", _synthetic_solver(lambda eta: jnp.nan * eta))
+    cost, dyn, anchor = make_problem(0)
+    ctrl, eta, kl, info = trajopt.dual_search_eta(cost, dyn, anchor, 1e-3, 1.0, eta_max=1e4, candidates=candidates)
+    assert bool(info.fallback) and float(kl) == 0.0
+    jax.tree.map(np.testing.assert_array_equal, ctrl, anchor)
+
+
 def test_candidates_must_be_a_positive_integer():
     cost, dyn, anchor = make_problem(0)
     with pytest.raises(ValueError, match="candidates"):
