@@ -96,6 +96,27 @@ def test_one_rollout_rows_evaluate_their_own_checkpoint_and_resume_equally(one_r
     np.testing.assert_allclose(a[0]["sample_cost"], two_programs[0]["sample_cost"], rtol=1e-5)
 
 
+def test_one_rollout_overlapping_as_on_a_gpu_writes_the_same_rows(one_rollout_runs, tmp_path, monkeypatch):
+    """On an accelerator the one-rollout loop dispatches iteration k + 2 before writing row
+    k; forced here on the CPU (one program in flight at a time, so no pool starvation), it
+    must write what the sequential order writes."""
+    import jax
+
+    from gpsjax import experiment
+
+    straight, _ = one_rollout_runs
+    stored = experiment.load_run(straight, tasks.get)
+    run = experiment.build_run(str(tmp_path / "overlap"), stored.task, stored.seed,
+                               dict(stored.config.to_dict(), iterations=3), 8, 20)
+    assert experiment.prepare_directory(run, resume=False) == 0
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    rows = list(experiment.iterate(run, 0, one_rollout=True))
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    for row, expected in zip(metric_rows(str(tmp_path / "overlap")), metric_rows(straight)):
+        for key in expected:
+            np.testing.assert_allclose(row[key], expected[key], rtol=1e-6, atol=1e-8, err_msg=key)
+
+
 def test_best_holds_the_lowest_validation_iteration(runs, capsys):
     straight, resumed = runs
     for directory in (straight, resumed):
