@@ -295,7 +295,7 @@ def dual_search_eta(
         collapsed = bracket.has_lo & bracket.has_hi & (bracket.hi - bracket.lo <= _SNAP)
         return _SearchCarry(
             it=it,
-            repairs=carry.repairs + jnp.sum((non_pd & first_of_its_value).astype(jnp.int32)),
+            repairs=carry.repairs + jnp.sum(non_pd & first_of_its_value, dtype=jnp.int32),
             bracket=bracket,
             done=any_within | inactive | saturated | collapsed | (it >= max_iterations),
             converged=any_within, inactive=inactive, saturated=saturated,
