@@ -187,7 +187,7 @@ def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     return summary
 
 
-def iterate(run: Run, start: int, one_rollout: bool = False) -> Iterable[dict]:
+def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[bool] = None) -> Iterable[dict]:
     """Runs iterations start..iterations-1, saving after each; yields each metrics row.
 
     On an accelerator the next iteration is dispatched (JAX runs it asynchronously) before
@@ -200,7 +200,12 @@ def iterate(run: Run, start: int, one_rollout: bool = False) -> Iterable[dict]:
     state's evaluation arrives with the next iteration: row k is written once iteration
     k + 1 is done, and the run ends with one iteration computed only for the evaluation
     of its last state. Same files and resume; numbers equal to the two-program loop's up
-    to float rounding."""
+    to float rounding. ``overlap``: dispatch ahead of the file work (default: off the CPU)."""
+    if overlap is None:
+        # On CPU nothing is dispatched ahead: there a program in flight beside another one can
+        # wedge jaxlib's thread pool inside LAPACK (MJX factors its mass matrix with it; see
+        # gpsjax/linalg.py), and the overlap saves ~1 s of an iteration that takes minutes.
+        overlap = jax.default_backend() != "cpu"
     base_key = jax.random.PRNGKey(run.seed)
     num_validation = int(run.validation_conditions.shape[0])
     # Validation rows ride in the unseen-test batch: one rollout call either way.
@@ -212,7 +217,7 @@ def iterate(run: Run, start: int, one_rollout: bool = False) -> Iterable[dict]:
     best = record["score"] if record is not None else np.inf
 
     if one_rollout:
-        yield from _iterate_one_rollout(run, start, tests, num_validation, best)
+        yield from _iterate_one_rollout(run, start, tests, num_validation, best, overlap)
         return
 
     def dispatch(state, iteration):
@@ -221,10 +226,6 @@ def iterate(run: Run, start: int, one_rollout: bool = False) -> Iterable[dict]:
         state, metrics = gps_iteration(run.problem, state, jax.random.fold_in(base_key, iteration))
         return state, metrics, evaluate(run.problem, state, tests)
 
-    # On CPU nothing is dispatched ahead: there a program in flight beside another one can
-    # wedge jaxlib's thread pool inside LAPACK (MJX factors its mass matrix with it; see
-    # gpsjax/linalg.py), and the overlap saves ~1 s of an iteration that takes minutes.
-    overlap = jax.default_backend() != "cpu"
     began = time.perf_counter()
     pending = dispatch(run.state, start) if start < run.iterations else None
     for iteration in range(start, run.iterations):
@@ -245,7 +246,8 @@ def iterate(run: Run, start: int, one_rollout: bool = False) -> Iterable[dict]:
         yield row
 
 
-def _iterate_one_rollout(run: Run, start: int, tests, num_validation: int, best: float) -> Iterable[dict]:
+def _iterate_one_rollout(run: Run, start: int, tests, num_validation: int, best: float,
+                         overlap: bool) -> Iterable[dict]:
     """``iterate`` with one program per iteration (see its docstring). ``following`` is
     the call for the next iteration, which brings the evaluation of ``state``."""
     base_key = jax.random.PRNGKey(run.seed)
@@ -253,10 +255,9 @@ def _iterate_one_rollout(run: Run, start: int, tests, num_validation: int, best:
     def call(state, iteration):
         return gps_iteration_evaluating(run.problem, state, jax.random.fold_in(base_key, iteration), tests)
 
-    # As in iterate: on CPU the next call is dispatched only after the file work. (The first
-    # two calls are queued together, but the second consumes the first's state, as the
-    # default loop's evaluate consumes its iteration's: they cannot run side by side.)
-    overlap = jax.default_backend() != "cpu"
+    # Without overlap the next call is dispatched only after the file work. (The first two
+    # calls are queued together, but the second consumes the first's state, as the default
+    # loop's evaluate consumes its iteration's: they cannot run side by side.)
     began = time.perf_counter()
     # Its evaluation is of the state the run starts from, already recorded (or never needed).
     current = call(run.state, start) if start < run.iterations else None

@@ -96,12 +96,10 @@ def test_one_rollout_rows_evaluate_their_own_checkpoint_and_resume_equally(one_r
     np.testing.assert_allclose(a[0]["sample_cost"], two_programs[0]["sample_cost"], rtol=1e-5)
 
 
-def test_one_rollout_overlapping_as_on_a_gpu_writes_the_same_rows(one_rollout_runs, tmp_path, monkeypatch):
+def test_one_rollout_overlapping_as_on_a_gpu_writes_the_same_rows(one_rollout_runs, tmp_path):
     """On an accelerator the one-rollout loop dispatches iteration k + 2 before writing row
     k; forced here on the CPU (one program in flight at a time, so no pool starvation), it
     must write what the sequential order writes."""
-    import jax
-
     from gpsjax import experiment
 
     straight, _ = one_rollout_runs
@@ -109,8 +107,9 @@ def test_one_rollout_overlapping_as_on_a_gpu_writes_the_same_rows(one_rollout_ru
     run = experiment.build_run(str(tmp_path / "overlap"), stored.task, stored.seed,
                                dict(stored.config.to_dict(), iterations=3), 8, 20)
     assert experiment.prepare_directory(run, resume=False) == 0
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    rows = list(experiment.iterate(run, 0, one_rollout=True))
+    # Not by faking jax.default_backend: code that asks it would then build GPU programs on
+    # the CPU for every later test in the process.
+    rows = list(experiment.iterate(run, 0, one_rollout=True, overlap=True))
     assert [r["iteration"] for r in rows] == [0, 1, 2]
     for row, expected in zip(metric_rows(str(tmp_path / "overlap")), metric_rows(straight)):
         for key in expected:
