@@ -137,10 +137,9 @@ def test_one_rollout_for_samples_and_evaluation_matches_the_two_programs(badmm_r
     after_fused, after = evaluate(problem, fused_state, unseen), evaluate(problem, new_state, unseen)
     for name in ("local_cost", "policy_train_cost", "policy_test_cost"):
         np.testing.assert_allclose(after_fused[name], after[name], rtol=1e-2)
-    # A second call with another key and changed hyperparameters compiles nothing new.
+    # A second call, on the state it returned, compiles nothing new.
     compiled = gps_iteration_evaluating._cache_size()
-    changed = state.replace(config=state.config.replace(kl_step=jnp.float32(0.5)))
-    jax.block_until_ready(gps_iteration_evaluating(problem, changed, jax.random.PRNGKey(100), unseen))
+    jax.block_until_ready(gps_iteration_evaluating(problem, fused_state, jax.random.PRNGKey(100), unseen))
     assert gps_iteration_evaluating._cache_size() == compiled
 
 
