@@ -217,7 +217,7 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
     best = record["score"] if record is not None else np.inf
 
     if one_rollout:
-        yield from _iterate_one_rollout(run, start, tests, num_validation, best, overlap)
+        yield from _iterate_one_rollout(run, start, base_key, tests, num_validation, best, overlap)
         return
 
     def dispatch(state, iteration):
@@ -230,10 +230,7 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
     pending = dispatch(run.state, start) if start < run.iterations else None
     for iteration in range(start, run.iterations):
         state, metrics, evaluation = pending
-        wait_interruptibly((metrics, evaluation))
-        row = {"iteration": iteration}
-        row.update({k: to_plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
-        row.update(evaluation_summary(run.task, evaluation, num_validation))
+        row = _metrics_row(run, iteration, metrics, evaluation, num_validation)
         if overlap and iteration + 1 < run.iterations:
             pending = dispatch(state, iteration + 1)
         now = time.perf_counter()
@@ -246,11 +243,10 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
         yield row
 
 
-def _iterate_one_rollout(run: Run, start: int, tests, num_validation: int, best: float,
+def _iterate_one_rollout(run: Run, start: int, base_key, tests, num_validation: int, best: float,
                          overlap: bool) -> Iterable[dict]:
     """``iterate`` with one program per iteration (see its docstring). ``following`` is
     the call for the next iteration, which brings the evaluation of ``state``."""
-    base_key = jax.random.PRNGKey(run.seed)
 
     def call(state, iteration):
         return gps_iteration_evaluating(run.problem, state, jax.random.fold_in(base_key, iteration), tests)
@@ -266,11 +262,7 @@ def _iterate_one_rollout(run: Run, start: int, tests, num_validation: int, best:
         state, metrics, _ = current
         if following is None:
             following = call(state, iteration + 1)
-        evaluation = following[2]
-        wait_interruptibly((metrics, evaluation))
-        row = {"iteration": iteration}
-        row.update({k: to_plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
-        row.update(evaluation_summary(run.task, evaluation, num_validation))
+        row = _metrics_row(run, iteration, metrics, following[2], num_validation)
         ahead = call(following[0], iteration + 2) if overlap and iteration + 1 < run.iterations else None
         now = time.perf_counter()
         row["seconds"] = now - began
@@ -279,6 +271,15 @@ def _iterate_one_rollout(run: Run, start: int, tests, num_validation: int, best:
             best = record_iteration(run, iteration, state, row, best)
         current, following = following, ahead
         yield row
+
+
+def _metrics_row(run: Run, iteration: int, metrics: dict, evaluation: dict, num_validation: int) -> dict:
+    """An iteration's metrics row (without ``seconds``), once its device work is done."""
+    wait_interruptibly((metrics, evaluation))
+    row = {"iteration": iteration}
+    row.update({k: to_plain(v) for k, v in jax.device_get(metrics).items() if k != "iteration"})
+    row.update(evaluation_summary(run.task, evaluation, num_validation))
+    return row
 
 
 def record_iteration(run: Run, iteration: int, state: GPSState, row: dict, best: float) -> float:

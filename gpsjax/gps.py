@@ -27,7 +27,7 @@ from gpsjax import lqr, policy as policy_lib, prior as prior_lib, trajopt
 from gpsjax.config import GPSConfig
 from gpsjax.cost import CostFn, quadratic_expansion, trajectory_costs
 from gpsjax.env import Environment, trace_step
-from gpsjax.rollout import exploration_noise, rollout, rollout_controllers
+from gpsjax.rollout import exploration_noise, linear_gaussian_action, rollout, rollout_controllers
 from gpsjax.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost, Samples
 
 
@@ -524,18 +524,27 @@ def _evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     All N + N + P rollouts run as one batch (a rollout's wall time on a GPU hardly
     depends on the batch size, so three separate calls would cost three times as much).
     Returns a dict of Samples (each with M = 1) and their total costs [N or P]."""
-    network = policy_network(state.config, problem.env)
     conditions, controllers, use_policy = _evaluation_rows(problem, state, test_conditions)
-    N, T, dU = state.config.conditions, state.config.T, problem.env.dU
+    noise = jnp.zeros((conditions.shape[0], 1, state.config.T, problem.env.dU))
+    samples = _rollout_rows(problem, state, conditions, controllers, use_policy, noise)
+    return _evaluation_result(problem, samples, state.config.conditions)
+
+
+def _rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, controllers: LinearGaussianController,
+                  use_policy: jax.Array, noise: jax.Array) -> Samples:
+    """One MJX batch of R rollouts, each its own condition with one sample: row r acts
+    with the global policy's mean where ``use_policy[r]``, else with its local controller
+    and its noise (zero noise: the controller's mean action).
+    conditions [R, dC]; controllers leading axis R; use_policy [R]; noise [R, 1, T, dU].
+    Under vmap both actions are computed on every row (the policy is one small MLP per
+    step beside the physics). -> Samples [R, 1, ...]."""
+    network = policy_network(state.config, problem.env)
 
     def act(args, t, x, o, eps):
         controller, policy_row = args
-        del eps
-        return jnp.where(policy_row, network.mean(state.policy, o), controller.K[t] @ x + controller.k[t])
+        return jnp.where(policy_row, network.mean(state.policy, o), linear_gaussian_action(controller, t, x, o, eps))
 
-    samples = rollout(problem.env, conditions, act, jnp.zeros((conditions.shape[0], 1, T, dU)),
-                      (controllers, use_policy))
-    return _evaluation_result(problem, samples, N)
+    return rollout(problem.env, conditions, act, noise, (controllers, use_policy))
 
 
 def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
@@ -563,34 +572,21 @@ def _evaluation_result(problem: GPSProblem, samples: Samples, N: int) -> dict:
 
 def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditions: jax.Array):
     """``_sample`` of the state's controllers and ``_evaluate`` of the state as one batch of
-    N M + 2N + P rollouts (issue 16: one MJX rollout per iteration instead of two). Each
-    row is its own condition with one sample; the sampling rows add the exploration noise,
-    the evaluation rows act with the mean (local rows) or the policy's mean (policy rows).
-    Under vmap both branches are computed on every row, so the policy network also runs
-    on the N M sampling rows (one small MLP per step beside the physics).
+    N M + 2N + P rollouts (issue 16: one MJX rollout per iteration instead of two): the
+    N M sampling rows carry the exploration noise, the evaluation rows none.
     Returns (Samples [N, M, ...], evaluate's dict)."""
-    config, env = state.config, problem.env
-    network = policy_network(config, env)
-    N, M, T, dU = config.conditions, config.samples, config.T, env.dU
+    config = state.config
+    N, M, T, dU = config.conditions, config.samples, config.T, problem.env.dU
     noise = exploration_noise(key, (N, M, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
     eval_conditions, eval_controllers, eval_policy = _evaluation_rows(problem, state, test_conditions)
     repeat = lambda a: jnp.repeat(a, M, axis=0)  # condition n's M sampling rows
     conditions = jnp.concatenate([repeat(problem.conditions), eval_conditions])
     controllers = jax.tree.map(lambda a, b: jnp.concatenate([repeat(a), b]), state.controllers, eval_controllers)
-    rows = conditions.shape[0]
     use_policy = jnp.concatenate([jnp.zeros(N * M, bool), eval_policy])
-    noisy = jnp.arange(rows) < N * M
-    all_noise = jnp.concatenate([noise.reshape(N * M, 1, T, dU), jnp.zeros((rows - N * M, 1, T, dU), noise.dtype)])
-
-    def act(args, t, x, o, eps):
-        controller, policy_row, noisy_row = args
-        local = jnp.where(noisy_row, controller.K[t] @ x + controller.k[t] + controller.chol[t] @ eps,
-                          controller.K[t] @ x + controller.k[t])
-        return jnp.where(policy_row, network.mean(state.policy, o), local)
-
-    every = rollout(env, conditions, act, all_noise, (controllers, use_policy, noisy))
-    head = lambda a: a[:N * M].reshape((N, M) + a.shape[2:])
-    samples = jax.tree.map(head, every)
+    all_noise = jnp.concatenate([noise.reshape(N * M, 1, T, dU),
+                                 jnp.zeros((eval_conditions.shape[0], 1, T, dU), noise.dtype)])
+    every = _rollout_rows(problem, state, conditions, controllers, use_policy, all_noise)
+    samples = jax.tree.map(lambda a: a[:N * M].reshape((N, M) + a.shape[2:]), every)
     evaluation = _evaluation_result(problem, jax.tree.map(lambda a: a[N * M:], every), N)
     return samples, evaluation
 
