@@ -9,10 +9,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-
-def memory_map_count() -> int:
-    with open("/proc/self/maps") as maps:
-        return sum(1 for _ in maps)
+from memory_maps import memory_map_count, should_release
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="Linux /proc only")
@@ -33,3 +30,12 @@ def test_clearing_the_jit_caches_returns_the_mappings_of_compiled_programs():
     # Each program holds mappings: 62 775 of them in one CI worker after 30 test files.
     assert held >= programs
     assert returned >= 0.8 * held
+
+
+def test_the_guard_releases_past_half_the_limit_and_wherever_a_number_is_unknown():
+    assert not should_release(1000, 65530)
+    assert not should_release(32765, 65530)
+    assert should_release(32766, 65530)
+    assert should_release(62775, 65530)  # the CI worker that crashed
+    assert should_release(None, 65530) and should_release(1000, None)
+
