@@ -1,12 +1,16 @@
-"""Test-wide settings: CPU JAX (as in CI), no persistent compile cache, and the compiled
-programs released between test files once a worker nears Linux's limit on memory
-mappings."""
+"""Test-wide settings: CPU JAX (as in CI), a persistent compile cache that lives for this
+test run only, and the compiled programs released between test files once a worker nears
+Linux's limit on memory mappings."""
 
 import gc
+import json
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# Tests compile from scratch: no persistent cache from earlier runs can hide a compile.
+# No persistent cache from earlier runs can hide a compile: until pytest_configure names
+# this run's own (empty) directory, the cache is off.
 os.environ["GPSJAX_COMPILE_CACHE"] = ""
 
 import jax  # noqa: E402  (after the settings above, which JAX reads when it starts)
@@ -31,3 +35,87 @@ def _release_compiled_programs():
     if should_release(memory_map_count(), memory_map_limit()):
         jax.clear_caches()
         gc.collect()
+
+
+# --------------------------------------------------------------------------- compile cache
+# One persistent compile cache per test run, empty at its start and shared by the pytest
+# workers and the training processes they start in-process: a program dropped by the
+# release above, or compiled in the other worker, or by an earlier test file, is read back
+# in a second instead of compiled again (an MJX step takes minutes on a 2-core CPU). It is
+# deleted when the run ends. Subprocess tests that must compile (the hang test, the
+# cylinder and cuboid training children with their own XLA flags) turn it off themselves.
+_CACHE_KEY = "gpsjax_xla_cache"
+
+
+def pytest_configure(config):
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is None:  # the controller, or a run without pytest-xdist
+        directory = config.stash.setdefault(_cache_stash, tempfile.mkdtemp(prefix="gpsjax-test-xla-"))
+    else:
+        directory = workerinput[_CACHE_KEY]
+    os.environ["GPSJAX_COMPILE_CACHE"] = directory
+    jax.config.update("jax_compilation_cache_dir", directory)
+    config.stash[_counter_stash] = _CacheCounter(directory, workerinput.get("workerid") if workerinput else "main")
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node):  # pytest-xdist: hand the controller's directory to each worker
+    node.workerinput[_CACHE_KEY] = node.config.stash[_cache_stash]
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionfinish(session):  # a worker's, before it reports to the controller
+    counter = session.config.stash.get(_counter_stash, None)
+    if counter is not None:
+        counter.save()
+
+
+def pytest_unconfigure(config):
+    if getattr(config, "workerinput", None) is None and _cache_stash in config.stash:
+        shutil.rmtree(config.stash[_cache_stash], ignore_errors=True)
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    """One line: how many programs this run read back from its cache, and the compile time
+    JAX estimates that saved (each worker writes its counts when its session finishes)."""
+    directory = config.stash.get(_cache_stash, None)
+    if directory is None:
+        return
+    config.stash[_counter_stash].save()
+    hits = misses = 0
+    saved = 0.0
+    for name in os.listdir(directory):
+        if name.startswith("counts-"):
+            with open(os.path.join(directory, name)) as handle:
+                c = json.load(handle)
+            hits, misses, saved = hits + c["hits"], misses + c["misses"], saved + c["seconds_saved"]
+    terminalreporter.write_line(f"compile cache of this run: {hits} programs read back, {misses} compiled and "
+                                f"stored, ~{saved:.0f} s of compiling saved")
+
+
+class _CacheCounter:
+    def __init__(self, directory, name):
+        self.path = os.path.join(directory, f"counts-{name}.json")
+        self.hits = self.misses = 0
+        self.seconds_saved = 0.0
+        jax.monitoring.register_event_listener(self._event)
+        jax.monitoring.register_event_duration_secs_listener(self._duration)
+
+    def _event(self, event, **kwargs):
+        if event == "/jax/compilation_cache/cache_hits":
+            self.hits += 1
+        elif event == "/jax/compilation_cache/cache_misses":
+            self.misses += 1
+
+    def _duration(self, event, duration_secs, **kwargs):
+        if event == "/jax/compilation_cache/compile_time_saved_sec":
+            self.seconds_saved += duration_secs
+
+    def save(self):
+        if os.path.isdir(os.path.dirname(self.path)):
+            with open(self.path, "w") as handle:
+                json.dump({"hits": self.hits, "misses": self.misses, "seconds_saved": self.seconds_saved}, handle)
+
+
+_cache_stash = pytest.StashKey[str]()
+_counter_stash = pytest.StashKey[_CacheCounter]()
