@@ -6,12 +6,14 @@
     python scripts/bench_warp.py --json out.json --scenes cuboid --sizes 4x30
 
 For each scene and batch size B = N x M: one jit over a vmap of a ``lax.scan`` of T control
-steps of ``substeps`` physics steps, open loop (each world its own random torques, held for
-a control step, 10 % of the torque limit), from the scene's starting hand pose. Seconds per
+steps of ``substeps`` physics steps, open loop (each world the settle's holding torque plus
+its own random torques of 10 % of the torque range, held for a control step), from a state
+MuJoCo C settled with the fingertips on the object (``--settle-steps``). Seconds per
 batch exclude compilation (reported apart); best of ``--reps``. The JAX backend runs as
 training runs it (``sim.physics_step``, its solver loop chosen by ``sim.resolve_solver_loop``);
-Warp runs ``mjx.step`` on ``mjx.put_model(m, impl="warp")`` with ``--contacts-per-world``
-contact slots and ``--constraints-per-world`` constraint rows per world.
+Warp runs ``mjx.step`` on ``mjx.put_model(m, impl="warp")``; under ``vmap`` its contacts are
+one pool shared by all worlds (``naconmax`` = B x ``--contacts-per-world``, each contact
+tagged with its world) while its constraint rows are per world (``--constraints-per-world``).
 
 Agreement with MuJoCo C: for the first ``--check-worlds`` worlds, the largest |qpos - qpos_C|
 after ``--check-steps`` physics steps of the same controls, for either backend (contacts are
@@ -46,17 +48,30 @@ def scene_model(scene: str) -> mujoco.MjModel:
     return importlib.import_module(f"tasks.{scene}")._model()[0]
 
 
-def initial_qpos(mj_model: mujoco.MjModel, scene: str) -> np.ndarray:
-    """[nq]: qpos0 with the hand at the scene's starting pose; settled by ``mj_forward``."""
-    qpos = np.array(mj_model.qpos0)
-    qpos[sim.hand_qpos_index(mj_model)] = POSES[scene][0]
-    return qpos
-
-
-def controls(mj_model, B, T, rng) -> np.ndarray:
-    """[B, T, nu] random torques, 10 % of each actuator's range."""
+def settled_state(mj_model: mujoco.MjModel, scene: str, steps: int):
+    """(qpos [nq], qvel [nv], hold [nu], contacts): MuJoCo C from the scene's starting hand
+    pose, ``steps`` physics steps of bench_sim's PD law toward its target pose, so the
+    fingertips press on the object when the bench starts; ``hold`` is the PD torque of the
+    last step, ``contacts`` C's contact count there."""
+    data = mujoco.MjData(mj_model)
+    qi, vi = sim.hand_qpos_index(mj_model), sim.hand_dof_index(mj_model)
+    start, target = POSES[scene]
+    data.qpos[qi] = start
+    mujoco.mj_forward(mj_model, data)
     lo, hi = mj_model.actuator_ctrlrange[:, 0], mj_model.actuator_ctrlrange[:, 1]
-    return (0.1 * rng.uniform(lo, hi, size=(B, T, mj_model.nu))).astype(np.float32)
+    hold = np.zeros(mj_model.nu)
+    for _ in range(steps):
+        hold = np.clip(0.5 * (target - data.qpos[qi]) - 0.01 * data.qvel[vi], lo, hi)
+        data.ctrl[:] = hold
+        mujoco.mj_step(mj_model, data)
+    return np.array(data.qpos), np.array(data.qvel), hold, int(data.ncon)
+
+
+def controls(mj_model, B, T, hold, rng) -> np.ndarray:
+    """[B, T, nu] the settle's holding torque plus random torques of 10 % of each
+    actuator's range, clipped to it."""
+    lo, hi = mj_model.actuator_ctrlrange[:, 0], mj_model.actuator_ctrlrange[:, 1]
+    return np.clip(hold + 0.1 * rng.uniform(lo, hi, size=(B, T, mj_model.nu)), lo, hi).astype(np.float32)
 
 
 def _rollout_program(step, model, data0, substeps):
@@ -83,32 +98,36 @@ def _timed(program, ctrl, reps):
     return compile_s, best, np.asarray(out)
 
 
-def c_reference(mj_model, qpos0, ctrl, substeps, steps) -> np.ndarray:
-    """[W, nq] MuJoCo C's qpos after ``steps`` physics steps of each world's controls."""
+def c_reference(mj_model, qpos0, qvel0, ctrl, substeps, steps):
+    """([W, nq] MuJoCo C's qpos after ``steps`` physics steps of each world's controls,
+    [W] its contact count then)."""
     data = mujoco.MjData(mj_model)
-    out = []
+    out, contacts = [], []
     for world_ctrl in ctrl:
         mujoco.mj_resetData(mj_model, data)
-        data.qpos[:] = qpos0
+        data.qpos[:], data.qvel[:] = qpos0, qvel0
         mujoco.mj_forward(mj_model, data)
         for i in range(steps):
             data.ctrl[:] = world_ctrl[i // substeps]
             mujoco.mj_step(mj_model, data)
         out.append(np.array(data.qpos))
-    return np.asarray(out)
+        contacts.append(int(data.ncon))
+    return np.asarray(out), contacts
 
 
-def backend_programs(mj_model, qpos0, B, substeps, args):
+def backend_programs(mj_model, qpos0, qvel0, B, substeps, args):
     """{'jax': (program), 'warp': (program) or an error string}."""
     out = {}
     model = mjx.put_model(mj_model)
-    data0 = mjx.forward(model, mjx.make_data(model).replace(qpos=jnp.asarray(qpos0, jnp.float32)))
+    data0 = mjx.forward(model, mjx.make_data(model).replace(qpos=jnp.asarray(qpos0, jnp.float32),
+                                                             qvel=jnp.asarray(qvel0, jnp.float32)))
     out["jax"] = _rollout_program(lambda m, d: sim.physics_step(m, d), model, data0, substeps)
     try:
         model_w = mjx.put_model(mj_model, impl="warp")
         data_w = mjx.make_data(mj_model, impl="warp", naconmax=args.contacts_per_world * B,
                                njmax=args.constraints_per_world)
-        data_w = mjx.forward(model_w, data_w.replace(qpos=jnp.asarray(qpos0, data_w.qpos.dtype)))
+        data_w = mjx.forward(model_w, data_w.replace(qpos=jnp.asarray(qpos0, data_w.qpos.dtype),
+                                                     qvel=jnp.asarray(qvel0, data_w.qvel.dtype)))
         out["warp"] = _rollout_program(mjx.step, model_w, data_w, substeps)
     except Exception as err:  # ImportError without the wheels; anything Warp refuses
         out["warp"] = f"{type(err).__name__}: {str(err).strip().splitlines()[0] if str(err).strip() else ''}"
@@ -125,6 +144,8 @@ def main(argv=None) -> int:
     parser.add_argument("--reps", type=positive_int, default=3)
     parser.add_argument("--contacts-per-world", type=positive_int, default=64)
     parser.add_argument("--constraints-per-world", type=positive_int, default=512)
+    parser.add_argument("--settle-steps", type=positive_int, default=300,
+                        help="MuJoCo C physics steps of a PD law before the bench starts (contacts)")
     parser.add_argument("--check-worlds", type=positive_int, default=2)
     parser.add_argument("--check-steps", type=positive_int, default=20, help="physics steps compared with C")
     parser.add_argument("--json", default=None)
@@ -147,14 +168,15 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     for scene in args.scenes:
         mj_model = scene_model(scene)
-        qpos0 = initial_qpos(mj_model, scene)
+        qpos0, qvel0, hold, settled_contacts = settled_state(mj_model, scene, args.settle_steps)
         for size, B in batches:
-            ctrl = controls(mj_model, B, T, rng)
-            programs = backend_programs(mj_model, qpos0, B, substeps, args)
+            ctrl = controls(mj_model, B, T, hold, rng)
+            programs = backend_programs(mj_model, qpos0, qvel0, B, substeps, args)
             worlds = min(args.check_worlds, B)
-            ref = c_reference(mj_model, qpos0, ctrl[:worlds], substeps, check_steps)
+            ref, ref_contacts = c_reference(mj_model, qpos0, qvel0, ctrl[:worlds], substeps, check_steps)
             for backend, program in programs.items():
-                row = {"scene": scene, "size": size, "B": B, "backend": backend, "T": T, "substeps": substeps}
+                row = {"scene": scene, "size": size, "B": B, "backend": backend, "T": T, "substeps": substeps,
+                       "c_contacts_at_start": settled_contacts, "c_contacts_at_check": ref_contacts}
                 if isinstance(program, str):
                     row["error"] = program
                 else:
@@ -165,6 +187,12 @@ def main(argv=None) -> int:
                     row.update(compile_s=round(compile_s, 2), seconds=round(seconds, 4),
                                finite=bool(np.all(np.isfinite(qpos))),
                                max_qpos_error_vs_c=float(np.max(np.abs(short[:worlds, -1] - ref))))
+                    # float32 rounding of qpos alone is ~1e-7: the backends' gap to each
+                    # other tells whether they compute the same step
+                    if backend == "jax":
+                        jax_short = short
+                    else:
+                        row["max_qpos_diff_vs_jax"] = float(np.max(np.abs(short[:, -1] - jax_short[:, -1])))
                 rows.append(row)
                 print(json.dumps(row))
     if args.json:
