@@ -18,10 +18,9 @@ from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative
                          positive_float, positive_int, set_deterministic_gpu_ops)
 
 # --deterministic's default. XLA's deterministic GPU ops make two runs with one seed on one
-# GPU (and a resumed run and an uninterrupted one) give the same numbers, but their cost on
-# MJX's scatter-heavy step is not measured yet (no GPU could be had when the flag was
-# added), and the speed figures in docs/ were measured without them: off until measured,
-# then on if cheap (scripts/repeatability.py measures both). The one place to change.
+# GPU, and a run killed and resumed, give the same numbers (H200, finger, 2026-12-19: every
+# metric and all 120 checkpoint leaves), but cost 63 % per iteration there (3.38 against
+# 2.08 s; docs/reliability.md), so off by default. The one place to change.
 DETERMINISTIC_DEFAULT = False
 INTERRUPTED = 130  # the shell's status for a death by SIGINT (128 + 2)
 
