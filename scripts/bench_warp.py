@@ -121,7 +121,7 @@ def backend_programs(mj_model, qpos0, qvel0, B, substeps, args):
     model = mjx.put_model(mj_model)
     data0 = mjx.forward(model, mjx.make_data(model).replace(qpos=jnp.asarray(qpos0, jnp.float32),
                                                              qvel=jnp.asarray(qvel0, jnp.float32)))
-    out["jax"] = _rollout_program(lambda m, d: sim.physics_step(m, d), model, data0, substeps)
+    out["jax"] = _rollout_program(sim.physics_step, model, data0, substeps)
     try:
         model_w = mjx.put_model(mj_model, impl="warp")
         data_w = mjx.make_data(mj_model, impl="warp", naconmax=args.contacts_per_world * B,

@@ -94,27 +94,19 @@ def pytest_terminal_summary(terminalreporter, config):
 
 
 class _CacheCounter:
+    """This worker's ``experiment.CompileCacheCounter``, written to the run's directory."""
+
     def __init__(self, directory, name):
+        from gpsjax.experiment import CompileCacheCounter
+
         self.path = os.path.join(directory, f"counts-{name}.json")
-        self.hits = self.misses = 0
-        self.seconds_saved = 0.0
-        jax.monitoring.register_event_listener(self._event)
-        jax.monitoring.register_event_duration_secs_listener(self._duration)
-
-    def _event(self, event, **kwargs):
-        if event == "/jax/compilation_cache/cache_hits":
-            self.hits += 1
-        elif event == "/jax/compilation_cache/cache_misses":
-            self.misses += 1
-
-    def _duration(self, event, duration_secs, **kwargs):
-        if event == "/jax/compilation_cache/compile_time_saved_sec":
-            self.seconds_saved += duration_secs
+        self.counter = CompileCacheCounter().start()
 
     def save(self):
         if os.path.isdir(os.path.dirname(self.path)):
+            c = self.counter
             with open(self.path, "w") as handle:
-                json.dump({"hits": self.hits, "misses": self.misses, "seconds_saved": self.seconds_saved}, handle)
+                json.dump({"hits": c.hits, "misses": c.misses, "seconds_saved": c.seconds_saved}, handle)
 
 
 _cache_stash = pytest.StashKey[str]()
