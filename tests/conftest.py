@@ -1,6 +1,6 @@
-"""Test-wide settings: CPU JAX (as in CI), a persistent compile cache that lives for this
-test run only, and the compiled programs released between test files once a worker nears
-Linux's limit on memory mappings."""
+"""Test-wide settings: CPU JAX (as in CI), XLA's fast-compile options, a persistent
+compile cache that lives for this test run only, and the compiled programs released
+between test files once a worker nears Linux's limit on memory mappings."""
 
 import gc
 import json
@@ -12,6 +12,14 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # No persistent cache from earlier runs can hide a compile: until pytest_configure names
 # this run's own (empty) directory, the cache is off.
 os.environ["GPSJAX_COMPILE_CACHE"] = ""
+# XLA's LLVM backend optimisations off for every program the suite compiles, here and in
+# the processes its tests start (they inherit XLA_FLAGS): compiling is most of the suite's
+# time on a 2-core CPU, and its programs are too small for the speed of the generated code
+# to matter. The HLO passes are unchanged, so every test sees the same program; measured
+# here, one tiny pointmass GPS iteration compiles in 25 s against 39 s.
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if FAST_COMPILE_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_COMPILE_FLAGS).strip()
 
 import jax  # noqa: E402  (after the settings above, which JAX reads when it starts)
 import pytest  # noqa: E402
@@ -42,8 +50,8 @@ def _release_compiled_programs():
 # workers and the training processes they start in-process: a program dropped by the
 # release above, or compiled in the other worker, or by an earlier test file, is read back
 # in a second instead of compiled again (an MJX step takes minutes on a 2-core CPU). It is
-# deleted when the run ends. Subprocess tests that must compile (the hang test, the
-# cylinder and cuboid training children with their own XLA flags) turn it off themselves.
+# deleted when the run ends. The hang test, which must compile, and the cylinder and
+# cuboid training children, whose programs no other test compiles, turn it off.
 _CACHE_KEY = "gpsjax_xla_cache"
 
 

@@ -358,8 +358,8 @@ def test_plot_has_one_panel_per_metric():
 
 # --------------------------------------------------------------------------- end to end
 # scripts/train.py three times in one child process (one compile serves all three, as in
-# test_cylinder): a straight run, and a run stopped after one iteration then resumed. The
-# child compiles with XLA's backend optimisations off (tests/sim_fixtures.py).
+# test_cylinder): a straight run, and a run stopped after one iteration then resumed, in
+# the background while this file's other tests run. It inherits conftest's XLA_FLAGS.
 E2E_ITERATIONS = 2  # each iteration costs ~12 s on a loaded 2-core CPU (the 20-step settle included)
 TINY = ["--horizon", "10", "--samples", "4", "--conditions", "2", "--test-conditions", "2",
         "--validation-conditions", "1", "--set", "policy_hidden=16", "--set", "policy_steps=20",
@@ -385,9 +385,7 @@ def cuboid_child(tmp_path_factory):
 
     root = str(tmp_path_factory.mktemp("cuboid"))
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, JAX_PLATFORMS="cpu", GPSJAX_COMPILE_CACHE="",
-               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-                          " --xla_llvm_disable_expensive_passes=true").strip())
+    env = dict(os.environ, JAX_PLATFORMS="cpu", GPSJAX_COMPILE_CACHE="")
     out, err = os.path.join(root, "stdout.txt"), os.path.join(root, "stderr.txt")
     with open(out, "w") as stdout, open(err, "w") as stderr:  # files, not pipes: nothing can block
         child = subprocess.Popen([sys.executable, "-c", DRIVER.format(root=repo), root, json.dumps(TINY),

@@ -304,8 +304,7 @@ def test_render_draws_the_taxel_readings_on_the_fingertips():
 # --------------------------------------------------------------------------- end to end
 # scripts/train.py three times in one child process (so one compile serves all three, as
 # in test_finger): a straight run, and a run stopped after 2 iterations then resumed. The
-# child compiles with XLA's backend optimisations off (tests/sim_fixtures.py: about 3x
-# faster to compile, the same program), which this process cannot switch on for itself.
+# child inherits conftest's fast-compile XLA_FLAGS.
 E2E_ITERATIONS = 4
 # 10 samples (not finger's 4): with 4 the local cost rose 1 % over 4 iterations at T = 20.
 TINY = ["--horizon", "20", "--samples", "10", "--conditions", "2", "--test-conditions", "2",
@@ -358,9 +357,7 @@ def cylinder_runs(tmp_path_factory):
 
     root = str(tmp_path_factory.mktemp("cylinder"))
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, JAX_PLATFORMS="cpu", GPSJAX_COMPILE_CACHE="",
-               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-                          " --xla_llvm_disable_expensive_passes=true").strip())
+    env = dict(os.environ, JAX_PLATFORMS="cpu", GPSJAX_COMPILE_CACHE="")
     result = subprocess.run([sys.executable, "-c", DRIVER.format(root=repo), root, json.dumps(TINY),
                              str(E2E_ITERATIONS)], env=env, cwd=repo, capture_output=True, text=True, timeout=1200)
     assert result.returncode == 0, result.stderr[-3000:]
