@@ -100,6 +100,10 @@ class GPSConfig:
     nu_max: float = 1e6
 
     def __post_init__(self):
+        if isinstance(self.policy_hidden, list):
+            # A list (run.json's config read back, a user's literal) is a static value unequal
+            # to the same tuple: each jitted call would trace and compile its program again.
+            object.__setattr__(self, "policy_hidden", tuple(self.policy_hidden))
         problems = []
         for name in ("T", "conditions", "samples", "dynamics_clusters", "dynamics_buffer",
                      "policy_clusters", "policy_buffer", "em_iterations", "eta_iterations",
@@ -146,9 +150,6 @@ class GPSConfig:
         unknown = set(values) - names
         if unknown:
             raise ValueError(f"unknown config fields: {sorted(unknown)}")
-        values = dict(values)
-        if "policy_hidden" in values:
-            values["policy_hidden"] = tuple(values["policy_hidden"])
         return cls(**values)
 
 

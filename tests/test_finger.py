@@ -69,6 +69,24 @@ def test_three_runs_and_a_resume_compile_each_program_once(finger_runs):
     assert new_programs == (1, 1)
 
 
+def test_a_loaded_run_evaluates_with_the_training_runs_program(finger_runs):
+    """A run read back from disk (run.json's config, the checkpoint) is the same static
+    signature as the state training produced: evaluate.py, render.py and a resume without
+    the --set flags reuse the compiled program (run.json stores policy_hidden as a JSON
+    list; as a list it was a different static value and evaluate compiled again)."""
+    import tasks
+    from gpsjax import experiment
+
+    straight, _, _ = finger_runs
+    run = experiment.load_run(straight, tasks.get)
+    assert run.config.policy_hidden == (16,)
+    compiled = evaluate._cache_size()
+    tests = np.concatenate([run.test_conditions, run.validation_conditions])  # train.py's batch
+    evaluation = evaluate(run.problem, run.state, jax.numpy.asarray(tests))
+    assert evaluate._cache_size() == compiled
+    assert np.isfinite(np.asarray(evaluation["policy_test"].X)).all()
+
+
 def test_zero_start_is_the_thesis_start_and_the_default(tmp_path):
     """--start zero (and the default start) gives the thesis' controllers (K = 0, k = 0,
     Sigma = init_var I), --start pd finger's PD law, and the choice is kept in run.json
