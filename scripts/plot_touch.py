@@ -24,34 +24,35 @@ CONTACT = 1e-3  # N summed over a tip's taxels: "in contact" for the printed sum
 
 
 def touch_trace(run, condition):
-    """{settle [S, 2], taxels [T + 1, 2] (summed per tip: N), angle [T + 1] (rad)} for one
-    condition [dC]: settle rows after each settle step, then the reset state and the state
-    after each of the policy's mean actions."""
+    """{settle [S, 2], taxels [T, 2] (summed per tip: N), angle [T] (rad)} for one
+    condition [dC]: settle rows after each settle step (the last one is the reset state),
+    then the states of the policy's noise-free rollout, x_0 (the reset) to x_{T-1}, whose
+    last angle is the one the run's metrics call final.
+
+    The rollout is row 0 of the run's own ``evaluate`` batch (its unseen and validation
+    conditions, the first replaced by ``condition``): the program train.py compiled, so a
+    compile cache (or the process that trained) holds it, where a one-rollout program of
+    its own would compile the MJX step twice more. Only the settle is a program of its own."""
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from gpsjax import tactile
-    from gpsjax.gps import policy_network
-    from gpsjax.rollout import rollout_policy
+    from gpsjax.gps import evaluate
     from tasks import cylinder
 
-    env, T = run.problem.env, int(run.config.T)
     mj_model, _ = cylinder._model()
-    hinge = int(mj_model.joint("cylinder_hinge").qposadr[0])
-    network = policy_network(run.state.config, env)
-    n = tactile.TAXELS_PER_TIP
+    tests = np.concatenate([run.test_conditions, run.validation_conditions])  # train.py's batch
+    tests[0] = condition
+    policy_rows = evaluate(run.problem, run.state, jnp.asarray(tests))["policy_test"]
+    settle = jax.jit(cylinder.settle_taxels_fn(mj_model))(run.problem.env.params, jnp.asarray(condition))
+    X, O, settle = (np.asarray(a) for a in jax.device_get((policy_rows.X[0, 0], policy_rows.O[0, 0], settle)))
+    n = len(TIPS) * tactile.TAXELS_PER_TIP
 
     def per_tip(taxels):
-        return taxels[..., :len(TIPS) * n].reshape(taxels.shape[:-1] + (len(TIPS), n)).sum(-1)
+        return taxels[..., :n].reshape(taxels.shape[:-1] + (len(TIPS), -1)).sum(-1)
 
-    def trace(params, policy, condition):
-        settle = cylinder.settle_taxels_fn(mj_model)(params, condition)
-        noise = jnp.zeros((1, 1, T, env.dU))
-        record = lambda s: {"taxels": per_tip(s.taxels), "angle": s.data.qpos[hinge]}
-        _, states = rollout_policy(env, condition[None], lambda o: network.mean(policy, o), noise, record=record)
-        return {"settle": per_tip(settle), "taxels": states["taxels"][0, 0], "angle": states["angle"][0, 0]}
-
-    return jax.device_get(jax.jit(trace)(env.params, run.state.policy, jnp.asarray(condition)))
+    return {"settle": per_tip(settle), "taxels": per_tip(O[:, cylinder.OBS_TAXELS]), "angle": X[:, cylinder.ANGLE]}
 
 
 def touch_figure(trace, dt: float, title: str):

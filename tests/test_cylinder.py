@@ -346,7 +346,8 @@ trace = plot_touch.touch_trace
 plot_touch.touch_trace = lambda run, condition: traced.setdefault("trace", (condition, trace(run, condition)))[1]
 assert plot_touch.main([root + "/straight", "--seed", "0"]) == 0
 condition, trace = traced["trace"]
-np.savez(root + "/touch.npz", condition=condition, **trace)
+# One evaluate program for the three runs, the loaded checkpoint and the touch plot.
+np.savez(root + "/touch.npz", condition=condition, evaluate_programs=evaluate._cache_size(), **trace)
 """
 
 
@@ -439,7 +440,7 @@ def test_touch_plot_reads_the_settle_as_mujoco_c(cylinder_runs):
     mj_model, _ = cylinder._model()
     reference = c_reference(mj_model, trace["condition"].astype(np.float64), np.zeros((0, 6)))
     summed = reference["settle_taxels"][:, :46].reshape(-1, 2, 23).sum(-1)
-    assert trace["settle"].shape == (cylinder.SETTLE_STEPS, 2) and trace["taxels"].shape == (21, 2)
+    assert trace["settle"].shape == (cylinder.SETTLE_STEPS, 2) and trace["taxels"].shape == (20, 2)
     assert summed.max() > 0.1  # a tip reaches the cylinder during this settle
     # The same settle step brings each tip into contact; the impact's readings (float32
     # MJX against float64 C, the stiffest quantity of the settle) within 10 % (measured: 6.5 %
@@ -450,6 +451,8 @@ def test_touch_plot_reads_the_settle_as_mujoco_c(cylinder_runs):
     np.testing.assert_allclose(trace["settle"], summed, atol=1e-2, rtol=0.1)
     np.testing.assert_allclose(trace["settle"][-5:], summed[-5:], atol=1e-2, rtol=2e-2)
     np.testing.assert_allclose(trace["taxels"][0], trace["settle"][-1], rtol=1e-6)
+    # Its rollout is the training runs' evaluate program (a row of its batch), not one of its own.
+    assert int(trace["evaluate_programs"]) == 1
     assert trace["angle"][0] == 0.0 and np.isfinite(trace["angle"]).all()
     assert os.path.getsize(os.path.join(straight, "touch.png")) > 10_000
     assert "thumb tip: in contact" in stdout and "index tip: in contact" in stdout
