@@ -198,7 +198,8 @@ class CStep:
     """Result of the C-step for every condition."""
 
     controllers: LinearGaussianController  # [N, T, ...] the new local controllers
-    eta: jax.Array  # [N] KL multiplier found by the dual search
+    eta: jax.Array  # [N] KL multiplier found by the dual search (eta_max where it fell back)
+    warm_start: jax.Array  # [N] where the next search starts: eta, or config.eta_init after a fallback
     kl: jax.Array  # [N] KL(new || anchor) of the new controllers
     kl_target: jax.Array  # [N] the bound epsilon = kl_step * step_mult * T
     search: trajopt.SearchInfo  # [N] how the dual search ended
@@ -320,7 +321,14 @@ def _c_step(config: GPSConfig, cost, dynamics, anchor, step_mult, eta_init, nu=N
             None if lagrange is None else 0)
     controllers, eta, kl, search = jax.vmap(per_condition, in_axes=axes)(
         cost, dynamics, anchor, kl_target, eta_init, nu, policy, lagrange)
-    return CStep(controllers=controllers, eta=eta, kl=kl, kl_target=kl_target, search=search)
+    # A search that fell back returns the anchor with eta = eta_max, which is no place to
+    # start the next one: there the backward pass is non-PD in round-off, so that search
+    # stopped saturated after its first round and fell back again, every iteration (cylinder
+    # seed 0 on an H200, 2026-12-20: one condition's controller frozen from iteration 11 to
+    # 50, its step size driven to the floor). It starts afresh from the configured eta.
+    warm_start = jnp.where(search.fallback, jnp.asarray(config.eta_init, eta.dtype), eta)
+    return CStep(controllers=controllers, eta=eta, warm_start=warm_start, kl=kl, kl_target=kl_target,
+                 search=search)
 
 
 def _s_step(problem: GPSProblem, config: GPSConfig, policy_state, controllers: LinearGaussianController,
@@ -474,7 +482,7 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
             # Each inner C-step warm-starts from the previous inner one's eta.
             c_step = _c_step(config, cost, dynamics, anchor, step_mult, eta, nu=nu, policy=policy_controller,
                              lagrange=lagrange)
-            eta = c_step.eta
+            eta = c_step.warm_start
             s_step = _s_step(problem, config, policy_state, c_step.controllers, samples, nu, lagrange,
                              jax.random.fold_in(train_key, inner))
             policy_state = s_step.policy
@@ -497,7 +505,7 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
     new_state = state.replace(
         iteration=state.iteration + 1,
         controllers=c_step.controllers,
-        eta=c_step.eta,
+        eta=c_step.warm_start,
         step_mult=step_mult,
         nu=nu,
         lagrange=lagrange,

@@ -206,7 +206,7 @@ def test_inner_iterations_warm_start_each_dual_search_from_the_last(monkeypatch)
 
     def spy(config, cost, dynamics, anchor, step_mult, eta_init, **kwargs):
         out = real_c_step(config, cost, dynamics, anchor, step_mult, eta_init, **kwargs)
-        calls.append((eta_init, out.eta))
+        calls.append((eta_init, out.warm_start))
         return out
 
     monkeypatch.setattr(gps, "_c_step", spy)
@@ -216,6 +216,24 @@ def test_inner_iterations_warm_start_each_dual_search_from_the_last(monkeypatch)
     jax.eval_shape(gps._gps_iteration, problem, state, jax.random.PRNGKey(1))
     assert len(calls) == 2
     assert calls[1][0] is calls[0][1]
+
+
+def test_a_search_that_fell_back_restarts_from_the_configured_eta():
+    """A condition whose dual search fell back (anchor kept, eta = eta_max) starts its next
+    search from config.eta_init, not from eta_max: there a pass is non-PD in round-off, and
+    on an H200 (cylinder seed 0, 2026-12-20) each later search stopped after that one round
+    and fell back again, 40 iterations in a row. The other conditions keep their eta."""
+    from gpsjax import gps
+    from test_cstep import _jax_problem, _system
+
+    cost, dynamics, anchor, _ = jax.tree.map(lambda *a: jnp.stack(a), *(_jax_problem(_system(s)) for s in (0, 1)))
+    cost = cost.replace(cv=cost.cv.at[1].set(jnp.nan))  # no usable pass for condition 1
+    config = GPSConfig(T=3, conditions=2, eta_init=0.25)
+    c_step = jax.jit(gps._c_step, static_argnums=0)(config, cost, dynamics, anchor, jnp.ones(2), jnp.array([2.0, 2.0]))
+    assert not bool(c_step.search.fallback[0]) and bool(c_step.search.fallback[1])
+    assert float(c_step.eta[1]) == pytest.approx(config.eta_max, rel=1e-6)  # reported as before
+    assert float(c_step.warm_start[1]) == pytest.approx(0.25)
+    assert float(c_step.warm_start[0]) == float(c_step.eta[0]) and float(c_step.eta[0]) != 2.0
 
 
 @pytest.mark.parametrize("obs_scale, expected", [("dim", ()), ("group", ((0, 2), (2, 6)))])
