@@ -433,6 +433,24 @@ def _gps_iteration_evaluating(problem: GPSProblem, state: GPSState, key: jax.Arr
     return _iterate(problem, state, key, test_conditions)
 
 
+def _full_float32_products(fn):
+    """Traces ``fn`` with every float32 matrix product at full float32 precision.
+
+    JAX's default lets a GPU compute float32 dot products in TF32 (10 mantissa bits on
+    Ampere and Hopper; CPUs ignore it). The dynamics regression, the GMM priors and the LQR
+    backward pass subtract large products from each other (the anchor term's K^T P K, the
+    normal equations) and cannot afford that: where the thesis code ran float64 numpy,
+    this keeps at least float32. The MJX physics and the policy MLP are traced the same
+    way; their matrices are small, so the cost on a GPU should be slight (not yet measured)."""
+    @functools.wraps(fn)
+    def traced(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return traced
+
+
+@_full_float32_products
 def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditions: Optional[jax.Array] = None):
     """One iteration (Figure 2); with ``test_conditions`` [P, dC] also the evaluation of
     the state it starts from, simulated in the same batch as its samples."""
@@ -525,6 +543,7 @@ Compiled once per problem structure and config shape; metrics are arrays ([N] pe
 condition where it applies) for the caller to log."""
 
 
+@_full_float32_products
 def _evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     """Noise-free rollouts with the mean action (thesis 5): local controllers and global
     policy on the training conditions, global policy on ``test_conditions`` [P, dC].

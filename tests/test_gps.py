@@ -236,6 +236,21 @@ def test_a_search_that_fell_back_restarts_from_the_configured_eta():
     assert float(c_step.warm_start[0]) == float(c_step.eta[0]) and float(c_step.eta[0]) != 2.0
 
 
+def test_every_matrix_product_is_full_float32():
+    """The iteration and the evaluation ask for full float32 products (HIGHEST), so a GPU
+    does not compute the LQR, dynamics fit and priors in TF32 (JAX's default there). Read
+    from the lowered programs: tracing only, nothing compiles."""
+    config = _config("badmm").replace(T=5, samples=3, policy_steps=2)
+    problem = GPSProblem(env=point_mass(), conditions=jnp.zeros((config.conditions, 2)), cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    tests = jnp.zeros((2, 2))
+    # (gps_iteration_evaluating traces the same _iterate.)
+    for lowered in (gps_iteration.lower(problem, state, jax.random.PRNGKey(1)), evaluate.lower(problem, state, tests)):
+        dots = [line for line in lowered.as_text().splitlines() if "stablehlo.dot_general" in line]
+        assert dots and all("precision = [HIGHEST, HIGHEST]" in line for line in dots), \
+            [line for line in dots if "HIGHEST" not in line][:3]
+
+
 @pytest.mark.parametrize("obs_scale, expected", [("dim", ()), ("group", ((0, 2), (2, 6)))])
 def test_the_s_step_scales_the_environments_groups_only_with_obs_scale_group(monkeypatch, obs_scale, expected):
     """The policy's z-score pools the env's obs_groups only when the config asks for it (the
