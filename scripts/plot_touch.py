@@ -47,6 +47,8 @@ def touch_trace(run, condition):
     policy_rows = evaluate(run.problem, run.state, jnp.asarray(tests))["policy_test"]
     settle = jax.jit(cylinder.settle_taxels_fn(mj_model))(run.problem.env.params, jnp.asarray(condition))
     X, O, settle = (np.asarray(a) for a in jax.device_get((policy_rows.X[0, 0], policy_rows.O[0, 0], settle)))
+    if not bool(policy_rows.valid[0, 0]):  # evaluate zeroes a rollout that went non-finite: say so
+        X, O = np.full_like(X, np.nan), np.full_like(O, np.nan)
     n = len(TIPS) * tactile.TAXELS_PER_TIP
 
     def per_tip(taxels):

@@ -493,3 +493,24 @@ def test_default_start_is_the_thesis_zero_start_and_press_is_named(tmp_path):
     np.testing.assert_allclose(press.K[0, 0, :, 6:12], -cylinder.KD * np.eye(6))
     assert np.all(press.K[..., 12:] == 0)
     np.testing.assert_allclose(press.k[0, 0], cylinder.KP * np.array([1.3, 0.35, 1.0, 0.7, 0.9, 0.8]), rtol=1e-6)
+
+
+def test_touch_trace_of_a_diverged_rollout_is_not_finite(monkeypatch):
+    """evaluate zeroes a rollout that went non-finite (and flags it invalid); the touch
+    trace must not pass those zeros off as readings, so plot_touch refuses to plot."""
+    from types import SimpleNamespace
+
+    import gpsjax.gps
+    from gpsjax.types import Samples
+    from scripts import plot_touch
+
+    T, dO = 5, 60
+    rows = Samples(X=np.zeros((1, 1, T, 14)), U=np.zeros((1, 1, T, 6)), O=np.zeros((1, 1, T, dO)),
+                   valid=np.zeros((1, 1), bool))
+    monkeypatch.setattr(gpsjax.gps, "evaluate", lambda problem, state, tests: {"policy_test": rows})
+    monkeypatch.setattr(cylinder, "settle_taxels_fn", lambda mj_model: lambda params, c: np.ones((3, 92)))
+    run = SimpleNamespace(test_conditions=np.zeros((1, 10)), validation_conditions=np.zeros((0, 10)),
+                          problem=SimpleNamespace(env=SimpleNamespace(params=None)), state=None)
+    trace = plot_touch.touch_trace(run, np.ones(10))
+    assert trace["settle"].shape == (3, 2) and np.isfinite(trace["settle"]).all()
+    assert np.isnan(trace["taxels"]).all() and np.isnan(trace["angle"]).all()
