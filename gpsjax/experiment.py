@@ -208,9 +208,7 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
         overlap = jax.default_backend() != "cpu"
     base_key = jax.random.PRNGKey(run.seed)
     num_validation = int(run.validation_conditions.shape[0])
-    # Validation rows ride in the unseen-test batch: one rollout call either way.
-    tests = jnp.asarray(np.concatenate([run.test_conditions, run.validation_conditions])
-                        if num_validation else run.test_conditions)
+    tests = jnp.asarray(evaluation_conditions(run))
     # The score of what best/ holds, from its own record (prepare_directory made it agree
     # with best/ and the metrics on resume).
     record = read_best(run.directory) if start > 0 else None
@@ -241,6 +239,16 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
         if not overlap and iteration + 1 < run.iterations:
             pending = dispatch(state, iteration + 1)
         yield row
+
+
+def evaluation_conditions(run: Run) -> np.ndarray:
+    """[P + V, dC]: the batch a run's ``evaluate`` takes, its unseen test conditions then
+    its validation ones (validation rows ride in the unseen-test batch: one rollout call
+    either way). Whatever evaluates a run outside the loop (plot_touch, bench_gps) passes
+    this shape, so it reuses the program training compiled."""
+    if run.validation_conditions.shape[0] == 0:
+        return np.asarray(run.test_conditions)
+    return np.concatenate([run.test_conditions, run.validation_conditions])
 
 
 def _iterate_one_rollout(run: Run, start: int, base_key, tests, num_validation: int, best: float,

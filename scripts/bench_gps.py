@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     for n in args.conditions:
         overrides = _overrides(args, n)
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions)
-        tests = jnp.asarray(run.test_conditions)
+        tests = jnp.asarray(experiment.evaluation_conditions(run))
         state = run.state
         began = time.perf_counter()
         state, metrics = gps_iteration(run.problem, state, jax.random.PRNGKey(0))
@@ -148,8 +148,7 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
     from gpsjax.cost import quadratic_expansion, trajectory_costs
 
     problem, config = run.problem, run.config
-    # Validation rows ride in the unseen-test batch, as in experiment.iterate.
-    tests = jnp.asarray(np.concatenate([run.test_conditions, run.validation_conditions]))
+    tests = jnp.asarray(experiment.evaluation_conditions(run))
     # One real iteration first: the priors' buffers, the previous iteration and the policy
     # then hold what they hold in a run, so each phase does its real work.
     began = time.perf_counter()

@@ -42,7 +42,9 @@ def touch_trace(run, condition):
     from tasks import cylinder
 
     mj_model, _ = cylinder._model()
-    tests = np.concatenate([run.test_conditions, run.validation_conditions])  # train.py's batch
+    from gpsjax.experiment import evaluation_conditions
+
+    tests = np.array(evaluation_conditions(run))  # a copy: row 0 becomes the fresh condition
     tests[0] = condition
     policy_rows = evaluate(run.problem, run.state, jnp.asarray(tests))["policy_test"]
     settle = jax.jit(cylinder.settle_taxels_fn(mj_model))(run.problem.env.params, jnp.asarray(condition))
