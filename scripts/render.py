@@ -9,7 +9,8 @@ gradient, key lights, lighter links: ``lit_model``) and the task's goal, where i
 one (Task.render_target; finger: the target joint angles; cylinder: its red stripe turned by
 180 deg), is a translucent green ghost. Writes RUN_DIR/policy.mp4 when
 imageio-ffmpeg is installed, else RUN_DIR/policy.gif (imageio + pillow); an existing file
-is never replaced unless --overwrite. Playback defaults to real time, capped at 50 frames
+is never replaced unless --overwrite. ``--final-frame PNG`` writes each clip's final
+state as a picture instead (thesis Fig. 19). Playback defaults to real time, capped at 50 frames
 per second (the finger task's 10 ms control steps then play at half speed).
 
 Offscreen OpenGL: MUJOCO_GL from the environment if set, else EGL, then OSMesa.
@@ -403,6 +404,14 @@ def _hold_non_finite(qpos, mocap_pos, mocap_quat):
 
 
 # --------------------------------------------------------------------------- main
+def final_frame_paths(path: str, clips: int) -> list[str]:
+    """--final-frame's files: the path itself for one clip, else path's stem with -1 ... -clips."""
+    if clips == 1:
+        return [path]
+    stem, suffix = os.path.splitext(path)
+    return [f"{stem}-{k}{suffix}" for k in range(1, clips + 1)]
+
+
 def _environment_fail(parser: OneLineParser, message: str):
     print(f"{parser.prog}: error: {message}", file=sys.stderr)
     sys.exit(1)
@@ -422,6 +431,9 @@ def main(argv=None) -> int:
     parser.add_argument("--taxels", action=argparse.BooleanOptionalAction, default=None,
                         help="draw the taxel readings on the fingertips (default: for tasks whose policy "
                              "feels them, Task.render_taxels)")
+    parser.add_argument("--final-frame", metavar="PNG",
+                        help="instead of a video, each clip's final state as a PNG (thesis Fig. 19): PNG for one "
+                             "clip, PNG's name with -1, -2, ... before .png for several")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_compile_cache_argument(parser)
@@ -431,7 +443,20 @@ def main(argv=None) -> int:
         parser.fail(f"{args.run_dir} is not a run directory")
     if args.width > 4096 or args.height > 4096:
         parser.fail(f"--width and --height must be at most 4096, got {args.width}x{args.height}")
-    if args.output is None:
+    if args.final_frame is not None:
+        if args.output is not None:
+            parser.fail("--final-frame writes PNGs instead of the video: pass it or --output, not both")
+        if os.path.splitext(args.final_frame)[1].lower() != ".png":
+            parser.fail(f"--final-frame {args.final_frame!r} must end in .png")
+        if not os.path.isdir(os.path.dirname(os.path.abspath(args.final_frame))):
+            parser.fail(f"the directory of --final-frame {args.final_frame!r} does not exist")
+        for path in final_frame_paths(args.final_frame, args.conditions):
+            if os.path.isdir(path):
+                parser.fail(f"{path} is a directory")
+            if os.path.exists(path) and not args.overwrite:
+                parser.fail(f"{path} already exists; pass --overwrite to replace it or choose another --final-frame")
+        output = None
+    elif args.output is None:
         output = os.path.join(args.run_dir, "policy.mp4" if mp4_available() else "policy.gif")
     else:
         output = args.output
@@ -439,11 +464,11 @@ def main(argv=None) -> int:
             parser.fail(f"--output {output!r} must end in .mp4 or .gif")
         if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
             parser.fail(f"the directory of --output {output!r} does not exist")
-    if os.path.isdir(output):
+    if output is not None and os.path.isdir(output):
         parser.fail(f"{output} is a directory")
-    if os.path.exists(output) and not args.overwrite:
+    if output is not None and os.path.exists(output) and not args.overwrite:
         parser.fail(f"{output} already exists; pass --overwrite to replace it or choose another --output")
-    if os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
+    if output is not None and os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
         _environment_fail(parser, "writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
                                   "or pass --output with a .gif name")
 
@@ -531,17 +556,31 @@ def main(argv=None) -> int:
             if step is not None:
                 held = k * (T + 1) + max(step - 1, 0)
                 taxels[k * (T + 1) + step:(k + 1) * (T + 1)] = taxels[held]
-    frames = render_frames(mj_model, qpos.reshape(count, mj_model.nq), mocap_pos.reshape(count, mj_model.nmocap, 3),
-                           mocap_quat.reshape(count, mj_model.nmocap, 4),
+    qpos, mocap_pos = qpos.reshape(count, mj_model.nq), mocap_pos.reshape(count, mj_model.nmocap, 3)
+    mocap_quat = mocap_quat.reshape(count, mj_model.nmocap, 4)
+    if args.final_frame is not None:  # only the state after each clip's last action
+        last = np.arange(args.conditions) * (T + 1) + T
+        qpos, mocap_pos, mocap_quat = qpos[last], mocap_pos[last], mocap_quat[last]
+        taxels = None if taxels is None else taxels[last]
+    frames = render_frames(mj_model, qpos, mocap_pos, mocap_quat,
                            width=args.width, height=args.height, camera=args.camera,
                            progress=not args.no_progress, target=task.render_target, taxels=taxels)
+    ghost = "; the target is the green ghost" if task.render_target is not None else ""
+    if args.final_frame is not None:
+        import imageio.v3 as iio
+
+        paths = final_frame_paths(args.final_frame, args.conditions)
+        for path, frame in zip(paths, frames):
+            iio.imwrite(path, frame)
+        print(f"wrote {', '.join(paths)}: the final state of {args.conditions} clip(s) after {T} steps, "
+              f"{args.width}x{args.height}, OpenGL {backend}{ghost}")
+        return 0
     try:
         count = write_video(output, frames, fps, args.overwrite)
     except EnvironmentProblem as error:
         _environment_fail(parser, str(error))
     except FileExistsError as error:
         parser.fail(str(error))
-    ghost = "; the target is the green ghost" if task.render_target is not None else ""
     if taxels is not None:
         ghost += (f"; taxels reading >= {TAXEL_MIN_N:g} N are dots on the fingertips, yellow to red at "
                   f"{TAXEL_FULL_N:g} N")

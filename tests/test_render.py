@@ -132,6 +132,20 @@ def test_render_script_on_a_finger_run(finger_run, capsys):
     # 2 clips x (T + 1) frames; pillow merges identical consecutive frames, and the
     # untrained policy moves the hand, so none are.
     assert video.shape == (2 * 5, 72, 96, 3) and video.std() > 5
+    # --final-frame: each clip's final state, the same rollout as the video's (same seed and
+    # program): each PNG is nearest to its own clip's last frame of all ten (GIF colours are
+    # quantised, so near, not equal).
+    still = os.path.join(finger_run, "final.png")
+    assert render.main([finger_run, "--conditions", "2", "--seed", "5", "--width", "96", "--height", "72",
+                        "--final-frame", still, "--no-progress", "--taxels"]) == 0
+    assert "the final state of 2 clip(s)" in capsys.readouterr().out
+    for clip in (1, 2):
+        picture = iio.imread(os.path.join(finger_run, f"final-{clip}.png"))
+        assert picture.shape == (72, 96, 3)
+        distance = np.abs(video.astype(float) - picture).mean(axis=(1, 2, 3))
+        assert distance.argmin() == 5 * clip - 1, distance
+    assert "already exists" in _one_line_exit(capsys, [finger_run, "--conditions", "2", "--final-frame", still])
+    assert "must end in .png" in _one_line_exit(capsys, [finger_run, "--final-frame", still + ".gif"])
     assert "already exists" in _one_line_exit(capsys, [finger_run, "--output",
                                                        os.path.join(finger_run, "policy.gif")])
 
