@@ -93,7 +93,12 @@ Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) i
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
 on the cylinder as in the settle), for comparison, not measured yet.
 
-Results (docs/results.md; 2-core CPU, 2026-12-18, 50 iterations): in the four runs with
+Results (docs/results.md). On one H200 (2026-12-20, three seeds, 50 iterations, the
+defaults): local 4.79, seen 26.6, unseen 173 deg, the mean of the last iterations. With the
+thesis' own settings (above; 2-core CPU, 2026-12-20, seeds 1 and 2): local 6.71 / 13.6,
+seen 10.8 / 17.6, unseen 123 / 151 deg, best/ 32.9 / 48.4: the better policy on unseen
+placements in both seeds, not yet run on seed 0 with this code. Earlier (2-core CPU,
+2026-12-18, 50 iterations): in the four runs with
 the per-tip scale the local controllers end at 3-14 deg over their last ten iterations
 (thesis 17.73); the global policy does not
 yet generalise reliably beyond its 4 training conditions: with the per-tip scale, unseen
