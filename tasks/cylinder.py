@@ -94,7 +94,7 @@ default; ``--start press`` is a PD law toward the settle targets (the fingers ke
 on the cylinder as in the settle), for comparison, not measured yet.
 
 Results (docs/results.md). On one H200 (2026-12-20, three seeds, 50 iterations, the
-defaults): local 4.79, seen 26.6, unseen 173 deg, the mean of the last iterations. With the
+defaults): local 4.79, seen 26.6, unseen 173 deg at the last iteration, mean of seeds. With the
 thesis' own settings (above; 2-core CPU, 2026-12-20, seeds 1 and 2): local 6.71 / 13.6,
 seen 10.8 / 17.6, unseen 123 / 151 deg, best/ 32.9 / 48.4: the better policy on unseen
 placements in both seeds, not yet run on seed 0 with this code. Earlier (2-core CPU,
