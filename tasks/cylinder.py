@@ -95,9 +95,9 @@ on the cylinder as in the settle), for comparison, not measured yet.
 
 Results (docs/results.md). On one H200 (2026-12-20, three seeds, 50 iterations, the
 defaults): local 4.79, seen 26.6, unseen 173 deg at the last iteration, mean of seeds. With the
-thesis' own settings (above; 2-core CPU, 2026-12-20, seeds 1 and 2): local 6.71 / 13.6,
-seen 10.8 / 17.6, unseen 123 / 151 deg, best/ 32.9 / 48.4: the better policy on unseen
-placements in both seeds, not yet run on seed 0 with this code. Earlier (2-core CPU,
+thesis' own settings (above; 2-core CPU, 2026-12-20, seeds 0, 1, 2): local 55.1 / 6.71 /
+13.6, seen 54.5 / 10.8 / 17.6, unseen 112 / 123 / 151 deg, best/ 86.6 / 32.9 / 48.4: the
+better policy on unseen placements on seeds 1 and 2, the worse on seed 0. Earlier (2-core CPU,
 2026-12-18, 50 iterations): in the four runs with
 the per-tip scale the local controllers end at 3-14 deg over their last ten iterations
 (thesis 17.73); the global policy does not
