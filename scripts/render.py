@@ -412,6 +412,14 @@ def final_frame_paths(path: str, clips: int) -> list[str]:
     return [f"{stem}-{k}{suffix}" for k in range(1, clips + 1)]
 
 
+def _refuse_existing(parser: OneLineParser, path: str, overwrite: bool, flag: str) -> None:
+    """One line and exit 2 where an output path is a directory, or a file without --overwrite."""
+    if os.path.isdir(path):
+        parser.fail(f"{path} is a directory")
+    if os.path.exists(path) and not overwrite:
+        parser.fail(f"{path} already exists; pass --overwrite to replace it or choose another {flag}")
+
+
 def _environment_fail(parser: OneLineParser, message: str):
     print(f"{parser.prog}: error: {message}", file=sys.stderr)
     sys.exit(1)
@@ -451,10 +459,7 @@ def main(argv=None) -> int:
         if not os.path.isdir(os.path.dirname(os.path.abspath(args.final_frame))):
             parser.fail(f"the directory of --final-frame {args.final_frame!r} does not exist")
         for path in final_frame_paths(args.final_frame, args.conditions):
-            if os.path.isdir(path):
-                parser.fail(f"{path} is a directory")
-            if os.path.exists(path) and not args.overwrite:
-                parser.fail(f"{path} already exists; pass --overwrite to replace it or choose another --final-frame")
+            _refuse_existing(parser, path, args.overwrite, "--final-frame")
         output = None
     elif args.output is None:
         output = os.path.join(args.run_dir, "policy.mp4" if mp4_available() else "policy.gif")
@@ -464,13 +469,11 @@ def main(argv=None) -> int:
             parser.fail(f"--output {output!r} must end in .mp4 or .gif")
         if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
             parser.fail(f"the directory of --output {output!r} does not exist")
-    if output is not None and os.path.isdir(output):
-        parser.fail(f"{output} is a directory")
-    if output is not None and os.path.exists(output) and not args.overwrite:
-        parser.fail(f"{output} already exists; pass --overwrite to replace it or choose another --output")
-    if output is not None and os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
-        _environment_fail(parser, "writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
-                                  "or pass --output with a .gif name")
+    if output is not None:
+        _refuse_existing(parser, output, args.overwrite, "--output")
+        if os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
+            _environment_fail(parser, "writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
+                                      "or pass --output with a .gif name")
 
     # MuJoCo's import fails outright on a bad MUJOCO_GL: check a requested backend first.
     # Otherwise the probe waits until the task is known to have a scene.
