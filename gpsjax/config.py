@@ -22,7 +22,7 @@ def static(default):
 ALGORITHMS = ("badmm", "mdgps")
 STEP_RULES = ("anchor", "controllers")
 OBS_SCALES = ("dim", "group")
-CONDITION_SAMPLINGS = ("random", "stratified")  # gpsjax.task.Task.training_conditions
+CONDITION_SAMPLINGS = ("random", "stratified", "thesis")  # gpsjax.task.Task.training_conditions
 
 
 @struct.dataclass
@@ -60,8 +60,10 @@ class GPSConfig:
     obs_scale: str = static("dim")
     # How the N training conditions are drawn from the task's distribution (read where a
     # run is built, not by the iteration): "random", independently (the thesis);
-    # "stratified", a Latin hypercube of the same distribution (``gpsjax.task.StratifiedDraws``).
-    # Unseen and validation conditions are always independent draws.
+    # "stratified", a Latin hypercube of the same distribution (``gpsjax.task.StratifiedDraws``);
+    # "thesis", the thesis code's own conditions, the same for every seed (tasks that
+    # define ``Task.thesis_conditions``). Unseen and validation conditions are always
+    # independent draws.
     condition_sampling: str = static("random")
     # Fraction (0-1) of an S-step's last Adam steps whose parameters are averaged into the
     # fitted policy (Polyak-Ruppert; ``policy.train``). The thesis keeps the last step's: 0.

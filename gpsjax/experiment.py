@@ -146,8 +146,9 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
         raise RunError(f"test conditions must be positive, got {test_conditions}")
     if validation_conditions < 0:
         raise RunError(f"validation conditions must be non-negative, got {validation_conditions}")
-    env = environment(task)
+    # Conditions before the environment: a sampling the task cannot do is refused at once.
     conditions = jnp.asarray(task.training_conditions(seed, config.conditions, config.condition_sampling))
+    env = environment(task)
     tests = task.test_conditions(seed, test_conditions)
     validation = task.validation_conditions(seed, validation_conditions)
     problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost)

@@ -43,7 +43,9 @@ class Task:
     names pick the bodies whose geoms make the ghost, None: every body); render_taxels: whether
 render.py draws the taxel readings by default (tasks whose policy feels them); cpu_compile_seconds:
     the measured compile of one GPS iteration on a 2-core CPU, for train.py's notice;
-    plot_metrics: further metric names the learning-curve plot draws one panel each for."""
+    plot_metrics: further metric names the learning-curve plot draws one panel each for;
+    thesis_conditions(n) -> [n, dC]: the thesis code's own training conditions (its fixed
+    random streams), for ``condition_sampling="thesis"``; None where they are not known."""
 
     name: str
     description: str
@@ -68,12 +70,19 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
     cpu_compile_seconds: Optional[float] = None
     # Metrics drawn in panels of their own after the headline's (learning_curve.png).
     plot_metrics: tuple = ()
+    thesis_conditions: Optional[Callable[[int], np.ndarray]] = None
 
     def training_conditions(self, seed: int, n: int, sampling: str = "random") -> np.ndarray:
         """[n, dC]. ``sampling`` "random": n independent draws (the thesis); "stratified":
         a Latin hypercube of the same distribution, drawn from the same seed stream (other
         values than the random draws; ``StratifiedDraws``), so that n = 4 training
-        conditions cannot all fall in one corner of the range an unseen condition comes from."""
+        conditions cannot all fall in one corner of the range an unseen condition comes from;
+        "thesis": the thesis code's own n conditions, whatever the seed (``thesis_conditions``)."""
+        if sampling == "thesis":
+            if self.thesis_conditions is None:
+                raise ValueError(f"condition sampling 'thesis' is not defined for task {self.name!r} "
+                                 f"(its thesis conditions are not known)")
+            return np.asarray(self.thesis_conditions(n), np.float32)
         rng = np.random.default_rng([seed, 0])
         if sampling == "random":
             return self.sample_conditions(rng, n)

@@ -329,6 +329,26 @@ def sample_conditions(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.concatenate([angles, position, rpy], axis=-1).astype(np.float32)
 
 
+def thesis_conditions(n: int) -> np.ndarray:
+    """[n, 22]: the thesis code's own training conditions (facts sheet §4): the joint angles
+    from numpy's legacy ``RandomState(0)``, one 4-vector per finger (thumb, index, middle,
+    small), condition by condition, clipped as ours; the box poses from ``RandomState(1)``,
+    first (x, y, z) condition by condition (z's range is the single value 0, its draw still
+    advancing the stream), then (roll, pitch, yaw) condition by condition. n = 4 gives the
+    facts sheet's c0-c3 poses (the angles follow the cylinder's rule, which reproduces its c0;
+    the facts sheet lists no cuboid angles to check them against)."""
+    ranges = joint_ranges()
+    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * np.random.RandomState(0).standard_normal((n, 16))
+    angles = np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+    stream = np.random.RandomState(1)
+    unit_position, unit_rpy = stream.random_sample((n, 3)), stream.random_sample((n, 3))
+    (position_low, position_high), (rpy_low, rpy_high) = (np.array(bounds, np.float64).T
+                                                          for bounds in (POSITION_RANGE, RPY_RANGE))
+    position = position_low + (position_high - position_low) * unit_position
+    rpy = rpy_low + (rpy_high - rpy_low) * unit_rpy
+    return np.concatenate([angles, position, rpy], axis=-1).astype(np.float32)
+
+
 def render_target(mj_model, qpos: np.ndarray):
     """The ghost: the box at the target pose, the hand where it is."""
     free = mj_model.joint("cuboid_free")
@@ -345,6 +365,7 @@ TASK = Task(
     make_env=make_env,
     cost=cost,
     sample_conditions=sample_conditions,
+    thesis_conditions=thesis_conditions,
     metrics=metrics,
     headline=METRIC_NAMES[0],
     plot_metrics=METRIC_NAMES[1:],  # one panel each, as thesis Fig. 18

@@ -291,6 +291,24 @@ def sample_conditions(rng: np.random.Generator, n: int, placement=TRAIN_RANGE) -
     return np.concatenate([angles, position], axis=-1).astype(np.float32)
 
 
+def thesis_conditions(n: int) -> np.ndarray:
+    """[n, 10]: the thesis code's own training conditions (facts sheet §4): the joint angles
+    from numpy's legacy ``RandomState(0)``, one 4-vector per used finger (thumb, index),
+    condition by condition, clipped as ours; the placements from ``RandomState(1)``,
+    (x, y, z) condition by condition in the training range (z's range is the single value
+    -0.1, but its draw still advances the stream). n = 4 gives the facts sheet's c0-c3,
+    whose y (-0.0024, -0.0483, -0.0324, -0.0265; y decides which tips touch) all lie inside
+    the policy-only range and span most of it, where four independent draws from the wider
+    training range need not (seed 2's y lie within -0.025-0.009)."""
+    ranges = joint_ranges()[:USED_FINGERS]
+    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * np.random.RandomState(0).standard_normal((n, USED_FINGERS))
+    angles = np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+    (x0, x1), (y0, y1) = TRAIN_RANGE
+    unit = np.random.RandomState(1).random_sample((n, 3))  # x, y, z per condition
+    position = np.stack([x0 + (x1 - x0) * unit[:, 0], y0 + (y1 - y0) * unit[:, 1]], axis=-1)
+    return np.concatenate([angles, position], axis=-1).astype(np.float32)
+
+
 def sample_policy_conditions(rng: np.random.Generator, n: int) -> np.ndarray:
     return sample_conditions(rng, n, POLICY_RANGE)
 
@@ -343,6 +361,7 @@ TASK = CylinderTask(
     make_env=make_env,
     cost=cost,
     sample_conditions=sample_conditions,
+    thesis_conditions=thesis_conditions,
     metrics=metrics,
     headline="final_angle_error_deg",
     defaults=dict(iterations=50, T=100, conditions=4, samples=30, algorithm="badmm",

@@ -128,3 +128,34 @@ def test_config_and_build_run_use_it(tmp_path):
     assert np.allclose(plain.problem.conditions, pointmass.training_conditions(2, 4))
     assert np.allclose(spread.problem.conditions, pointmass.training_conditions(2, 4, "stratified"))
     assert np.array_equal(plain.test_conditions, spread.test_conditions)
+
+
+def test_thesis_conditions_are_the_facts_sheets():
+    """``condition_sampling="thesis"`` replays the thesis code's fixed random streams; the
+    independent truth is the facts sheet's list of its conditions c0-c3 (4 decimals)."""
+    import tasks
+    from tasks import cylinder
+
+    rolled = tasks.get("cylinder").training_conditions(0, 4, "thesis")
+    assert np.array_equal(rolled, tasks.get("cylinder").training_conditions(9, 4, "thesis"))  # seed-free
+    np.testing.assert_allclose(rolled[:, 8:], [[0.0992, -0.0024], [0.0980, -0.0483],
+                                                [0.0969, -0.0324], [0.1004, -0.0265]], atol=5e-5)
+    c0 = np.array([0.1764, 1.34, -0.2021, 1.1241, 0.1868, 0.2023, 0.795, 0.5849])
+    low = cylinder.joint_ranges()[:8, 0] + cylinder.LIMIT_MARGIN
+    np.testing.assert_allclose(rolled[0, :8], np.maximum(c0, low), atol=5e-5)
+    assert low[2] > c0[2]  # the thumb's middle joint starts below its limit, and is clipped as ours
+    # Unlike many a seed's draws from the wider training range, all four lie inside the
+    # unseen conditions' range of y, the coordinate that decides which tips touch.
+    (y_low, y_high) = cylinder.POLICY_RANGE[1]
+    assert np.all((rolled[:, 9] >= y_low) & (rolled[:, 9] <= y_high))
+    # More conditions continue the same streams.
+    np.testing.assert_array_equal(tasks.get("cylinder").training_conditions(0, 6, "thesis")[:4], rolled)
+
+    box = tasks.get("cuboid").training_conditions(0, 4, "thesis")
+    np.testing.assert_allclose(box[:, 16:], [
+        [0.0992, 0.0044, 0.0, -0.1182, 0.0227, -0.2247],
+        [0.0980, -0.0071, 0.0, 0.0682, -0.0050, -0.1928],
+        [0.0969, -0.0031, 0.0, -0.1438, -0.0181, -0.1783],
+        [0.1004, -0.0016, 0.0, 0.1873, -0.0112, -0.1848]], atol=5e-5)
+    with pytest.raises(ValueError, match="not defined for task 'finger'"):
+        tasks.get("finger").training_conditions(0, 4, "thesis")

@@ -214,6 +214,7 @@ def test_evaluate_per_condition_rows_are_the_table_rollouts_and_average_to_the_t
     (["--samples", "-3"], "positive"),
     (["--conditions", "two"], "not an integer"),
     (["--kl-step", "nan"], "positive"),
+    (["--set", "condition_sampling=thesis"], "not defined for task 'finger'"),
 ])
 def test_bad_arguments_get_one_line_and_exit_2(args, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_info:
