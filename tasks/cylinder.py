@@ -97,7 +97,11 @@ Results (docs/results.md). On one H200 (2026-12-20, three seeds, 50 iterations, 
 defaults): local 4.79, seen 26.6, unseen 173 deg at the last iteration, mean of seeds. With the
 thesis' own settings (above; 2-core CPU, 2026-12-20, seeds 0, 1, 2): local 55.1 / 6.71 /
 13.6, seen 54.5 / 10.8 / 17.6, unseen 112 / 123 / 151 deg, best/ 86.6 / 32.9 / 48.4: the
-better policy on unseen placements on seeds 1 and 2, the worse on seed 0. Earlier (2-core CPU,
+better policy on unseen placements on seeds 1 and 2, the worse on seed 0. On the thesis
+code's own four placements (``--set condition_sampling=thesis``; 2-core CPU, 2026-12-21,
+seeds 0, 1, 2, defaults otherwise): local 4.0 / 5.2 / 6.2, unseen median over iterations
+21-50 122 / 89 / 60 deg (random placements on the H200: 90 / 192 / 322), best/ 76 / 72 /
+60; seed 1's policy broke at its last iteration (1261). Earlier (2-core CPU,
 2026-12-18, 50 iterations): in the four runs with
 the per-tip scale the local controllers end at 3-14 deg over their last ten iterations
 (thesis 17.73); the global policy does not
