@@ -318,12 +318,18 @@ def metrics(X: np.ndarray, U: np.ndarray) -> dict:
 
 
 # --------------------------------------------------------------------------- conditions
+def _initial_angles(rng, n: int) -> np.ndarray:
+    """[n, 16] initial joint angles ~ N(mean, INITIAL_VARIANCE I) from ``rng`` (a Generator,
+    ``StratifiedDraws`` or the thesis' legacy ``RandomState``), clipped inside the ranges."""
+    ranges = joint_ranges()
+    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * rng.standard_normal((n, 16))
+    return np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+
+
 def sample_conditions(rng: np.random.Generator, n: int) -> np.ndarray:
     """[n, 22]: joint angles ~ N(mean, 0.01 I) clipped inside the ranges, then the box's
     object-frame position and roll / pitch / yaw ~ U(ranges) (positions first, as the code)."""
-    ranges = joint_ranges()
-    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * rng.standard_normal((n, 16))
-    angles = np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+    angles = _initial_angles(rng, n)
     position = np.stack([rng.uniform(lo, hi, n) for lo, hi in POSITION_RANGE], axis=-1)
     rpy = np.stack([rng.uniform(lo, hi, n) for lo, hi in RPY_RANGE], axis=-1)
     return np.concatenate([angles, position, rpy], axis=-1).astype(np.float32)
@@ -337,9 +343,7 @@ def thesis_conditions(n: int) -> np.ndarray:
     advancing the stream), then (roll, pitch, yaw) condition by condition. n = 4 gives the
     facts sheet's c0-c3 poses (the angles follow the cylinder's rule, which reproduces its c0;
     the facts sheet lists no cuboid angles to check them against)."""
-    ranges = joint_ranges()
-    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * np.random.RandomState(0).standard_normal((n, 16))
-    angles = np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+    angles = _initial_angles(np.random.RandomState(0), n)
     stream = np.random.RandomState(1)
     unit_position, unit_rpy = stream.random_sample((n, 3)), stream.random_sample((n, 3))
     (position_low, position_high), (rpy_low, rpy_high) = (np.array(bounds, np.float64).T

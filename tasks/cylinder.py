@@ -284,12 +284,19 @@ def angle_error(theta: np.ndarray) -> np.ndarray:
     return np.minimum(np.abs(theta - np.pi), np.abs(theta + np.pi))
 
 
+def _initial_angles(rng, n: int) -> np.ndarray:
+    """[n, USED_FINGERS] initial angles of thumb and index ~ N(mean, INITIAL_VARIANCE I) from
+    ``rng`` (a Generator, ``StratifiedDraws`` or the thesis' legacy ``RandomState``), clipped
+    inside the ranges."""
+    ranges = joint_ranges()[:USED_FINGERS]
+    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * rng.standard_normal((n, USED_FINGERS))
+    return np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+
+
 def sample_conditions(rng: np.random.Generator, n: int, placement=TRAIN_RANGE) -> np.ndarray:
     """[n, 10]: thumb and index angles ~ N(mean, 0.01 I) clipped inside the ranges, then the
     cylinder's (x, y) ~ U(placement)."""
-    ranges = joint_ranges()[:USED_FINGERS]
-    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * rng.standard_normal((n, USED_FINGERS))
-    angles = np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+    angles = _initial_angles(rng, n)
     (x0, x1), (y0, y1) = placement
     position = np.stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)], axis=-1)
     return np.concatenate([angles, position], axis=-1).astype(np.float32)
@@ -304,9 +311,7 @@ def thesis_conditions(n: int) -> np.ndarray:
     whose y (-0.0024, -0.0483, -0.0324, -0.0265; y decides which tips touch) all lie inside
     the policy-only range and span most of it, where four independent draws from the wider
     training range need not (seed 2's y lie within -0.025-0.009)."""
-    ranges = joint_ranges()[:USED_FINGERS]
-    angles = INITIAL_MEAN + np.sqrt(INITIAL_VARIANCE) * np.random.RandomState(0).standard_normal((n, USED_FINGERS))
-    angles = np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
+    angles = _initial_angles(np.random.RandomState(0), n)
     (x0, x1), (y0, y1) = TRAIN_RANGE
     unit = np.random.RandomState(1).random_sample((n, 3))  # x, y, z per condition
     position = np.stack([x0 + (x1 - x0) * unit[:, 0], y0 + (y1 - y0) * unit[:, 1]], axis=-1)
