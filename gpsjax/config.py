@@ -69,6 +69,13 @@ class GPSConfig:
     # fitted policy (Polyak-Ruppert; ``policy.train``). The thesis keeps the last step's: 0.
     # Static so that at 0 the Adam loop is built without the running mean (a change recompiles).
     policy_averaging: float = static(0.0)
+    # Half-width of a uniform jitter of every sampling rollout's start, in the units of
+    # ``GPSProblem.condition_jitter_scale`` (the task's; e.g. metres of the cylinder's
+    # placement): each of the M samples of a condition starts from its own draw around the
+    # condition, so the S-step sees the local controller from nearby starts too, not
+    # from one point. Evaluation rollouts are never jittered. The thesis has none: 0.
+    # Static so that at 0 the sampling keeps one start per condition (a change recompiles).
+    condition_jitter: float = static(0.0)
 
     # --- traced: values that may change without recompiling ----------------------
     kl_step: float = 0.2  # epsilon per time step: target KL = kl_step * step_mult * T
@@ -170,7 +177,7 @@ TRACED_RANGES = {
     "nu_min": (0, True), "nu_max": (0, True), "entropy_bonus": (0, False),
 }
 # Static numeric fields with a range: (lower, strictly above?, inclusive upper).
-STATIC_RANGES = {"policy_averaging": (0, False, 1)}
+STATIC_RANGES = {"policy_averaging": (0, False, 1), "condition_jitter": (0, False)}
 
 
 def _is_concrete_number(value) -> bool:

@@ -148,10 +148,17 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
         raise RunError(f"validation conditions must be non-negative, got {validation_conditions}")
     # Conditions before the environment: a sampling the task cannot do is refused at once.
     conditions = jnp.asarray(task.training_conditions(seed, config.conditions, config.condition_sampling))
+    jitter_scale = None  # without jitter the problem (and so the program) stays as before
+    if config.condition_jitter > 0:
+        if task.condition_jitter_scale is None:
+            raise RunError(f"condition_jitter is not defined for task {task.name!r} "
+                           f"(it gives no condition_jitter_scale)")
+        jitter_scale = jnp.asarray(task.condition_jitter_scale, conditions.dtype)
     env = environment(task)
     tests = task.test_conditions(seed, test_conditions)
     validation = task.validation_conditions(seed, validation_conditions)
-    problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost)
+    problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost,
+                         condition_jitter_scale=jitter_scale)
     controllers = None  # init_gps_state's default is the zero start
     built = resolve_start(task, start)
     if built == "task":

@@ -36,12 +36,15 @@ class GPSProblem:
     """What GPS is asked to solve: a system, a cost and the training conditions.
 
     env: the system; cost_fn: l(x [dX], u [dU]) -> [] (static);
-    conditions: [N, dC] training condition parameters for ``env.reset``.
+    conditions: [N, dC] training condition parameters for ``env.reset``;
+    condition_jitter_scale: [dC] or None, the unit of ``GPSConfig.condition_jitter`` per
+    condition value (0 where a value is never jittered; None: no value is).
     """
 
     env: Environment
     conditions: jax.Array
     cost_fn: CostFn = struct.field(pytree_node=False)
+    condition_jitter_scale: Optional[jax.Array] = None
 
 
 @struct.dataclass
@@ -99,6 +102,11 @@ def check_problem(problem: GPSProblem) -> None:
     env, conditions = problem.env, problem.conditions
     if conditions.ndim != 2 or not jnp.issubdtype(conditions.dtype, jnp.floating):
         raise ValueError(f"conditions must be a float array [N, dC], got {conditions.dtype} {tuple(conditions.shape)}")
+    scale = problem.condition_jitter_scale
+    if scale is not None and (tuple(jnp.shape(scale)) != conditions.shape[1:]
+                              or not bool(jnp.all(jnp.isfinite(scale) & (jnp.asarray(scale) >= 0)))):
+        raise ValueError(f"condition_jitter_scale must be finite, non-negative and of shape "
+                         f"{tuple(conditions.shape[1:])}, got {tuple(jnp.shape(scale))}")
 
     x, o, _, stepped, cost = trace_step(env.params, env.reset, env.step, env.state, env.observe, env.clip_action,
                                         env.dU, conditions[0], failure="the environment or cost failed on a condition",
@@ -227,7 +235,28 @@ def _sample(problem: GPSProblem, config: GPSConfig, controllers: LinearGaussianC
     """All N conditions x M samples of the local controllers, one batched call."""
     shape = (config.conditions, config.samples, config.T, problem.env.dU)
     noise = exploration_noise(key, shape, config.smooth_noise, config.noise_smoothing_sigma)
-    return rollout_controllers(problem.env, problem.conditions, controllers, noise)
+    if not _jittered(problem, config):
+        return rollout_controllers(problem.env, problem.conditions, controllers, noise)
+    N, M, T, dU = shape
+    repeat = lambda a: jnp.repeat(a, M, axis=0)  # condition n's M sampling rows
+    starts = _jittered_starts(problem, config, key)
+    rows = rollout(problem.env, starts, linear_gaussian_action, noise.reshape(N * M, 1, T, dU),
+                   jax.tree.map(repeat, controllers))
+    return jax.tree.map(lambda a: a.reshape((N, M) + a.shape[2:]), rows)
+
+
+def _jittered(problem: GPSProblem, config: GPSConfig) -> bool:
+    return problem.condition_jitter_scale is not None and config.condition_jitter > 0
+
+
+def _jittered_starts(problem: GPSProblem, config: GPSConfig, key) -> jax.Array:
+    """[N M, dC]: condition n's M sampling starts (rows n M ... n M + M - 1), each the
+    condition moved by a uniform draw in +-condition_jitter * scale. Drawn from a key folded
+    off the sampling key, so the exploration noise is the same as without jitter."""
+    N, M = config.conditions, config.samples
+    starts = jnp.repeat(problem.conditions, M, axis=0)
+    offsets = jax.random.uniform(jax.random.fold_in(key, 1), starts.shape, starts.dtype, -1.0, 1.0)
+    return starts + offsets * (config.condition_jitter * problem.condition_jitter_scale).astype(starts.dtype)
 
 
 def _fit_dynamics(config: GPSConfig, dynamics_prior: prior_lib.MixturePrior, samples: Samples, key):
@@ -607,7 +636,8 @@ def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditi
     noise = exploration_noise(key, (N, M, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
     eval_conditions, eval_controllers, eval_policy = _evaluation_rows(problem, state, test_conditions)
     repeat = lambda a: jnp.repeat(a, M, axis=0)  # condition n's M sampling rows
-    conditions = jnp.concatenate([repeat(problem.conditions), eval_conditions])
+    starts = _jittered_starts(problem, config, key) if _jittered(problem, config) else repeat(problem.conditions)
+    conditions = jnp.concatenate([starts, eval_conditions])
     controllers = jax.tree.map(lambda a, b: jnp.concatenate([repeat(a), b]), state.controllers, eval_controllers)
     use_policy = jnp.concatenate([jnp.zeros(N * M, bool), eval_policy])
     all_noise = jnp.concatenate([noise.reshape(N * M, 1, T, dU),
@@ -619,6 +649,13 @@ def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditi
 
 
 evaluate = jax.jit(_evaluate)
+
+rollout_rows = jax.jit(_rollout_rows)
+rollout_rows.__doc__ = """Noise-free (or noisy) rollouts of chosen rows, each its own condition:
+(problem, state, conditions [R, dC], controllers (leading axis R), use_policy [R], noise
+[R, 1, T, dU]) -> Samples [R, 1, ...]; row r acts with the global policy's mean where
+use_policy[r], else with its controller. For diagnostics beyond ``evaluate`` (a training
+condition's controller from a shifted start: scripts/sensitivity.py)."""
 
 gps_iteration_evaluating = jax.jit(_gps_iteration_evaluating)
 gps_iteration_evaluating.__doc__ = """``gps_iteration`` and ``evaluate`` of the state it starts from, in one program:

@@ -45,7 +45,9 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
     the measured compile of one GPS iteration on a 2-core CPU, for train.py's notice;
     plot_metrics: further metric names the learning-curve plot draws one panel each for;
     thesis_conditions(n) -> [n, dC]: the thesis code's own training conditions (its fixed
-    random streams), for ``condition_sampling="thesis"``; None where they are not known."""
+    random streams), for ``condition_sampling="thesis"``; None where they are not known;
+    condition_jitter_scale: [dC] the unit of ``GPSConfig.condition_jitter`` per condition
+    value (0: never jittered), or None where the task allows no jitter."""
 
     name: str
     description: str
@@ -71,6 +73,7 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
     # Metrics drawn in panels of their own after the headline's (learning_curve.png).
     plot_metrics: tuple = ()
     thesis_conditions: Optional[Callable[[int], np.ndarray]] = None
+    condition_jitter_scale: Optional[tuple] = None
 
     def training_conditions(self, seed: int, n: int, sampling: str = "random") -> np.ndarray:
         """[n, dC]. ``sampling`` "random": n independent draws (the thesis); "stratified":

@@ -371,6 +371,9 @@ TASK = CylinderTask(
     cost=cost,
     sample_conditions=sample_conditions,
     thesis_conditions=thesis_conditions,
+    # Jitter (GPSConfig.condition_jitter, in metres) moves the placement only: the joints'
+    # initial angles are a condition's identity for its local controller.
+    condition_jitter_scale=(0.0,) * USED_FINGERS + (1.0, 1.0),
     metrics=metrics,
     headline="final_angle_error_deg",
     defaults=dict(iterations=50, T=100, conditions=4, samples=30, algorithm="badmm",

@@ -159,3 +159,15 @@ def test_thesis_conditions_are_the_facts_sheets():
         [0.1004, -0.0016, 0.0, 0.1873, -0.0112, -0.1848]], atol=5e-5)
     with pytest.raises(ValueError, match="not defined for task 'finger'"):
         tasks.get("finger").training_conditions(0, 4, "thesis")
+
+
+def test_cylinder_jitter_moves_the_placement_only():
+    """The cylinder's condition_jitter_scale has one entry per condition value and is
+    non-zero exactly on the object-frame x, y placement (the last two values)."""
+    import tasks
+
+    task = tasks.get("cylinder")
+    conditions = task.sample_conditions(np.random.default_rng(0), 3)
+    scale = np.asarray(task.condition_jitter_scale)
+    assert scale.shape == conditions.shape[1:]
+    assert np.flatnonzero(scale).tolist() == [conditions.shape[1] - 2, conditions.shape[1] - 1]

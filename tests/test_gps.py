@@ -143,6 +143,32 @@ def test_one_rollout_for_samples_and_evaluation_matches_the_two_programs(badmm_r
     assert gps_iteration_evaluating._cache_size() == compiled
 
 
+def test_condition_jitter_moves_each_sampling_start_within_its_bound_and_keeps_the_noise():
+    """GPSConfig.condition_jitter: each of a condition's M samples starts from its own
+    uniform draw within +-jitter * scale of the condition (only where the scale is > 0);
+    the exploration noise is the one without jitter (zero gains: the same actions); the
+    one-rollout program samples the same starts."""
+    from gpsjax import gps
+
+    jitter = 0.05
+    config = _config("badmm", condition_jitter=jitter)
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, config.conditions))
+    plain = GPSProblem(env=point_mass(), conditions=conditions, cost_fn=point_mass_cost)
+    problem = plain.replace(condition_jitter_scale=jnp.array([1.0, 0.0]))
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(3)
+    samples = gps._sample(problem, config, state.controllers, key)
+    unjittered = gps._sample(plain, config, state.controllers, key)  # no scale: no jitter
+    offsets = np.asarray(samples.X[:, :, 0, :2] - conditions[:, None])
+    assert np.all(np.abs(offsets[..., 0]) <= jitter) and np.all(offsets[..., 1] == 0)
+    assert offsets[..., 0].std() > 0.4 * jitter  # uniform on +-a: std a / sqrt(3)
+    np.testing.assert_array_equal(np.asarray(unjittered.X[:, :, 0, :2]),
+                                  np.broadcast_to(conditions[:, None], unjittered.X[:, :, 0, :2].shape))
+    np.testing.assert_allclose(np.asarray(samples.U), np.asarray(unjittered.U), rtol=1e-6, atol=1e-7)
+    together, _ = gps._sample_and_evaluate(problem, state, key, conditions[:2])
+    np.testing.assert_allclose(np.asarray(together.X), np.asarray(samples.X), rtol=1e-5, atol=1e-6)
+
+
 def test_compiles_once_across_iterations_and_hyperparameters(badmm_run):
     _, new_compilations = badmm_run
     assert new_compilations == 1

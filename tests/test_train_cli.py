@@ -208,6 +208,34 @@ def test_evaluate_per_condition_rows_are_the_table_rollouts_and_average_to_the_t
     assert open(path).read() == before
 
 
+def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsys, tmp_path):
+    """scripts/sensitivity.py: at offset 0 each training condition's local and policy
+    rollouts are evaluate.py's; a shifted row starts from the shifted condition value and
+    ends elsewhere; a column the task does not have is refused in one line."""
+    from scripts import sensitivity
+
+    straight, _ = runs
+    evaluated = str(tmp_path / "evaluated.csv")
+    assert evaluate_script.main([straight, "--conditions", "1", "--per-condition", evaluated]) == 0
+    reference = {(r["rollouts"], int(r["condition"])): r for r in csv.DictReader(open(evaluated))}
+    shifted = str(tmp_path / "shifted.csv")
+    assert sensitivity.main([straight, "--column", "0", "--offsets=-0.3,0,0.3", "--csv", shifted]) == 0
+    rows = list(csv.DictReader(open(shifted)))
+    assert len(rows) == 2 * 4 * 3
+    for row in rows:
+        source = reference[("local" if row["actor"] == "local" else "policy_seen", int(row["condition"]))]
+        assert float(row["value"]) == pytest.approx(float(source["c0"]) + float(row["offset"]), abs=1e-6)
+        if float(row["offset"]) == 0:
+            assert float(row["final_distance"]) == pytest.approx(float(source["final_distance"]), rel=1e-4, abs=1e-6)
+        else:
+            assert float(row["final_distance"]) != pytest.approx(float(source["final_distance"]), rel=1e-3)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        sensitivity.main([straight, "--column", "99", "--offsets=0"])
+    assert exit_info.value.code == 2
+    assert "out of range" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("args, message", [
     (["--task", "juggling"], "unknown task"),
     (["--iterations", "0"], "positive"),
@@ -215,6 +243,8 @@ def test_evaluate_per_condition_rows_are_the_table_rollouts_and_average_to_the_t
     (["--conditions", "two"], "not an integer"),
     (["--kl-step", "nan"], "positive"),
     (["--set", "condition_sampling=thesis"], "not defined for task 'finger'"),
+    (["--set", "condition_jitter=0.01"], "condition_jitter is not defined for task 'finger'"),
+    (["--set", "condition_jitter=-1"], "condition_jitter must be"),
 ])
 def test_bad_arguments_get_one_line_and_exit_2(args, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_info:
