@@ -88,6 +88,10 @@ carried over; docs/results.md has runs with them and with the thesis' values bes
     in the first rollouts is not divided by the 1e-3 std floor (with the per-entry
     scale such taxels reached |z| = 85,355 on unseen placements).
 ``--set init_var=1e-4 --set nu_min=1e-6 --set obs_scale=dim`` restores the thesis values.
+``--set condition_jitter=0.004`` (not the default; the thesis has none) starts each sample
+within +-4 mm of its condition's placement (``condition_jitter_scale``: placement only),
+because the local controllers hold over such shifts and the policy fitted to four exact
+placements does not (docs/results.md, ``scripts/sensitivity.py``).
 
 Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) is the
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
