@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import sys
 
@@ -70,3 +71,11 @@ def set_deterministic_gpu_ops(enabled: bool, environ=None) -> str:
             if flag.split("=", 1)[0] != DETERMINISTIC_FLAG]
     environ["XLA_FLAGS"] = " ".join(kept + [f"{DETERMINISTIC_FLAG}={'true' if enabled else 'false'}"])
     return environ["XLA_FLAGS"]
+
+
+def write_new_csv(path: str, rows: list[dict]) -> None:
+    """Writes rows to a file that must not exist yet (never overwrites a result)."""
+    with open(path, "x", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)

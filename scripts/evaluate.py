@@ -20,13 +20,13 @@ which training condition a run has not learned.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int, positive_int  # noqa: E402
+from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int, positive_int,  # noqa: E402
+                         write_new_csv)
 
 
 def main(argv=None) -> int:
@@ -113,14 +113,6 @@ def per_condition_rows(task, conditions, samples, costs) -> list[dict]:
         row.update({name: float(v[i]) for name, v in metrics.items()})
         rows.append(row)
     return rows
-
-
-def write_new_csv(path: str, rows: list[dict]) -> None:
-    """Writes rows to a file that must not exist yet (never overwrites a result)."""
-    with open(path, "x", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 if __name__ == "__main__":

@@ -18,13 +18,12 @@ no smooth solution to interpolate between them.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int  # noqa: E402
+from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int, write_new_csv  # noqa: E402
 
 
 def float_list(text: str) -> list[float]:
@@ -114,10 +113,7 @@ def main(argv=None) -> int:
             rows.append({"condition": i, "actor": "policy" if r >= N * J else "local", "column": args.column,
                          "offset": offsets[j], "value": float(conditions[r, args.column]), "diverged": int(not valid[r]),
                          **{name: float(v[r]) for name, v in metrics.items()}})
-        with open(args.csv, "x", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+        write_new_csv(args.csv, rows)
         print(f"rows: {args.csv}")
     return 0
 
