@@ -79,3 +79,17 @@ def write_new_csv(path: str, rows: list[dict]) -> None:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+
+
+def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_cache):
+    """A saved run (its latest checkpoint, or best/ with ``best``) with the compile cache
+    on, or the parser's one-line error for a bad run directory or checkpoint."""
+    import tasks
+    from gpsjax import experiment
+    from gpsjax.checkpoint import CheckpointError
+
+    experiment.enable_compile_cache(compile_cache)
+    try:
+        return experiment.load_run(run_dir, tasks.get, best=best)
+    except (experiment.RunError, CheckpointError) as error:
+        parser.fail(str(error))

@@ -25,8 +25,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int, positive_int,  # noqa: E402
-                         write_new_csv)
+from scripts.cli import (OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
+                         non_negative_int, positive_int, write_new_csv)
 
 
 def main(argv=None) -> int:
@@ -53,16 +53,10 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    import tasks
     from gpsjax import experiment
-    from gpsjax.checkpoint import CheckpointError
     from gpsjax.gps import evaluate
 
-    experiment.enable_compile_cache(args.compile_cache)
-    try:
-        run = experiment.load_run(args.run_dir, tasks.get, best=args.best)
-    except (experiment.RunError, CheckpointError) as error:
-        parser.fail(str(error))
+    run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
     # A stream no training or per-iteration test draw uses: fresh conditions.
     conditions = run.task.fresh_conditions(args.seed, args.conditions)
     result = evaluate(run.problem, run.state, jnp.asarray(conditions))

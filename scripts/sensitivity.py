@@ -23,7 +23,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int, write_new_csv  # noqa: E402
+from scripts.cli import (OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
+                         non_negative_int, write_new_csv)
 
 
 def float_list(text: str) -> list[float]:
@@ -67,16 +68,9 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    import tasks
-    from gpsjax import experiment
-    from gpsjax.checkpoint import CheckpointError
     from gpsjax.gps import rollout_rows
 
-    experiment.enable_compile_cache(args.compile_cache)
-    try:
-        run = experiment.load_run(args.run_dir, tasks.get, best=args.best)
-    except (experiment.RunError, CheckpointError) as error:
-        parser.fail(str(error))
+    run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
     training = np.asarray(run.problem.conditions)
     N, dC = training.shape
     if args.column >= dC:
