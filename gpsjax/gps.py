@@ -253,8 +253,7 @@ def _jittered_starts(problem: GPSProblem, config: GPSConfig, key) -> jax.Array:
     """[N M, dC]: condition n's M sampling starts (rows n M ... n M + M - 1), each the
     condition moved by a uniform draw in +-condition_jitter * scale. Drawn from a key folded
     off the sampling key, so the exploration noise is the same as without jitter."""
-    N, M = config.conditions, config.samples
-    starts = jnp.repeat(problem.conditions, M, axis=0)
+    starts = jnp.repeat(problem.conditions, config.samples, axis=0)
     offsets = jax.random.uniform(jax.random.fold_in(key, 1), starts.shape, starts.dtype, -1.0, 1.0)
     return starts + offsets * (config.condition_jitter * problem.condition_jitter_scale).astype(starts.dtype)
 
