@@ -91,7 +91,11 @@ carried over; docs/results.md has runs with them and with the thesis' values bes
 ``--set condition_jitter=0.004`` (not the default; the thesis has none) starts each sample
 within +-4 mm of its condition's placement (``condition_jitter_scale``: placement only),
 because the local controllers hold over such shifts and the policy fitted to four exact
-placements does not (docs/results.md, ``scripts/sensitivity.py``).
+placements does not (docs/results.md, ``scripts/sensitivity.py``). On the thesis
+placements (2-core CPU, 2026-12-21, 50 iterations) it more than halved seed 0's unseen
+error (median over iterations 21-50 122 -> 51 deg, last 44) and did not help seeds 1 and
+2 (seed 1's local controllers lost two conditions; seed 2 stopped at 34 of 50); the
+target is not met with it.
 
 Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) is the
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
