@@ -237,25 +237,29 @@ def _sample(problem: GPSProblem, config: GPSConfig, controllers: LinearGaussianC
     noise = exploration_noise(key, shape, config.smooth_noise, config.noise_smoothing_sigma)
     if not _jittered(problem, config):
         return rollout_controllers(problem.env, problem.conditions, controllers, noise)
-    N, M, T, dU = shape
-    repeat = lambda a: jnp.repeat(a, M, axis=0)  # condition n's M sampling rows
-    starts = _jittered_starts(problem, config, key)
-    rows = rollout(problem.env, starts, linear_gaussian_action, noise.reshape(N * M, 1, T, dU),
-                   jax.tree.map(repeat, controllers))
-    return jax.tree.map(lambda a: a.reshape((N, M) + a.shape[2:]), rows)
+    starts, row_controllers, row_noise = _sampling_rows(problem, config, controllers, noise, key)
+    rows = rollout(problem.env, starts, linear_gaussian_action, row_noise, row_controllers)
+    return jax.tree.map(lambda a: a.reshape(shape[:2] + a.shape[2:]), rows)
 
 
 def _jittered(problem: GPSProblem, config: GPSConfig) -> bool:
     return problem.condition_jitter_scale is not None and config.condition_jitter > 0
 
 
-def _jittered_starts(problem: GPSProblem, config: GPSConfig, key) -> jax.Array:
-    """[N M, dC]: condition n's M sampling starts (rows n M ... n M + M - 1), each the
-    condition moved by a uniform draw in +-condition_jitter * scale. Drawn from a key folded
-    off the sampling key, so the exploration noise is the same as without jitter."""
-    starts = jnp.repeat(problem.conditions, config.samples, axis=0)
-    offsets = jax.random.uniform(jax.random.fold_in(key, 1), starts.shape, starts.dtype, -1.0, 1.0)
-    return starts + offsets * (config.condition_jitter * problem.condition_jitter_scale).astype(starts.dtype)
+def _sampling_rows(problem: GPSProblem, config: GPSConfig, controllers: LinearGaussianController,
+                   noise: jax.Array, key):
+    """The N M sampling rollouts as rows of one batch (row n M + m: sample m of condition
+    n): starts [N M, dC], controllers (leading axis N M), noise [N M, 1, T, dU]. With
+    jitter each start is its condition moved by a uniform draw in +-condition_jitter *
+    scale, from a key folded off the sampling key, so the exploration noise is the same as
+    without jitter. noise: [N, M, T, dU]."""
+    N, M, T, dU = noise.shape
+    repeat = lambda a: jnp.repeat(a, M, axis=0)
+    starts = repeat(problem.conditions)
+    if _jittered(problem, config):
+        offsets = jax.random.uniform(jax.random.fold_in(key, 1), starts.shape, starts.dtype, -1.0, 1.0)
+        starts = starts + offsets * (config.condition_jitter * problem.condition_jitter_scale).astype(starts.dtype)
+    return starts, jax.tree.map(repeat, controllers), noise.reshape(N * M, 1, T, dU)
 
 
 def _fit_dynamics(config: GPSConfig, dynamics_prior: prior_lib.MixturePrior, samples: Samples, key):
@@ -634,13 +638,11 @@ def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditi
     N, M, T, dU = config.conditions, config.samples, config.T, problem.env.dU
     noise = exploration_noise(key, (N, M, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
     eval_conditions, eval_controllers, eval_policy = _evaluation_rows(problem, state, test_conditions)
-    repeat = lambda a: jnp.repeat(a, M, axis=0)  # condition n's M sampling rows
-    starts = _jittered_starts(problem, config, key) if _jittered(problem, config) else repeat(problem.conditions)
+    starts, sample_controllers, sample_noise = _sampling_rows(problem, config, state.controllers, noise, key)
     conditions = jnp.concatenate([starts, eval_conditions])
-    controllers = jax.tree.map(lambda a, b: jnp.concatenate([repeat(a), b]), state.controllers, eval_controllers)
+    controllers = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sample_controllers, eval_controllers)
     use_policy = jnp.concatenate([jnp.zeros(N * M, bool), eval_policy])
-    all_noise = jnp.concatenate([noise.reshape(N * M, 1, T, dU),
-                                 jnp.zeros((eval_conditions.shape[0], 1, T, dU), noise.dtype)])
+    all_noise = jnp.concatenate([sample_noise, jnp.zeros((eval_conditions.shape[0], 1, T, dU), noise.dtype)])
     every = _rollout_rows(problem, state, conditions, controllers, use_policy, all_noise)
     samples = jax.tree.map(lambda a: a[:N * M].reshape((N, M) + a.shape[2:]), every)
     evaluation = _evaluation_result(problem, jax.tree.map(lambda a: a[N * M:], every), N)
