@@ -44,6 +44,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def run_directory(text: str) -> str:
+    """argparse type of a RUN_DIR argument: an existing directory (what is in it is checked
+    where it is read, e.g. by ``load_run_or_fail``)."""
+    if not os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"{text} is not a run directory")
+    return text
+
+
 def add_compile_cache_argument(parser: argparse.ArgumentParser) -> None:
     """--compile-cache, the same for every script that compiles a GPS program: the first
     compile of a finger program takes a minute or more on a CPU, a cached one seconds.

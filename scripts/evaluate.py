@@ -26,12 +26,12 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
-                         non_negative_int, positive_int, write_new_csv)
+                         non_negative_int, positive_int, run_directory, write_new_csv)
 
 
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir")
+    parser.add_argument("run_dir", type=run_directory)
     parser.add_argument("--conditions", type=positive_int, default=100,
                         help="fresh unseen conditions for the 'global policy, unseen' row (the other two rows "
                              "use the run's training conditions)")
@@ -45,8 +45,6 @@ def main(argv=None) -> int:
                              "to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
-    if not os.path.isdir(args.run_dir):
-        parser.fail(f"{args.run_dir} is not a run directory")
     if args.per_condition and os.path.exists(args.per_condition):
         parser.fail(f"{args.per_condition} exists; choose another --per-condition file")
 

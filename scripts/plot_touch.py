@@ -17,7 +17,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int  # noqa: E402
+from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int, run_directory  # noqa: E402
 
 TIPS = ("thumb", "index")  # the first two tips of sim.TIP_GEOMS, the ones the policy reads
 CONTACT = 1e-3  # N summed over a tip's taxels: "in contact" for the printed summary
@@ -90,7 +90,7 @@ def touch_figure(trace, dt: float, title: str):
 
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir")
+    parser.add_argument("run_dir", type=run_directory)
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the fresh unseen condition")
     parser.add_argument("--best", action="store_true",
                         help="the best validation iteration's policy (best/) instead of the last")
@@ -98,8 +98,6 @@ def main(argv=None) -> int:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
-    if not os.path.isdir(args.run_dir):
-        parser.fail(f"{args.run_dir} is not a run directory")
     output = args.output or os.path.join(args.run_dir, "touch.png")
     if not output.lower().endswith(".png"):
         parser.fail(f"--output {output!r} must end in .png")

@@ -27,7 +27,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
-                         positive_float, positive_int)
+                         positive_float, positive_int, run_directory)
 
 GL_CANDIDATES = ("egl", "osmesa")
 GL_HINT = ("install an offscreen OpenGL library: EGL (apt-get install libegl1, with a GPU driver or Mesa) "
@@ -427,7 +427,7 @@ def _environment_fail(parser: OneLineParser, message: str):
 
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir")
+    parser.add_argument("run_dir", type=run_directory)
     parser.add_argument("--conditions", type=positive_int, default=4, help="fresh unseen conditions (clips)")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the fresh conditions")
     parser.add_argument("--output", help="video path, .mp4 or .gif (default RUN_DIR/policy.mp4, or .gif "
@@ -447,8 +447,6 @@ def main(argv=None) -> int:
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
 
-    if not os.path.isdir(args.run_dir):
-        parser.fail(f"{args.run_dir} is not a run directory")
     if args.width > 4096 or args.height > 4096:
         parser.fail(f"--width and --height must be at most 4096, got {args.width}x{args.height}")
     if args.final_frame is not None:

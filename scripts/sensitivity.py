@@ -24,7 +24,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
-                         non_negative_int, write_new_csv)
+                         non_negative_int, run_directory, write_new_csv)
 
 
 def float_list(text: str) -> list[float]:
@@ -50,7 +50,7 @@ def shifted_conditions(training, column: int, offsets):
 
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir")
+    parser.add_argument("run_dir", type=run_directory)
     parser.add_argument("--column", type=non_negative_int, required=True,
                         help="index of the condition value to shift (evaluate.py's cN columns)")
     parser.add_argument("--offsets", type=float_list, required=True,
@@ -59,8 +59,6 @@ def main(argv=None) -> int:
     parser.add_argument("--csv", metavar="FILE", help="also write every rollout's metrics to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
-    if not os.path.isdir(args.run_dir):
-        parser.fail(f"{args.run_dir} is not a run directory")
     if args.csv and os.path.exists(args.csv):
         parser.fail(f"{args.csv} exists; choose another --csv file")
 
