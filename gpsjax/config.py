@@ -76,6 +76,13 @@ class GPSConfig:
     # from one point. Evaluation rollouts are never jittered. The thesis has none: 0.
     # Static so that at 0 the sampling keeps one start per condition (a change recompiles).
     condition_jitter: float = static(0.0)
+    # Std of Gaussian noise added to the S-step's minibatch observations, in the units of
+    # ``GPSProblem.policy_input_noise_scale`` (the task's; e.g. metres of the cylinder's
+    # placement, 0 on the taxels): the policy is fitted to what the controllers did from a
+    # neighbourhood of the observed input, not from one value of it, so it cannot lean on
+    # an input's exact value between the training conditions (``policy.train``). The
+    # thesis has none: 0. Static so that at 0 the Adam loop draws no noise.
+    policy_input_noise: float = static(0.0)
 
     # --- traced: values that may change without recompiling ----------------------
     kl_step: float = 0.2  # epsilon per time step: target KL = kl_step * step_mult * T
@@ -177,7 +184,8 @@ TRACED_RANGES = {
     "nu_min": (0, True), "nu_max": (0, True), "entropy_bonus": (0, False),
 }
 # Static numeric fields with a range: (lower, strictly above?, inclusive upper).
-STATIC_RANGES = {"policy_averaging": (0, False, 1), "condition_jitter": (0, False)}
+STATIC_RANGES = {"policy_averaging": (0, False, 1), "condition_jitter": (0, False),
+                 "policy_input_noise": (0, False)}
 
 
 def _is_concrete_number(value) -> bool:

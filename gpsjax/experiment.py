@@ -154,11 +154,17 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
             raise RunError(f"condition_jitter is not defined for task {task.name!r} "
                            f"(it gives no condition_jitter_scale)")
         jitter_scale = jnp.asarray(task.condition_jitter_scale, conditions.dtype)
+    noise_scale = None  # likewise for the S-step's input noise
+    if config.policy_input_noise > 0:
+        if task.policy_input_noise_scale is None:
+            raise RunError(f"policy_input_noise is not defined for task {task.name!r} "
+                           f"(it gives no policy_input_noise_scale)")
+        noise_scale = jnp.asarray(task.policy_input_noise_scale, jnp.float32)
     env = environment(task)
     tests = task.test_conditions(seed, test_conditions)
     validation = task.validation_conditions(seed, validation_conditions)
     problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost,
-                         condition_jitter_scale=jitter_scale)
+                         condition_jitter_scale=jitter_scale, policy_input_noise_scale=noise_scale)
     controllers = None  # init_gps_state's default is the zero start
     built = resolve_start(task, start)
     if built == "task":

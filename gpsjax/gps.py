@@ -38,13 +38,16 @@ class GPSProblem:
     env: the system; cost_fn: l(x [dX], u [dU]) -> [] (static);
     conditions: [N, dC] training condition parameters for ``env.reset``;
     condition_jitter_scale: [dC] or None, the unit of ``GPSConfig.condition_jitter`` per
-    condition value (0 where a value is never jittered; None: no value is).
+    condition value (0 where a value is never jittered; None: no value is);
+    policy_input_noise_scale: [dO] or None, the unit of ``GPSConfig.policy_input_noise`` per
+    observation entry (0 where an entry is never noised; None: no entry is).
     """
 
     env: Environment
     conditions: jax.Array
     cost_fn: CostFn = struct.field(pytree_node=False)
     condition_jitter_scale: Optional[jax.Array] = None
+    policy_input_noise_scale: Optional[jax.Array] = None
 
 
 @struct.dataclass
@@ -107,6 +110,11 @@ def check_problem(problem: GPSProblem) -> None:
                               or not bool(jnp.all(jnp.isfinite(scale) & (jnp.asarray(scale) >= 0)))):
         raise ValueError(f"condition_jitter_scale must be finite, non-negative and of shape "
                          f"{tuple(conditions.shape[1:])}, got {tuple(jnp.shape(scale))}")
+    scale = problem.policy_input_noise_scale
+    if scale is not None and (tuple(jnp.shape(scale)) != (env.dO,)
+                              or not bool(jnp.all(jnp.isfinite(scale) & (jnp.asarray(scale) >= 0)))):
+        raise ValueError(f"policy_input_noise_scale must be finite, non-negative and of shape "
+                         f"({env.dO},), got {tuple(jnp.shape(scale))}")
 
     x, o, _, stepped, cost = trace_step(env.params, env.reset, env.step, env.state, env.observe, env.clip_action,
                                         env.dU, conditions[0], failure="the environment or cost failed on a condition",
@@ -376,10 +384,13 @@ def _s_step(problem: GPSProblem, config: GPSConfig, policy_state, controllers: L
     precision = jnp.broadcast_to(precision[:, None], (N, M, T, dU, dU))
     weights = jnp.broadcast_to(samples.valid[:, :, None], (N, M, T)).astype(jnp.float32)
     S = N * M * T
+    input_noise = None  # static: at 0 the Adam loop is built without the draws
+    if problem.policy_input_noise_scale is not None and config.policy_input_noise > 0:
+        input_noise = config.policy_input_noise * problem.policy_input_noise_scale
     policy_state, train_metrics = policy_lib.train(
         network, policy_state, samples.O.reshape(S, -1), targets.reshape(S, dU),
         precision.reshape(S, dU, dU), weights.reshape(S), key, config.policy_steps, config.policy_batch,
-        config.policy_weight_decay, config.policy_averaging)
+        config.policy_weight_decay, config.policy_averaging, input_noise)
     cov = policy_lib.policy_covariance(controllers.inv_cov, nu, diagonal=config.diagonal_policy_cov)
     return SStep(policy=policy_lib.set_covariance(policy_state, cov), metrics=train_metrics)
 

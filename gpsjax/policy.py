@@ -203,6 +203,7 @@ def train(
     batch_size: int,
     weight_decay: float | jax.Array = 0.0,
     average_fraction: float | jax.Array = 0.0,
+    input_noise: jax.Array | None = None,
 ) -> tuple[PolicyState, dict[str, jax.Array]]:
     """Fits mu^pi by precision-weighted regression (thesis section 3.5.1).
 
@@ -229,6 +230,11 @@ def train(
         does not decide the policy; Adam goes on from the last step's moments. 0 (the
         thesis) keeps the last step's parameters; a concrete (Python) 0 builds the loop
         without the running mean.
+      input_noise: [dO] or None: the std of Gaussian noise added to each minibatch's
+        observations (raw units, before the z-score; a fresh draw every step), so that the
+        fit is the regression E[u* | o + noise]: an input whose noise is large against its
+        spread is trusted less (a linear fit's slope on it shrinks by var / (var + std^2)).
+        None (the thesis) adds none; the loss metrics are always of the noise-free data.
 
     Returns:
       The new state (Sigma^pi untouched: see ``policy_covariance``) and metrics:
@@ -274,9 +280,12 @@ def train(
     order = jnp.argsort(~valid, stable=True)
     tx = network.optimizer
 
-    def batch_loss(params, idx):
+    def batch_loss(params, idx, noise_key):
+        batch_obs = obs[idx]
+        if input_noise is not None:
+            batch_obs = batch_obs + input_noise * jax.random.normal(noise_key, batch_obs.shape, batch_obs.dtype)
         losses = _sample_losses(
-            network, params, state, obs[idx], target_actions[idx], precision[idx]
+            network, params, state, batch_obs, target_actions[idx], precision[idx]
         )
         return jnp.mean(w[idx] * losses)
 
@@ -288,8 +297,13 @@ def train(
     def step(carry, inputs):
         params, opt_state, skipped, average, averaged = carry
         step_key, index = inputs
+        # Without input noise the minibatch draw uses the step key itself, as before noise
+        # existed, so that a run without it is unchanged.
+        noise_key = None
+        if input_noise is not None:
+            step_key, noise_key = jax.random.split(step_key)
         pos = jax.random.randint(step_key, (batch_size,), 0, jnp.maximum(num_valid, 1))
-        loss, grads = jax.value_and_grad(batch_loss)(params, order[pos])
+        loss, grads = jax.value_and_grad(batch_loss)(params, order[pos], noise_key)
         finite = jnp.isfinite(loss) & jnp.all(
             jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
         )

@@ -47,7 +47,9 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
     thesis_conditions(n) -> [n, dC]: the thesis code's own training conditions (its fixed
     random streams), for ``condition_sampling="thesis"``; None where they are not known;
     condition_jitter_scale: [dC] the unit of ``GPSConfig.condition_jitter`` per condition
-    value (0: never jittered), or None where the task allows no jitter."""
+    value (0: never jittered), or None where the task allows no jitter;
+    policy_input_noise_scale: [dO] the unit of ``GPSConfig.policy_input_noise`` per
+    observation entry (0: never noised), or None where the task allows no input noise."""
 
     name: str
     description: str
@@ -74,6 +76,7 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
     plot_metrics: tuple = ()
     thesis_conditions: Optional[Callable[[int], np.ndarray]] = None
     condition_jitter_scale: Optional[tuple] = None
+    policy_input_noise_scale: Optional[tuple] = None
 
     def training_conditions(self, seed: int, n: int, sampling: str = "random") -> np.ndarray:
         """[n, dC]. ``sampling`` "random": n independent draws (the thesis); "stratified":

@@ -383,6 +383,10 @@ TASK = CylinderTask(
     # Jitter (GPSConfig.condition_jitter, in metres) moves the placement only: the joints'
     # initial angles are a condition's identity for its local controller.
     condition_jitter_scale=(0.0,) * USED_FINGERS + (1.0, 1.0),
+    # Input noise (GPSConfig.policy_input_noise, in metres) on the cylinder's position only:
+    # the local controllers hold over a few mm of placement (sensitivity.py), so their
+    # actions are the right labels there; noise on joints or taxels has no such evidence.
+    policy_input_noise_scale=(0.0,) * OBS_POSITION.start + (1.0, 1.0),
     metrics=metrics,
     headline="final_angle_error_deg",
     defaults=dict(iterations=50, T=100, conditions=4, samples=30, algorithm="badmm",

@@ -61,6 +61,8 @@ def test_own_system_example_cost_falls(capsys):
     ("vector cost", "must return a scalar"),
     ("int conditions", "float array"),
     ("broken step", "failed on a condition"),
+    ("short noise scale", "policy_input_noise_scale must be finite, non-negative and of shape (6,), got (5,)"),
+    ("negative jitter scale", "condition_jitter_scale must be finite, non-negative and of shape (2,)"),
 ])
 def test_mismatched_problems_are_one_line_errors(change, message):
     """init_gps_state checks the pieces before anything compiles (shapes only)."""
@@ -72,16 +74,22 @@ def test_mismatched_problems_are_one_line_errors(change, message):
     from tasks import pointmass
 
     env, cost, conditions = pointmass.make_env(), pointmass.cost, jnp.zeros((2, 2))
+    scales = {}
     if isinstance(change, dict):
         env = env.replace(**change)
     elif change == "vector cost":
         cost = lambda x, u: x
     elif change == "int conditions":
         conditions = jnp.zeros((2, 2), jnp.int32)
+    elif change == "short noise scale":
+        scales = dict(policy_input_noise_scale=jnp.ones(env.dO - 1))
+    elif change == "negative jitter scale":
+        scales = dict(condition_jitter_scale=jnp.array([1.0, -1.0]))
     else:
         env = env.replace(step=lambda params, x, u: params["A"] @ x + params["B"] @ jnp.ones(3))
     config = GPSConfig(T=3, conditions=2, samples=2, policy_hidden=(4,), policy_steps=1, policy_batch=2,
                        dynamics_buffer=2, policy_buffer=2, dynamics_clusters=1, policy_clusters=1)
     with pytest.raises(ValueError) as error:
-        init_gps_state(GPSProblem(env=env, conditions=conditions, cost_fn=cost), config, jax.random.PRNGKey(0))
+        init_gps_state(GPSProblem(env=env, conditions=conditions, cost_fn=cost, **scales), config,
+                       jax.random.PRNGKey(0))
     assert message in str(error.value) and "\n" not in str(error.value)

@@ -391,3 +391,42 @@ def test_iterate_averaging_is_the_mean_of_the_last_steps_parameters():
         return max(e.params["num_carry"] for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan")
 
     assert loop_carry(0.5) - loop_carry(0) >= len(jax.tree.leaves(state0.params))
+
+
+def test_input_noise_fits_the_errors_in_variables_regression_in_closed_form():
+    """With Gaussian noise of std s (diagonal D = diag(s^2)) added to the inputs of every
+    minibatch, the least-squares affine fit converges to the regression on the noisy input:
+    B = C_uo (C_oo + D)^-1, c = mean_u - B mean_o (C: the data's covariances, float64
+    here). Noise on input 0 alone shrinks what the fit takes from it and shifts the weight
+    onto the correlated input 1; input 2, uncorrelated, keeps its slope."""
+    rng = np.random.default_rng(6)
+    S, dO, dU = 512, 3, 2
+    z = rng.standard_normal((S, dO))
+    obs = np.stack([z[:, 0], 0.6 * z[:, 0] + 0.8 * z[:, 1], 2.0 * z[:, 2]], axis=1) + [1.0, -0.5, 0.2]
+    obs = obs.astype(np.float32)
+    A = np.array([[2.0, 0.5, -1.0], [-1.0, 1.5, 0.3]])
+    u = (obs @ A.T + [0.3, -0.2]).astype(np.float32)
+    prec = np.broadcast_to(np.eye(dU, dtype=np.float32), (S, dU, dU))
+    std = np.array([0.8, 0.0, 0.0], np.float32)
+
+    o64, u64 = obs.astype(np.float64), u.astype(np.float64)
+    C_oo = np.cov(o64.T, bias=True)
+    C_uo = (u64 - u64.mean(0)).T @ (o64 - o64.mean(0)) / S
+    B = C_uo @ np.linalg.inv(C_oo + np.diag(std.astype(np.float64) ** 2))
+    expected = o64 @ B.T + (u64.mean(0) - B @ o64.mean(0))
+
+    net = P.PolicyNetwork(action_dim=dU, hidden=())
+    state = net.init(jax.random.key(0), dO, learning_rate=1e-2)
+    # Large batches late: the fit then averages the noise over many draws per step.
+    for i, (lr, steps, batch) in enumerate([(1e-2, 1000, 256), (1e-3, 1000, 512), (1e-4, 1000, 512)]):
+        state = P.set_learning_rate(state, lr)
+        state, metrics = train(net, state, obs, u, prec, np.ones(S, np.float32), jax.random.key(i), steps,
+                               batch, 0.0, 0.0, jnp.asarray(std))
+    pred = np.asarray(net.mean(state, obs))
+    clean = obs @ A.T + [0.3, -0.2]
+    # The noise-free fit would be exact (u is affine in o): the shrink is several times the
+    # tolerance, and the fit lands on the closed form.
+    assert np.abs(expected - clean).mean() > 0.3
+    np.testing.assert_allclose(pred, expected, atol=0.05)
+    # Loss metrics stay those of the noise-free data: the noisy fit is not exact on them.
+    assert float(metrics["final_loss"]) > 0.05

@@ -245,6 +245,8 @@ def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsy
     (["--set", "condition_sampling=thesis"], "not defined for task 'finger'"),
     (["--set", "condition_jitter=0.01"], "condition_jitter is not defined for task 'finger'"),
     (["--set", "condition_jitter=-1"], "condition_jitter must be"),
+    (["--set", "policy_input_noise=0.002"], "policy_input_noise is not defined for task 'finger'"),
+    (["--set", "policy_input_noise=-1"], "policy_input_noise must be"),
 ])
 def test_bad_arguments_get_one_line_and_exit_2(args, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_info:
