@@ -95,8 +95,11 @@ placements does not (docs/results.md, ``scripts/sensitivity.py``). On the thesis
 placements (2-core CPU, 2026-12-21, 50 iterations) it more than halved seed 0's unseen
 error (median over iterations 21-50 122 -> 51 deg, last 44) and did not help seeds 1 and
 2 (seed 1's local controllers lost two conditions; seed 2 ended worse). +-2 mm
-(``0.002``) did better on all three seeds (unseen medians 36.6, 58.6 and 26.3 deg, seed 2
-stopped at 42 of 50; every local controller solved); the target is not met with either.
+(``0.002``) did better on all three seeds (unseen medians over iterations 21-50 36.6, 58.6
+and 28.2 deg; every local controller solved); the target is not met with either.
+``--set policy_input_noise=0.003`` (not the default; the thesis has none) adds Gaussian
+noise of 3 mm std to the cylinder position the S-step fits from (``policy.train``), for
+the same reason; not measured yet.
 
 Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) is the
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
