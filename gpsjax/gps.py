@@ -134,6 +134,12 @@ def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
     if problem.conditions.shape[0] != config.conditions:
         raise ValueError(f"config.conditions={config.conditions} but the problem has "
                          f"{problem.conditions.shape[0]} training conditions")
+    # Without its scale either option would be ignored silently.
+    for option, scale in (("condition_jitter", "condition_jitter_scale"),
+                          ("policy_input_noise", "policy_input_noise_scale")):
+        if getattr(config, option) > 0 and getattr(problem, scale) is None:
+            raise ValueError(f"config.{option}={getattr(config, option)} needs problem.{scale} "
+                             f"(which entries it moves, and in what unit)")
     # One compiled program: built op by op, the state cost about a hundred small
     # compilations, several seconds of start-up on a GPU.
     return place_state(_init_gps_state(problem, config, key, controllers))

@@ -233,7 +233,8 @@ def train(
       input_noise: [dO] or None: the std of Gaussian noise added to each minibatch's
         observations (raw units, before the z-score; a fresh draw every step), so that the
         fit is the regression E[u* | o + noise]: an input whose noise is large against its
-        spread is trusted less (a linear fit's slope on it shrinks by var / (var + std^2)).
+        spread is trusted less (a linear fit's slope on an input uncorrelated with the
+        others shrinks by var / (var + std^2)).
         None (the thesis) adds none; the loss metrics are always of the noise-free data.
 
     Returns:

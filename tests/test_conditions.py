@@ -171,3 +171,31 @@ def test_cylinder_jitter_moves_the_placement_only():
     scale = np.asarray(task.condition_jitter_scale)
     assert scale.shape == conditions.shape[1:]
     assert np.flatnonzero(scale).tolist() == [conditions.shape[1] - 2, conditions.shape[1] - 1]
+
+
+def test_cylinder_input_noise_blurs_the_position_input_only():
+    """The cylinder's policy_input_noise_scale has one entry per observation and is 1 (a
+    metre) exactly on the two entries the observation takes from the cylinder's placement:
+    MuJoCo C's observation of a state moves there, and only there, with the placement."""
+    import mujoco
+
+    import tasks
+    from tasks import cylinder
+
+    task = tasks.get("cylinder")
+    scale = np.asarray(task.policy_input_noise_scale)
+    mj_model = mujoco.MjModel.from_xml_path(str(cylinder.sim.scene_path("cylinder")))
+    observe = cylinder.observe_fn(mj_model)
+    data = mujoco.MjData(mj_model)
+    mujoco.mj_forward(mj_model, data)
+
+    def observation(mocap_pos):
+        data.mocap_pos[0] = mocap_pos
+        state = cylinder.sim.SimState(data=data, taxels=np.zeros(2 * cylinder.tactile.TAXELS_PER_TIP))
+        return np.asarray(observe(None, state))
+
+    base = data.mocap_pos[0].copy()
+    moved = observation(base + [0.003, -0.002, 0.0]) - observation(base)
+    assert scale.shape == moved.shape
+    assert np.flatnonzero(scale).tolist() == np.flatnonzero(np.abs(moved) > 1e-6).tolist()
+    np.testing.assert_array_equal(scale[scale > 0], 1.0)

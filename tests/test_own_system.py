@@ -93,3 +93,22 @@ def test_mismatched_problems_are_one_line_errors(change, message):
         init_gps_state(GPSProblem(env=env, conditions=conditions, cost_fn=cost, **scales), config,
                        jax.random.PRNGKey(0))
     assert message in str(error.value) and "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize("option, scale", [("condition_jitter", "condition_jitter_scale"),
+                                           ("policy_input_noise", "policy_input_noise_scale")])
+def test_an_option_without_its_scale_is_refused_not_ignored(option, scale):
+    import jax
+    import jax.numpy as jnp
+
+    from gpsjax.config import GPSConfig
+    from gpsjax.gps import GPSProblem, init_gps_state
+    from tasks import pointmass
+
+    config = GPSConfig(T=3, conditions=2, samples=2, policy_hidden=(4,), policy_steps=1, policy_batch=2,
+                       dynamics_buffer=2, policy_buffer=2, dynamics_clusters=1, policy_clusters=1, **{option: 0.01})
+    problem = GPSProblem(env=pointmass.make_env(), conditions=jnp.zeros((2, 2)), cost_fn=pointmass.cost)
+    with pytest.raises(ValueError, match=f"^config.{option}=0.01 needs problem.{scale} "):
+        init_gps_state(problem, config, jax.random.PRNGKey(0))
+    size = problem.conditions.shape[1] if option == "condition_jitter" else problem.env.dO
+    init_gps_state(problem.replace(**{scale: jnp.ones(size)}), config, jax.random.PRNGKey(0))  # accepted
