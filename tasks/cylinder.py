@@ -111,9 +111,10 @@ defaults): local 4.79, seen 26.6, unseen 173 deg at the last iteration, mean of 
 thesis' own settings (above; 2-core CPU, 2026-12-20, seeds 0, 1, 2): local 55.1 / 6.71 /
 13.6, seen 54.5 / 10.8 / 17.6, unseen 112 / 123 / 151 deg, best/ 86.6 / 32.9 / 48.4: the
 better policy on unseen placements on seeds 1 and 2, the worse on seed 0. The thesis'
-setting in full (its values and its placements; 2-core CPU, 2026-12-21, seed 0): local
-2.22, seen 38.8, unseen 70.6 deg after 50 (unseen median over iterations 21-50 76.1,
-against 36.6 with +-2 mm jitter on the same placements). On the thesis
+setting in full (its values and its placements; 2-core CPU, 2026-12-21, seeds 0 and 1):
+local 2.22 / 7.83, seen 38.8 / 24.7, unseen 70.6 / 67.7 deg after 50 (unseen median over
+iterations 21-50 76.1 / 82.0, against 36.6 / 58.6 with +-2 mm jitter on the same
+placements). On the thesis
 code's own four placements (``--set condition_sampling=thesis``; 2-core CPU, 2026-12-21,
 seeds 0, 1, 2, defaults otherwise): local 4.0 / 5.2 / 6.2, unseen median over iterations
 21-50 122 / 89 / 60 deg (random placements on the H200: 90 / 192 / 322), best/ 76 / 72 /
