@@ -37,7 +37,7 @@ import numpy as np
 from gpsjax import checkpoint
 from gpsjax.config import GPSConfig, to_plain
 from gpsjax.gps import (GPSProblem, GPSState, evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state,
-                        place_state)
+                        place_state, SCALED_OPTIONS)
 from gpsjax.task import Task
 
 # Re-exported: callers use them as gpsjax.experiment.<name>.
@@ -148,23 +148,19 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
         raise RunError(f"validation conditions must be non-negative, got {validation_conditions}")
     # Conditions before the environment: a sampling the task cannot do is refused at once.
     conditions = jnp.asarray(task.training_conditions(seed, config.conditions, config.condition_sampling))
-    jitter_scale = None  # without jitter the problem (and so the program) stays as before
-    if config.condition_jitter > 0:
-        if task.condition_jitter_scale is None:
-            raise RunError(f"condition_jitter is not defined for task {task.name!r} "
-                           f"(it gives no condition_jitter_scale)")
-        jitter_scale = jnp.asarray(task.condition_jitter_scale, conditions.dtype)
-    noise_scale = None  # likewise for the S-step's input noise
-    if config.policy_input_noise > 0:
-        if task.policy_input_noise_scale is None:
-            raise RunError(f"policy_input_noise is not defined for task {task.name!r} "
-                           f"(it gives no policy_input_noise_scale)")
-        noise_scale = jnp.asarray(task.policy_input_noise_scale, jnp.float32)
+    # An option at 0 gives the problem no scale, so the problem (and so the program) stays
+    # as without the option.
+    scales = {}
+    for option in SCALED_OPTIONS:
+        if getattr(config, option) > 0:
+            if getattr(task, option + "_scale") is None:
+                raise RunError(f"{option} is not defined for task {task.name!r} "
+                               f"(it gives no {option}_scale)")
+            scales[option + "_scale"] = jnp.asarray(getattr(task, option + "_scale"), conditions.dtype)
     env = environment(task)
     tests = task.test_conditions(seed, test_conditions)
     validation = task.validation_conditions(seed, validation_conditions)
-    problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost,
-                         condition_jitter_scale=jitter_scale, policy_input_noise_scale=noise_scale)
+    problem = GPSProblem(env=env, conditions=conditions, cost_fn=task.cost, **scales)
     controllers = None  # init_gps_state's default is the zero start
     built = resolve_start(task, start)
     if built == "task":

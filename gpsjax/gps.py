@@ -31,6 +31,11 @@ from gpsjax.rollout import exploration_noise, linear_gaussian_action, rollout, r
 from gpsjax.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost, Samples
 
 
+# GPSConfig options that move entries of the problem by a unit the problem gives, in its
+# field ``<option>_scale`` (GPSProblem, and Task for a run built from a task).
+SCALED_OPTIONS = ("condition_jitter", "policy_input_noise")
+
+
 @struct.dataclass
 class GPSProblem:
     """What GPS is asked to solve: a system, a cost and the training conditions.
@@ -105,16 +110,13 @@ def check_problem(problem: GPSProblem) -> None:
     env, conditions = problem.env, problem.conditions
     if conditions.ndim != 2 or not jnp.issubdtype(conditions.dtype, jnp.floating):
         raise ValueError(f"conditions must be a float array [N, dC], got {conditions.dtype} {tuple(conditions.shape)}")
-    scale = problem.condition_jitter_scale
-    if scale is not None and (tuple(jnp.shape(scale)) != conditions.shape[1:]
-                              or not bool(jnp.all(jnp.isfinite(scale) & (jnp.asarray(scale) >= 0)))):
-        raise ValueError(f"condition_jitter_scale must be finite, non-negative and of shape "
-                         f"{tuple(conditions.shape[1:])}, got {tuple(jnp.shape(scale))}")
-    scale = problem.policy_input_noise_scale
-    if scale is not None and (tuple(jnp.shape(scale)) != (env.dO,)
-                              or not bool(jnp.all(jnp.isfinite(scale) & (jnp.asarray(scale) >= 0)))):
-        raise ValueError(f"policy_input_noise_scale must be finite, non-negative and of shape "
-                         f"({env.dO},), got {tuple(jnp.shape(scale))}")
+    for name, shape in (("condition_jitter_scale", tuple(conditions.shape[1:])),
+                        ("policy_input_noise_scale", (env.dO,))):
+        scale = getattr(problem, name)
+        if scale is not None and (tuple(jnp.shape(scale)) != shape
+                                  or not bool(jnp.all(jnp.isfinite(scale) & (jnp.asarray(scale) >= 0)))):
+            raise ValueError(f"{name} must be finite, non-negative and of shape {shape}, "
+                             f"got {tuple(jnp.shape(scale))}")
 
     x, o, _, stepped, cost = trace_step(env.params, env.reset, env.step, env.state, env.observe, env.clip_action,
                                         env.dU, conditions[0], failure="the environment or cost failed on a condition",
@@ -135,10 +137,9 @@ def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
         raise ValueError(f"config.conditions={config.conditions} but the problem has "
                          f"{problem.conditions.shape[0]} training conditions")
     # Without its scale either option would be ignored silently.
-    for option, scale in (("condition_jitter", "condition_jitter_scale"),
-                          ("policy_input_noise", "policy_input_noise_scale")):
-        if getattr(config, option) > 0 and getattr(problem, scale) is None:
-            raise ValueError(f"config.{option}={getattr(config, option)} needs problem.{scale} "
+    for option in SCALED_OPTIONS:
+        if getattr(config, option) > 0 and getattr(problem, option + "_scale") is None:
+            raise ValueError(f"config.{option}={getattr(config, option)} needs problem.{option}_scale "
                              f"(which entries it moves, and in what unit)")
     # One compiled program: built op by op, the state cost about a hundred small
     # compilations, several seconds of start-up on a GPU.
