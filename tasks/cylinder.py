@@ -99,8 +99,9 @@ error (median over iterations 21-50 122 -> 51 deg, last 44) and did not help see
 and 28.2 deg; every local controller solved); the target is not met with either.
 ``--set policy_input_noise=0.003`` (not the default; the thesis has none) adds Gaussian
 noise of 3 mm std to the cylinder position the S-step fits from (``policy.train``), for
-the same reason; with +-2 mm jitter on seed 1 (2-core CPU, 2026-12-21) it lowered the
-unseen median over iterations 21-50 from 58.6 to 47.8 deg (best/ 61.4 -> 27.0); one seed.
+the same reason; with +-2 mm jitter (2-core CPU, 2026-12-21) it lowered the unseen median
+over iterations 21-50 on seeds 0 and 1 (36.6 -> 34.3, 58.6 -> 47.8 deg) and raised it on
+seed 2 (28.2 -> 105), so it did not pay over the three seeds and stays off.
 
 Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) is the
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
