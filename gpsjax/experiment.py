@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax import checkpoint
+from gpsjax import checkpoint, gps
 from gpsjax.config import GPSConfig, to_plain
 from gpsjax.gps import (GPSProblem, GPSState, evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state,
                         place_state, SCALED_OPTIONS)
@@ -65,6 +65,19 @@ def enable_compile_cache(directory: Optional[str] = None) -> Optional[str]:
         return None
     jax.config.update("jax_compilation_cache_dir", directory)
     return directory
+
+
+def make_trace_cache(compile_cache: Optional[str]):
+    """The cache of traced programs beside the compile cache (``<compile_cache>/traced``),
+    for ``iterate``'s ``trace_cache``; None where the compile cache is off or jax.export
+    cannot serialise here. Its key covers gpsjax, the task's package and the scenes
+    (gpsjax.trace_cache says what exactly)."""
+    from gpsjax import trace_cache
+    from gpsjax.model import MODELS_DIR
+
+    if not compile_cache or not trace_cache.available():
+        return None
+    return trace_cache.TraceCache(os.path.join(compile_cache, "traced"), sources=[MODELS_DIR])
 
 
 class CompileCacheCounter:
@@ -197,7 +210,18 @@ def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     return summary
 
 
-def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[bool] = None) -> Iterable[dict]:
+def _programs(trace_cache=None):
+    """The loop's three compiled programs: gps_iteration, evaluate and
+    gps_iteration_evaluating, through ``trace_cache`` (a gpsjax.trace_cache.TraceCache)
+    when one is given, so a warm start reads their traced form back."""
+    if trace_cache is None:
+        return gps_iteration, evaluate, gps_iteration_evaluating
+    return (trace_cache.wrap("gps_iteration", gps._gps_iteration), trace_cache.wrap("evaluate", gps._evaluate),
+            trace_cache.wrap("gps_iteration_evaluating", gps._gps_iteration_evaluating))
+
+
+def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[bool] = None,
+            trace_cache=None) -> Iterable[dict]:
     """Runs iterations start..iterations-1, saving after each; yields each metrics row.
 
     On an accelerator the next iteration is dispatched (JAX runs it asynchronously) before
@@ -210,7 +234,9 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
     state's evaluation arrives with the next iteration: row k is written once iteration
     k + 1 is done, and the run ends with one iteration computed only for the evaluation
     of its last state. Same files and resume; numbers equal to the two-program loop's up
-    to float rounding. ``overlap``: dispatch ahead of the file work (default: off the CPU)."""
+    to float rounding. ``overlap``: dispatch ahead of the file work (default: off the CPU).
+    ``trace_cache``: a gpsjax.trace_cache.TraceCache for the programs (default none: each
+    start traces them; the numbers are the same either way)."""
     if overlap is None:
         # On CPU nothing is dispatched ahead: there a program in flight beside another one can
         # wedge jaxlib's thread pool inside LAPACK (MJX factors its mass matrix with it; see
@@ -224,15 +250,17 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
     record = read_best(run.directory) if start > 0 else None
     best = record["score"] if record is not None else np.inf
 
+    iteration_program, evaluate_program, evaluating_program = _programs(trace_cache)
     if one_rollout:
-        yield from _iterate_one_rollout(run, start, base_key, tests, num_validation, best, overlap)
+        yield from _iterate_one_rollout(run, start, base_key, tests, num_validation, best, overlap,
+                                        evaluating_program)
         return
 
     def dispatch(state, iteration):
         # The key depends only on (seed, iteration), so a resumed run draws what an
         # uninterrupted one would have drawn.
-        state, metrics = gps_iteration(run.problem, state, jax.random.fold_in(base_key, iteration))
-        return state, metrics, evaluate(run.problem, state, tests)
+        state, metrics = iteration_program(run.problem, state, jax.random.fold_in(base_key, iteration))
+        return state, metrics, evaluate_program(run.problem, state, tests)
 
     began = time.perf_counter()
     pending = dispatch(run.state, start) if start < run.iterations else None
@@ -262,12 +290,12 @@ def evaluation_conditions(run: Run) -> np.ndarray:
 
 
 def _iterate_one_rollout(run: Run, start: int, base_key, tests, num_validation: int, best: float,
-                         overlap: bool) -> Iterable[dict]:
+                         overlap: bool, program=gps_iteration_evaluating) -> Iterable[dict]:
     """``iterate`` with one program per iteration (see its docstring). ``following`` is
     the call for the next iteration, which brings the evaluation of ``state``."""
 
     def call(state, iteration):
-        return gps_iteration_evaluating(run.problem, state, jax.random.fold_in(base_key, iteration), tests)
+        return program(run.problem, state, jax.random.fold_in(base_key, iteration), tests)
 
     # Without overlap the next call is dispatched only after the file work. (The first two
     # calls are queued together, but the second consumes the first's state, as the default

@@ -92,6 +92,12 @@ def _main(argv, where: dict) -> int:
                              "simulated as one batch (issue 16; equal numbers up to float rounding, one extra "
                              "iteration's work at the end; a run may be resumed with or without it; "
                              "default: two programs)")
+    parser.add_argument("--trace-cache", action=argparse.BooleanOptionalAction,
+                        default=os.environ.get("GPSJAX_TRACE_CACHE", "1") != "0",
+                        help="keep the traced programs beside the compile cache (DIR/traced), so a warm start "
+                             "skips tracing as well as compiling (about 90 s of a cuboid resume on an H200); "
+                             "same numbers; keyed on gpsjax's, the task's and the scenes' files and the "
+                             "library versions (default: on unless GPSJAX_TRACE_CACHE=0; off with the compile cache)")
     args = parser.parse_args(argv)
     # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
     set_deterministic_gpu_ops(args.deterministic)
@@ -140,13 +146,15 @@ def _main(argv, where: dict) -> int:
     # after the first iteration, so the compile does not inflate the ETA.
     bar = tqdm(total=run.iterations, initial=start, unit="it", disable=args.no_progress, dynamic_ncols=True,
                smoothing=0, desc="compiling")
+    traced = experiment.make_trace_cache(cache_directory) if args.trace_cache else None
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
-    for row in experiment.iterate(run, start, one_rollout=args.one_rollout):
+    for row in experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced):
         rows.append(row)
         cached = ""
         if cache is not None:
             cache.stop()
-            cached, cache = f" ({cache.describe(cache_directory)})", None
+            said = [cache.describe(cache_directory)] + ([traced.describe()] if traced and traced.describe() else [])
+            cached, cache = f" ({'; '.join(said)})", None
         status = {"cost": f"{row['local_cost']:.3g}", "local": f"{row[f'local_{headline}']:.3g}",
                   "seen": f"{row[f'policy_train_{headline}']:.3g}",
                   "unseen": f"{row[f'policy_test_{headline}']:.3g}", "s": f"{row['seconds']:.1f}"}

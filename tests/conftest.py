@@ -12,6 +12,9 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # No persistent cache from earlier runs can hide a compile: until pytest_configure names
 # this run's own (empty) directory, the cache is off.
 os.environ["GPSJAX_COMPILE_CACHE"] = ""
+# train.py's cache of traced programs off: it would compile a second form of each program
+# the other tests compile in-process (tests/test_trace_cache.py turns it on where it tests it).
+os.environ["GPSJAX_TRACE_CACHE"] = "0"
 # XLA's LLVM backend optimisations off for every program the suite compiles, here and in
 # the processes its tests start (they inherit XLA_FLAGS): compiling is most of the suite's
 # time on a 2-core CPU, and its programs are too small for the speed of the generated code
