@@ -236,7 +236,8 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
     of its last state. Same files and resume; numbers equal to the two-program loop's up
     to float rounding. ``overlap``: dispatch ahead of the file work (default: off the CPU).
     ``trace_cache``: a gpsjax.trace_cache.TraceCache for the programs (default none: each
-    start traces them; the numbers are the same either way)."""
+    start traces them; a program read back is the program traced, so its numbers equal
+    a traced one's up to how XLA compiles it: identical in every run measured)."""
     if overlap is None:
         # On CPU nothing is dispatched ahead: there a program in flight beside another one can
         # wedge jaxlib's thread pool inside LAPACK (MJX factors its mass matrix with it; see

@@ -95,9 +95,9 @@ def _main(argv, where: dict) -> int:
     parser.add_argument("--trace-cache", action=argparse.BooleanOptionalAction,
                         default=os.environ.get("GPSJAX_TRACE_CACHE", "1") != "0",
                         help="keep the traced programs beside the compile cache (DIR/traced), so a warm start "
-                             "skips tracing as well as compiling (about 90 s of a cuboid resume on an H200); "
-                             "same numbers; keyed on gpsjax's, the task's and the scenes' files and the "
-                             "library versions (default: on unless GPSJAX_TRACE_CACHE=0; off with the compile cache)")
+                             "skips tracing as well as compiling (a cuboid resume's first iteration on a 2-core CPU: "
+                             "155 s -> 75 s); the same program, so the same numbers; keyed on the functions, "
+                             "gpsjax's, the task's and the scenes' files and the library versions (default: on unless GPSJAX_TRACE_CACHE=0; off with the compile cache)")
     args = parser.parse_args(argv)
     # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
     set_deterministic_gpu_ops(args.deterministic)
@@ -153,8 +153,8 @@ def _main(argv, where: dict) -> int:
         cached = ""
         if cache is not None:
             cache.stop()
-            said = [cache.describe(cache_directory)] + ([traced.describe()] if traced and traced.describe() else [])
-            cached, cache = f" ({'; '.join(said)})", None
+            said = [cache.describe(cache_directory), traced.describe() if traced else ""]
+            cached, cache = f" ({'; '.join(part for part in said if part)})", None
         status = {"cost": f"{row['local_cost']:.3g}", "local": f"{row[f'local_{headline}']:.3g}",
                   "seen": f"{row[f'policy_train_{headline}']:.3g}",
                   "unseen": f"{row[f'policy_test_{headline}']:.3g}", "s": f"{row['seconds']:.1f}"}

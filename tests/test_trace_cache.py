@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import tasks
+from tasks import pointmass
 from gpsjax import experiment, gps, trace_cache
 from scripts import train
 
@@ -22,15 +23,24 @@ def tiny_run(tmp_path_factory):
     return run, (run.problem, run.state, jax.random.PRNGKey(3))
 
 
-class CountingIteration:
+TRACES = {"count": 0}  # a module global: the key covers closure values, not these
+
+
+def counted_iteration(*args):
     """_gps_iteration that counts how often its Python runs (once per trace)."""
+    TRACES["count"] += 1
+    return gps._gps_iteration(*args)
+
+
+class CountingIteration:
+    """``counted_iteration`` with the count seen from this test's start."""
 
     def __init__(self):
-        self.traces = 0
+        self.start = TRACES["count"]
 
-    def __call__(self, *args):
-        self.traces += 1
-        return gps._gps_iteration(*args)
+    @property
+    def traces(self):
+        return TRACES["count"] - self.start
 
 
 def _leaves(tree):
@@ -47,7 +57,7 @@ def test_a_program_read_back_gives_the_same_numbers_without_tracing(tiny_run, tm
     reference = gps.gps_iteration(*args)
     body = CountingIteration()
     first = trace_cache.TraceCache(str(tmp_path))
-    traced = first.wrap("gps_iteration", body)(*args)
+    traced = first.wrap("gps_iteration", counted_iteration)(*args)
     assert body.traces == 1 and (first.hits, first.misses) == (0, 1)
     assert jax.tree.structure(traced) == jax.tree.structure(reference)
     for got, want in zip(_leaves(traced), _leaves(reference)):
@@ -56,7 +66,7 @@ def test_a_program_read_back_gives_the_same_numbers_without_tracing(tiny_run, tm
 
     _fresh_process()
     second = trace_cache.TraceCache(str(tmp_path))
-    program = second.wrap("gps_iteration", body)
+    program = second.wrap("gps_iteration", counted_iteration)
     read_back = program(*args)
     assert body.traces == 1, "the stored program was traced again"
     assert (second.hits, second.misses) == (1, 0) and "read back, tracing skipped" in second.describe()
@@ -77,7 +87,7 @@ def test_a_changed_source_file_or_shape_traces_again(tiny_run, tmp_path):
     def call():
         _fresh_process()
         cache = trace_cache.TraceCache(str(tmp_path / "cache"), sources=[sources])
-        cache.wrap("gps_iteration", body)(*args)
+        cache.wrap("gps_iteration", counted_iteration)(*args)
         return cache
 
     assert call().misses == 1 and body.traces == 1
@@ -88,30 +98,54 @@ def test_a_changed_source_file_or_shape_traces_again(tiny_run, tmp_path):
     cache = trace_cache.TraceCache(str(tmp_path / "cache"))
     leaves, treedef = jax.tree.flatten(args)
     specs = [jax.ShapeDtypeStruct(np.shape(leaf), jax.numpy.result_type(leaf)) for leaf in leaves]
+
+    def key(args, specs=specs, name="gps_iteration"):
+        return cache._key(name, counted_iteration, args, jax.tree.structure(args), specs)
+
     wider = list(specs)
     index = next(i for i, s in enumerate(specs) if len(s.shape) >= 2)
     wider[index] = jax.ShapeDtypeStruct(specs[index].shape[:-1] + (specs[index].shape[-1] + 1,), specs[index].dtype)
-    assert cache._key("gps_iteration", args, treedef, specs) == cache._key("gps_iteration", args, treedef, specs)
-    assert cache._key("gps_iteration", args, treedef, specs) != cache._key("gps_iteration", args, treedef, wider)
-    assert cache._key("gps_iteration", args, treedef, specs) != cache._key("evaluate", args, treedef, specs)
+    assert key(args) != key(args, wider) and key(args) != key(args, name="evaluate")
+    # A rebuilt environment (new function objects, as in a new process) keys the same; one
+    # whose functions close over another value (the force limit) does not.
+    problem, state, rng = args
+    rebuilt = problem.replace(env=pointmass.make_env())
+    stronger = problem.replace(env=pointmass.make_env(force_limit=50.0))
+    assert rebuilt.env.clip_action is not problem.env.clip_action
+    assert key((rebuilt, state, rng)) == key(args)
+    assert key((stronger, state, rng)) != key(args)
+
+
+def test_a_program_the_key_cannot_cover_runs_as_a_plain_jit(tiny_run, tmp_path):
+    _, args = tiny_run
+
+    class Body:  # a callable object: its state is not a closure the key can read
+        def __call__(self, *args):
+            return gps._gps_iteration(*args)
+
+    cache = trace_cache.TraceCache(str(tmp_path))
+    out = cache.wrap("gps_iteration", Body())(*args)
+    assert (cache.hits, cache.misses, cache.failures) == (0, 0, 1) and not list(tmp_path.iterdir())
+    for got, want in zip(_leaves(out), _leaves(gps.gps_iteration(*args))):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
 
 
 def test_a_corrupt_entry_is_traced_afresh_and_rewritten(tiny_run, tmp_path):
     _, args = tiny_run
     body = CountingIteration()
-    trace_cache.TraceCache(str(tmp_path)).wrap("gps_iteration", body)(*args)
+    trace_cache.TraceCache(str(tmp_path)).wrap("gps_iteration", counted_iteration)(*args)
     (entry,) = tmp_path.glob("gps_iteration-*.exported")
     entry.write_bytes(b"not a program")
     _fresh_process()
     cache = trace_cache.TraceCache(str(tmp_path))
-    out = cache.wrap("gps_iteration", body)(*args)
+    out = cache.wrap("gps_iteration", counted_iteration)(*args)
     assert (cache.failures, cache.misses, body.traces) == (1, 1, 2)
-    assert "1 unreadable entry traced afresh" in cache.describe()
+    assert "1 program not read back or not stored" in cache.describe()
     reference = gps.gps_iteration(*args)[1]["sample_cost"]
     np.testing.assert_allclose(np.asarray(out[1]["sample_cost"]), np.asarray(reference), rtol=1e-6)
     _fresh_process()
     again = trace_cache.TraceCache(str(tmp_path))
-    again.wrap("gps_iteration", body)(*args)
+    again.wrap("gps_iteration", counted_iteration)(*args)
     assert (again.hits, again.failures, body.traces) == (1, 0, 2)  # the rewritten entry reads
 
 
