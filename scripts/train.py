@@ -97,7 +97,8 @@ def _main(argv, where: dict) -> int:
                         help="keep the traced programs beside the compile cache (DIR/traced), so a warm start "
                              "skips tracing as well as compiling (a cuboid resume's first iteration on a 2-core CPU: "
                              "155 s -> 75 s); the same program, so the same numbers; keyed on the functions, "
-                             "gpsjax's, the task's and the scenes' files and the library versions (default: on unless GPSJAX_TRACE_CACHE=0; off with the compile cache)")
+                             "gpsjax's, the task's and the scenes' files and the library versions "
+                             "(default: on unless GPSJAX_TRACE_CACHE=0; off with the compile cache)")
     args = parser.parse_args(argv)
     # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
     set_deterministic_gpu_ops(args.deterministic)
