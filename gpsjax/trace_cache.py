@@ -155,7 +155,8 @@ def _trace_context() -> str:
     """The jax options that change what tracing produces (jit keys its own cache on them)."""
     try:
         from jax._src import config as jax_config
-        return repr(jax_config.trace_context())
+        # Outside a trace its axis environment is empty, but repr gives its address.
+        return _ADDRESS.sub("", repr(jax_config.trace_context()))
     except (ImportError, AttributeError):  # a jax without it: the options known to matter
         return repr([jax.config.jax_enable_x64, jax.config.jax_default_matmul_precision,
                      jax.config.jax_threefry_partitionable, jax.config.jax_default_prng_impl,

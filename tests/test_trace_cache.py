@@ -116,6 +116,33 @@ def test_a_changed_source_file_or_shape_traces_again(tiny_run, tmp_path):
     assert key((stronger, state, rng)) != key(args)
 
 
+def test_the_key_is_the_same_in_a_new_process(tmp_path):
+    """Everything but the arguments' structure, computed in two fresh processes: a part
+    of the key that changed between processes (an address, a set order) would make every
+    start miss."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import hashlib\n"
+            "from gpsjax import gps, trace_cache\n"
+            "from tasks import pointmass\n"
+            "env = pointmass.make_env()\n"
+            "functions = [env.reset, env.step, env.state, env.observe, env.clip_action, pointmass.cost,\n"
+            "             gps._gps_iteration]\n"
+            "digest = hashlib.sha256()\n"
+            "trace_cache._fingerprint(functions, digest)\n"
+            f"cache = trace_cache.TraceCache({str(tmp_path)!r})\n"
+            "print(digest.hexdigest(), hashlib.sha256(cache._environment_key(functions).encode()).hexdigest())\n")
+    keys = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
+        assert out.returncode == 0, out.stderr[-2000:]
+        keys.append(out.stdout.split())
+    assert keys[0] == keys[1] and len(keys[0]) == 2
+
+
 def test_a_program_the_key_cannot_cover_runs_as_a_plain_jit(tiny_run, tmp_path):
     _, args = tiny_run
 
