@@ -83,6 +83,13 @@ class GPSConfig:
     # an input's exact value between the training conditions (``policy.train``). The
     # thesis has none: 0. Static so that at 0 the Adam loop draws no noise.
     policy_input_noise: float = static(0.0)
+    # Rollouts of the global policy per condition and iteration (its mean action plus noise
+    # of its own covariance Sigma^pi, from the sampling rows' starts, jitter included),
+    # added to the S-step's data with the local controllers' actions at the states the
+    # policy visited as targets (DAgger-style: the policy is also taught where it drifts
+    # to, not only where the controllers go). They feed neither the dynamics fit nor the
+    # C-step. The thesis samples the controllers only: 0. Static (the batch grows by N x this).
+    policy_samples: int = static(0)
 
     # --- traced: values that may change without recompiling ----------------------
     kl_step: float = 0.2  # epsilon per time step: target KL = kl_step * step_mult * T
@@ -127,6 +134,8 @@ class GPSConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 problems.append(f"{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.policy_samples, int) or isinstance(self.policy_samples, bool) or self.policy_samples < 0:
+            problems.append(f"policy_samples must be a non-negative integer, got {self.policy_samples!r}")
         if isinstance(self.T, int) and self.T < 2:
             problems.append(f"T must be at least 2, got {self.T}")
         if self.algorithm not in ALGORITHMS:

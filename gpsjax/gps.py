@@ -507,11 +507,15 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
     config = state.config
     sample_key, dynamics_key, policy_prior_key, train_key = jax.random.split(key, 4)
 
-    # 1. Sample the local controllers on every condition.
-    if test_conditions is None:
-        samples, evaluation = _sample(problem, config, state.controllers, sample_key), None
+    # 1. Sample the local controllers on every condition (and, beyond the thesis, the
+    # global policy for the S-step: config.policy_samples).
+    if test_conditions is None and not config.policy_samples:
+        samples, policy_samples, evaluation = _sample(problem, config, state.controllers, sample_key), None, None
     else:
-        samples, evaluation = _sample_and_evaluate(problem, state, sample_key, test_conditions)
+        samples, policy_samples, evaluation = _sample_and_evaluate(problem, state, sample_key, test_conditions)
+    # The S-step's data: the controllers' samples, and the policy's where it has its own.
+    training_samples = samples if policy_samples is None else jax.tree.map(
+        lambda a, b: jnp.concatenate([a, b], axis=1), samples, policy_samples)
     sample_costs = trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)  # [N, M]
 
     # 2. Quadratic cost expansion along the samples (autodiff).
@@ -551,7 +555,7 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
             c_step = _c_step(config, cost, dynamics, anchor, step_mult, eta, nu=nu, policy=policy_controller,
                              lagrange=lagrange)
             eta = c_step.warm_start
-            s_step = _s_step(problem, config, policy_state, c_step.controllers, samples, nu, lagrange,
+            s_step = _s_step(problem, config, policy_state, c_step.controllers, training_samples, nu, lagrange,
                              jax.random.fold_in(train_key, inner))
             policy_state = s_step.policy
             policy_controller = _linearize_policy(problem, config, policy_state, linearization.prior,
@@ -561,7 +565,7 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
     else:
         # 6-7. MDGPS: C-step with the KL bounded to the anchor, S-step with unit weights.
         c_step = _c_step(config, cost, dynamics, anchor, step_mult, eta)
-        s_step = _s_step(problem, config, policy_state, c_step.controllers, samples, jnp.ones_like(nu),
+        s_step = _s_step(problem, config, policy_state, c_step.controllers, training_samples, jnp.ones_like(nu),
                          jnp.zeros_like(lagrange), train_key)
         policy_state = s_step.policy
         policy_controller = _linearize_policy(problem, config, policy_state, linearization.prior,
@@ -570,6 +574,11 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
 
     metrics = _iteration_metrics(state, samples, sample_costs, c_step, s_step, step_mult, policy_kl, nu,
                                  dynamics_prior_info, dynamics_info, linearization)
+    if policy_samples is not None:
+        policy_costs = trajectory_costs(problem.cost_fn, policy_samples.X, policy_samples.U).sum(-1)  # [N, Mp]
+        metrics["invalid_policy_samples"] = jnp.sum(~policy_samples.valid)
+        metrics["policy_sample_cost"] = (jnp.sum(jnp.where(policy_samples.valid, policy_costs, 0.0), axis=1)
+                                         / jnp.maximum(policy_samples.valid.sum(1), 1))
     new_state = state.replace(
         iteration=state.iteration + 1,
         controllers=c_step.controllers,
@@ -610,8 +619,9 @@ def _evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
 def _rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, controllers: LinearGaussianController,
                   use_policy: jax.Array, noise: jax.Array) -> Samples:
     """One MJX batch of R rollouts, each its own condition with one sample: row r acts
-    with the global policy's mean where ``use_policy[r]``, else with its local controller
-    and its noise (zero noise: the controller's mean action).
+    with the global policy where ``use_policy[r]``, else with its local controller, each
+    with its noise (zero noise: the mean action; the policy's noise is shaped by its
+    covariance, as the controller's by its own).
     conditions [R, dC]; controllers leading axis R; use_policy [R]; noise [R, 1, T, dU].
     Under vmap both actions are computed on every row (the policy is one small MLP per
     step beside the physics). -> Samples [R, 1, ...]."""
@@ -619,7 +629,8 @@ def _rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, c
 
     def act(args, t, x, o, eps):
         controller, policy_row = args
-        return jnp.where(policy_row, network.mean(state.policy, o), linear_gaussian_action(controller, t, x, o, eps))
+        policy_action = network.mean(state.policy, o) + state.policy.chol @ eps
+        return jnp.where(policy_row, policy_action, linear_gaussian_action(controller, t, x, o, eps))
 
     return rollout(problem.env, conditions, act, noise, (controllers, use_policy))
 
@@ -647,24 +658,47 @@ def _evaluation_result(problem: GPSProblem, samples: Samples, N: int) -> dict:
     return result
 
 
-def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditions: jax.Array):
-    """``_sample`` of the state's controllers and ``_evaluate`` of the state as one batch of
-    N M + 2N + P rollouts (issue 16: one MJX rollout per iteration instead of two): the
-    N M sampling rows carry the exploration noise, the evaluation rows none.
-    Returns (Samples [N, M, ...], evaluate's dict)."""
+def _policy_sampling_rows(problem: GPSProblem, state: GPSState, key):
+    """The N Mp rollouts of the global policy for the S-step (Mp = config.policy_samples;
+    row n Mp + m: policy sample m of condition n): starts [N Mp, dC] drawn as the sampling
+    rows' (jittered alike, from draws of their own), controllers with leading axis N Mp
+    (never used: these rows act with the policy) and noise [N Mp, 1, T, dU]."""
     config = state.config
-    N, M, T, dU = config.conditions, config.samples, config.T, problem.env.dU
+    N, Mp, T, dU = config.conditions, config.policy_samples, config.T, problem.env.dU
+    policy_key = jax.random.fold_in(key, 2)
+    noise = exploration_noise(policy_key, (N, Mp, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
+    starts, controllers, row_noise = _sampling_rows(problem, config, state.controllers, noise, policy_key)
+    return starts, controllers, row_noise
+
+
+def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditions: Optional[jax.Array] = None):
+    """``_sample`` of the state's controllers, the policy's own samples for the S-step
+    (``config.policy_samples`` per condition, none at 0) and, with ``test_conditions``,
+    ``_evaluate`` of the state, as one batch of N M + N Mp + 2N + P rollouts (issue 16: one
+    MJX rollout per iteration instead of two): the sampling rows carry exploration noise,
+    the evaluation rows none.
+    Returns (Samples [N, M, ...], Samples [N, Mp, ...] or None, evaluate's dict or None)."""
+    config = state.config
+    N, M, Mp, T, dU = config.conditions, config.samples, config.policy_samples, config.T, problem.env.dU
     noise = exploration_noise(key, (N, M, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
-    eval_conditions, eval_controllers, eval_policy = _evaluation_rows(problem, state, test_conditions)
     starts, sample_controllers, sample_noise = _sampling_rows(problem, config, state.controllers, noise, key)
-    conditions = jnp.concatenate([starts, eval_conditions])
-    controllers = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sample_controllers, eval_controllers)
-    use_policy = jnp.concatenate([jnp.zeros(N * M, bool), eval_policy])
-    all_noise = jnp.concatenate([sample_noise, jnp.zeros((eval_conditions.shape[0], 1, T, dU), noise.dtype)])
+    groups = [(starts, sample_controllers, jnp.zeros(N * M, bool), sample_noise)]
+    if Mp:
+        policy_starts, policy_controllers, policy_noise = _policy_sampling_rows(problem, state, key)
+        groups.append((policy_starts, policy_controllers, jnp.ones(N * Mp, bool), policy_noise))
+    if test_conditions is not None:
+        eval_conditions, eval_controllers, eval_policy = _evaluation_rows(problem, state, test_conditions)
+        groups.append((eval_conditions, eval_controllers, eval_policy,
+                       jnp.zeros((eval_conditions.shape[0], 1, T, dU), noise.dtype)))
+    conditions, controllers, use_policy, all_noise = jax.tree.map(lambda *parts: jnp.concatenate(parts), *groups)
     every = _rollout_rows(problem, state, conditions, controllers, use_policy, all_noise)
-    samples = jax.tree.map(lambda a: a[:N * M].reshape((N, M) + a.shape[2:]), every)
-    evaluation = _evaluation_result(problem, jax.tree.map(lambda a: a[N * M:], every), N)
-    return samples, evaluation
+    rows = lambda begin, end, shape: jax.tree.map(lambda a: a[begin:end].reshape(shape + a.shape[2:]), every)
+    samples = rows(0, N * M, (N, M))
+    policy_samples = rows(N * M, N * (M + Mp), (N, Mp)) if Mp else None
+    evaluation = None
+    if test_conditions is not None:
+        evaluation = _evaluation_result(problem, jax.tree.map(lambda a: a[N * (M + Mp):], every), N)
+    return samples, policy_samples, evaluation
 
 
 evaluate = jax.jit(_evaluate)

@@ -23,6 +23,7 @@ from gpsjax.run_files import BEST, METRICS, PLOT, best_row, read_metrics
 # other key ending in _failures or _fallbacks is shown under its own name.
 PROBLEM_COUNTERS = (
     ("invalid_samples", "invalid", "invalid (diverged) training samples"),
+    ("invalid_policy_samples", "pol_invalid", "invalid (diverged) policy samples (policy_samples)"),
     ("trajopt_fallbacks", "fallbacks", "dual-search fallbacks (controller kept)"),
     ("dynamics_fit_failures", "fit_fail", "dynamics-fit failures"),
     ("dynamics_prior_failures", "dyn_prior_fail", "dynamics-prior failures"),

@@ -165,8 +165,76 @@ def test_condition_jitter_moves_each_sampling_start_within_its_bound_and_keeps_t
     np.testing.assert_array_equal(np.asarray(unjittered.X[:, :, 0, :2]),
                                   np.broadcast_to(conditions[:, None], unjittered.X[:, :, 0, :2].shape))
     np.testing.assert_allclose(np.asarray(samples.U), np.asarray(unjittered.U), rtol=1e-6, atol=1e-7)
-    together, _ = gps._sample_and_evaluate(problem, state, key, conditions[:2])
+    together, _, _ = gps._sample_and_evaluate(problem, state, key, conditions[:2])
     np.testing.assert_allclose(np.asarray(together.X), np.asarray(samples.X), rtol=1e-5, atol=1e-6)
+
+
+def test_policy_samples_act_with_the_policy_and_its_own_noise():
+    """GPSConfig.policy_samples: Mp more rows per condition act with the global policy, u =
+    mu(o) + chol eps (eps ~ N(0, I)), so u - mu(o) has the policy's covariance; they start
+    as the sampling rows (jittered alike), and the controllers' samples are unchanged."""
+    from gpsjax import gps
+    from gpsjax import policy as policy_lib
+
+    jitter, Mp = 0.05, 20
+    config = _config("badmm", condition_jitter=jitter, policy_samples=Mp)
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, config.conditions))
+    problem = GPSProblem(env=point_mass(), conditions=conditions, cost_fn=point_mass_cost,
+                         condition_jitter_scale=jnp.array([1.0, 0.0]))
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    policy_cov = jnp.diag(jnp.array([0.04, 0.01]))
+    state = state.replace(policy=policy_lib.set_covariance(state.policy, policy_cov))
+    key = jax.random.PRNGKey(3)
+    samples, policy_samples, evaluation = gps._sample_and_evaluate(problem, state, key)
+    assert evaluation is None and policy_samples.X.shape[:2] == (config.conditions, Mp)
+    assert bool(jnp.all(policy_samples.valid))
+    mean = gps.policy_network(config, problem.env).mean(state.policy, policy_samples.O)
+    residual = np.asarray(policy_samples.U - mean).reshape(-1, 2)  # 4 x 20 x 40 draws
+    np.testing.assert_allclose(residual.mean(0), 0.0, atol=0.01)
+    np.testing.assert_allclose(np.cov(residual.T), np.asarray(policy_cov), rtol=0.1, atol=2e-3)
+    offsets = np.asarray(policy_samples.X[:, :, 0, :2] - conditions[:, None])
+    assert np.all(np.abs(offsets[..., 0]) <= jitter) and np.all(offsets[..., 1] == 0)
+    assert offsets[..., 0].std() > 0.4 * jitter
+    without = gps._sample(problem, config.replace(policy_samples=0), state.controllers, key)
+    np.testing.assert_allclose(np.asarray(samples.X), np.asarray(without.X), rtol=1e-5, atol=1e-6)
+
+
+def test_policy_samples_teach_the_policy_where_it_goes_and_are_counted_when_they_diverge():
+    """With policy_samples the S-step fits the controllers' actions at the states the
+    policy itself visits (DAgger-style): after one iteration from a random policy, on a
+    fresh draw of the old policy's rollouts its error against K x + k there is a fraction
+    of the error of a policy trained on the controllers' samples alone. A diverged
+    condition's policy samples are counted and kept out of the state."""
+    from gpsjax import gps
+
+    Mp = 10
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, 4))
+    problem = GPSProblem(env=point_mass(), conditions=conditions, cost_fn=point_mass_cost)
+    config = _config("badmm", policy_samples=Mp)
+    start = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    # Controllers that act (a PD law) so that their labels differ from the random policy.
+    K = jnp.broadcast_to(jnp.array([[-4.0, 0.0, -2.0, 0.0], [0.0, -4.0, 0.0, -2.0]]), start.controllers.K.shape)
+    start = start.replace(controllers=start.controllers.replace(K=K))
+    errors = {}
+    for count in (0, Mp):
+        state = start.replace(config=start.config.replace(policy_samples=count))
+        new_state, metrics = gps_iteration(problem, state, jax.random.PRNGKey(1))
+        if count:
+            assert int(metrics["invalid_policy_samples"]) == 0
+            assert np.all(np.isfinite(np.asarray(metrics["policy_sample_cost"])))
+        _, fresh, _ = gps._sample_and_evaluate(problem, start, jax.random.PRNGKey(7))
+        labels = jnp.einsum("ntux,nmtx->nmtu", new_state.controllers.K, fresh.X) + new_state.controllers.k[:, None]
+        fitted = gps.policy_network(config, problem.env).mean(new_state.policy, fresh.O)
+        errors[count] = float(jnp.mean(jnp.sum((fitted - labels) ** 2, -1)))
+    assert errors[Mp] < 0.5 * errors[0], errors
+    broken = np.array(conditions)
+    broken[1] = np.nan
+    new_state, metrics = gps_iteration(problem.replace(conditions=jnp.asarray(broken)), start,
+                                       jax.random.PRNGKey(2))
+    assert int(metrics["invalid_policy_samples"]) == Mp
+    for leaf in jax.tree.leaves(new_state):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf))), "a NaN policy sample leaked into the GPS state"
 
 
 def test_compiles_once_across_iterations_and_hyperparameters(badmm_run):
