@@ -84,11 +84,11 @@ class GPSConfig:
     # thesis has none: 0. Static so that at 0 the Adam loop draws no noise.
     policy_input_noise: float = static(0.0)
     # Rollouts of the global policy per condition and iteration (its mean action plus noise
-    # of its own covariance Sigma^pi, from the sampling rows' starts, jitter included),
+    # of its own covariance Sigma^pi, from starts drawn as the sampling rows', jittered alike),
     # added to the S-step's data with the local controllers' actions at the states the
     # policy visited as targets (DAgger-style: the policy is also taught where it drifts
     # to, not only where the controllers go). They feed neither the dynamics fit nor the
-    # C-step. The thesis samples the controllers only: 0. Static (the batch grows by N x this).
+    # C-step, nor the policy's input z-score. The thesis samples the controllers only: 0. Static (the batch grows by N x this).
     policy_samples: int = static(0)
 
     # --- traced: values that may change without recompiling ----------------------

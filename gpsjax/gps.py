@@ -381,7 +381,10 @@ def _c_step(config: GPSConfig, cost, dynamics, anchor, step_mult, eta_init, nu=N
 def _s_step(problem: GPSProblem, config: GPSConfig, policy_state, controllers: LinearGaussianController,
             samples: Samples, nu, lagrange, key) -> SStep:
     """Supervised policy update: targets K x + k shifted by the lambda term, weighted by
-    nu_t C^-1 (3.5.1), regressed from the observations; covariance in closed form (3.5.2)."""
+    nu_t C^-1 (3.5.1), regressed from the observations; covariance in closed form (3.5.2).
+    samples: [N, M + Mp, ...], the controllers' M samples of each condition first, then
+    the policy's own Mp (``config.policy_samples``; labelled alike, but the input z-score
+    is taken from the controllers' alone)."""
     network = policy_network(config, problem.env)
     # The Adam state holds its learning rate; config.policy_lr (traced) is the truth.
     policy_state = policy_lib.set_learning_rate(policy_state, config.policy_lr)
@@ -391,13 +394,17 @@ def _s_step(problem: GPSProblem, config: GPSConfig, policy_state, controllers: L
     precision = jnp.broadcast_to(precision[:, None], (N, M, T, dU, dU))
     weights = jnp.broadcast_to(samples.valid[:, :, None], (N, M, T)).astype(jnp.float32)
     S = N * M * T
+    normalizer_rows = None
+    if config.policy_samples:
+        from_controllers = jnp.arange(M) < config.samples  # [M + Mp]
+        normalizer_rows = jnp.broadcast_to(from_controllers[None, :, None], (N, M, T)).reshape(S)
     input_noise = None  # static: at 0 the Adam loop is built without the draws
     if problem.policy_input_noise_scale is not None and config.policy_input_noise > 0:
         input_noise = config.policy_input_noise * problem.policy_input_noise_scale
     policy_state, train_metrics = policy_lib.train(
         network, policy_state, samples.O.reshape(S, -1), targets.reshape(S, dU),
         precision.reshape(S, dU, dU), weights.reshape(S), key, config.policy_steps, config.policy_batch,
-        config.policy_weight_decay, config.policy_averaging, input_noise)
+        config.policy_weight_decay, config.policy_averaging, input_noise, normalizer_rows)
     cov = policy_lib.policy_covariance(controllers.inv_cov, nu, diagonal=config.diagonal_policy_cov)
     return SStep(policy=policy_lib.set_covariance(policy_state, cov), metrics=train_metrics)
 
@@ -435,15 +442,24 @@ def _dual_update(config: GPSConfig, policy_kl, gap, nu, lagrange):
     return jnp.clip(nu, config.nu_min, config.nu_max), lagrange
 
 
-def _iteration_metrics(state: GPSState, samples: Samples, sample_costs, c_step: CStep, s_step: SStep,
-                       step_mult, policy_kl, nu, dynamics_prior_info, dynamics_info,
-                       linearization: PolicyLinearization) -> dict:
+def _iteration_metrics(problem: GPSProblem, state: GPSState, samples: Samples, sample_costs, c_step: CStep,
+                       s_step: SStep, step_mult, policy_kl, nu, dynamics_prior_info, dynamics_info,
+                       linearization: PolicyLinearization, policy_samples: Optional[Samples] = None) -> dict:
     """What one iteration reports: arrays, [N] per condition where it applies, every
-    failure counter included (docs/reliability.md lists them)."""
+    failure counter included (docs/reliability.md lists them). With the policy's own
+    samples [N, Mp, ...] also their count of diverged ones and their mean cost [N] (0 where
+    all of a condition's diverged, as ``sample_cost``)."""
     valid = samples.valid
     search, train = c_step.search, s_step.metrics
     controllers = c_step.controllers
-    return {
+    extra = {}
+    if policy_samples is not None:
+        policy_valid = policy_samples.valid
+        policy_costs = trajectory_costs(problem.cost_fn, policy_samples.X, policy_samples.U).sum(-1)  # [N, Mp]
+        extra = {"invalid_policy_samples": jnp.sum(~policy_valid),
+                 "policy_sample_cost": (jnp.sum(jnp.where(policy_valid, policy_costs, 0.0), axis=1)
+                                        / jnp.maximum(policy_valid.sum(1), 1))}
+    return extra | {
         "iteration": state.iteration,
         "sample_cost": jnp.sum(jnp.where(valid, sample_costs, 0.0), axis=1) / jnp.maximum(valid.sum(1), 1),
         "invalid_samples": jnp.sum(~valid),
@@ -572,13 +588,8 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
                                               samples).controller
         policy_kl, _ = _policy_divergence(c_step.controllers, policy_controller, dynamics)
 
-    metrics = _iteration_metrics(state, samples, sample_costs, c_step, s_step, step_mult, policy_kl, nu,
-                                 dynamics_prior_info, dynamics_info, linearization)
-    if policy_samples is not None:
-        policy_costs = trajectory_costs(problem.cost_fn, policy_samples.X, policy_samples.U).sum(-1)  # [N, Mp]
-        metrics["invalid_policy_samples"] = jnp.sum(~policy_samples.valid)
-        metrics["policy_sample_cost"] = (jnp.sum(jnp.where(policy_samples.valid, policy_costs, 0.0), axis=1)
-                                         / jnp.maximum(policy_samples.valid.sum(1), 1))
+    metrics = _iteration_metrics(problem, state, samples, sample_costs, c_step, s_step, step_mult, policy_kl, nu,
+                                 dynamics_prior_info, dynamics_info, linearization, policy_samples)
     new_state = state.replace(
         iteration=state.iteration + 1,
         controllers=c_step.controllers,
@@ -617,11 +628,12 @@ def _evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
 
 
 def _rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, controllers: LinearGaussianController,
-                  use_policy: jax.Array, noise: jax.Array) -> Samples:
+                  use_policy: jax.Array, noise: jax.Array, policy_noise: bool = False) -> Samples:
     """One MJX batch of R rollouts, each its own condition with one sample: row r acts
-    with the global policy where ``use_policy[r]``, else with its local controller, each
-    with its noise (zero noise: the mean action; the policy's noise is shaped by its
-    covariance, as the controller's by its own).
+    with the global policy's mean where ``use_policy[r]``, else with its local controller
+    and its noise (zero noise: the controller's mean action). With ``policy_noise``
+    (static) the policy rows add their noise too, shaped by the policy's covariance:
+    u = mu(o) + chol(Sigma^pi) eps (``config.policy_samples``).
     conditions [R, dC]; controllers leading axis R; use_policy [R]; noise [R, 1, T, dU].
     Under vmap both actions are computed on every row (the policy is one small MLP per
     step beside the physics). -> Samples [R, 1, ...]."""
@@ -629,7 +641,9 @@ def _rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, c
 
     def act(args, t, x, o, eps):
         controller, policy_row = args
-        policy_action = network.mean(state.policy, o) + state.policy.chol @ eps
+        policy_action = network.mean(state.policy, o)
+        if policy_noise:  # static: the evaluation's program carries no product with zero noise
+            policy_action = policy_action + state.policy.chol @ eps
         return jnp.where(policy_row, policy_action, linear_gaussian_action(controller, t, x, o, eps))
 
     return rollout(problem.env, conditions, act, noise, (controllers, use_policy))
@@ -691,7 +705,7 @@ def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditi
         groups.append((eval_conditions, eval_controllers, eval_policy,
                        jnp.zeros((eval_conditions.shape[0], 1, T, dU), noise.dtype)))
     conditions, controllers, use_policy, all_noise = jax.tree.map(lambda *parts: jnp.concatenate(parts), *groups)
-    every = _rollout_rows(problem, state, conditions, controllers, use_policy, all_noise)
+    every = _rollout_rows(problem, state, conditions, controllers, use_policy, all_noise, policy_noise=bool(Mp))
     rows = lambda begin, end, shape: jax.tree.map(lambda a: a[begin:end].reshape(shape + a.shape[2:]), every)
     samples = rows(0, N * M, (N, M))
     policy_samples = rows(N * M, N * (M + Mp), (N, Mp)) if Mp else None
@@ -703,12 +717,14 @@ def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditi
 
 evaluate = jax.jit(_evaluate)
 
-rollout_rows = jax.jit(_rollout_rows)
+rollout_rows = jax.jit(_rollout_rows, static_argnames=("policy_noise",))
 rollout_rows.__doc__ = """Noise-free (or noisy) rollouts of chosen rows, each its own condition:
 (problem, state, conditions [R, dC], controllers (leading axis R), use_policy [R], noise
 [R, 1, T, dU]) -> Samples [R, 1, ...]; row r acts with the global policy's mean where
-use_policy[r], else with its controller. For diagnostics beyond ``evaluate`` (a training
-condition's controller from a shifted start: scripts/sensitivity.py)."""
+use_policy[r], else with its controller and its noise (``policy_noise=True``, static:
+the policy rows add theirs through the policy's covariance too). For diagnostics beyond
+``evaluate`` (a training condition's controller from a shifted start:
+scripts/sensitivity.py)."""
 
 gps_iteration_evaluating = jax.jit(_gps_iteration_evaluating)
 gps_iteration_evaluating.__doc__ = """``gps_iteration`` and ``evaluate`` of the state it starts from, in one program:

@@ -204,6 +204,7 @@ def train(
     weight_decay: float | jax.Array = 0.0,
     average_fraction: float | jax.Array = 0.0,
     input_noise: jax.Array | None = None,
+    normalizer_rows: jax.Array | None = None,
 ) -> tuple[PolicyState, dict[str, jax.Array]]:
     """Fits mu^pi by precision-weighted regression (thesis section 3.5.1).
 
@@ -236,6 +237,11 @@ def train(
         spread is trusted less (a linear fit's slope on an input uncorrelated with the
         others shrinks by var / (var + std^2)).
         None (the thesis) adds none; the loss metrics are always of the noise-free data.
+      normalizer_rows: [S] bool or None: the rows the first call's z-score is taken from
+        (valid ones among them); None: every valid row. The S-step passes the local
+        controllers' samples here when the policy's own samples are in the data, so the
+        input scaling stays that of the controllers' states (the policy's first rollouts,
+        of an untrained net, would set it for good otherwise).
 
     Returns:
       The new state (Sigma^pi untouched: see ``policy_covariance``) and metrics:
@@ -260,12 +266,15 @@ def train(
     precision = jnp.where(valid[:, None, None], precision, 0.0)
     w = normalize_weights(jnp.where(valid, weights, 0.0), valid)
 
-    # Observation z-score from the valid samples, set once.
+    # Observation z-score from the valid samples (of ``normalizer_rows``), set once.
     count = jnp.maximum(num_valid, 1).astype(obs.dtype)
-    mean = jnp.sum(obs, axis=0) / count
-    var = jnp.sum(jnp.where(valid[:, None], (obs - mean) ** 2, 0.0), axis=0) / count
+    scaled = valid if normalizer_rows is None else valid & normalizer_rows
+    num_scaled = jnp.sum(scaled)
+    scaled_count = jnp.maximum(num_scaled, 1).astype(obs.dtype)
+    mean = jnp.sum(jnp.where(scaled[:, None], obs, 0.0), axis=0) / scaled_count
+    var = jnp.sum(jnp.where(scaled[:, None], (obs - mean) ** 2, 0.0), axis=0) / scaled_count
     std = pooled_std(var, network.obs_groups)
-    set_now = jnp.logical_and(~state.normalizer_frozen, num_valid > 0)
+    set_now = jnp.logical_and(~state.normalizer_frozen, num_scaled > 0)
     state = state.replace(
         obs_mean=jnp.where(set_now, mean, state.obs_mean),
         obs_std=jnp.where(set_now, std, state.obs_std),

@@ -164,8 +164,16 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
         return out
 
     T, N, M = config.T, config.conditions, config.samples
-    samples = phase("sampling (N x M rollouts)", gps._sample, problem, config, state.controllers, keys[0],
-                    sequential=f"{T} control steps")
+    if config.policy_samples:
+        # The policy's own rollouts share the sampling batch and go to the S-step only.
+        samples, policy_samples, _ = phase("sampling (N x (M + Mp) rollouts)",
+                                           gps._sample_and_evaluate, problem, state, keys[0],
+                                           sequential=f"{T} control steps")
+        training_samples = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), samples, policy_samples)
+    else:
+        samples = phase("sampling (N x M rollouts)", gps._sample, problem, config, state.controllers, keys[0],
+                        sequential=f"{T} control steps")
+        training_samples = samples
     cost = phase("cost expansion", lambda p, smp: (
         trajectory_costs(p.cost_fn, smp.X, smp.U).sum(-1),
         jax.vmap(functools.partial(quadratic_expansion, p.cost_fn))(smp.X, smp.U, smp.valid)), problem, samples,
@@ -189,7 +197,7 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
     nu = state.nu if badmm else jnp.ones_like(state.nu)
     lagrange = state.lagrange if badmm else jnp.zeros_like(state.lagrange)
     s_step = phase("S-step (policy training)", gps._s_step, problem, config, state.policy, c_step.controllers,
-                   samples, nu, lagrange, keys[3], sequential=f"{config.policy_steps} Adam steps")
+                   training_samples, nu, lagrange, keys[3], sequential=f"{config.policy_steps} Adam steps")
 
     def relinearise_and_dual(problem, config, policy, prior, samples, controllers, dynamics, nu, lagrange):
         policy_controller = gps._linearize_policy(problem, config, policy, prior, samples).controller

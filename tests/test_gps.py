@@ -171,8 +171,9 @@ def test_condition_jitter_moves_each_sampling_start_within_its_bound_and_keeps_t
 
 def test_policy_samples_act_with_the_policy_and_its_own_noise():
     """GPSConfig.policy_samples: Mp more rows per condition act with the global policy, u =
-    mu(o) + chol eps (eps ~ N(0, I)), so u - mu(o) has the policy's covariance; they start
-    as the sampling rows (jittered alike), and the controllers' samples are unchanged."""
+    mu(o) + chol eps (eps ~ N(0, I)), so u - mu(o) has the policy's (correlated) covariance;
+    they start as the sampling rows (jittered alike, by draws of their own), and the
+    controllers' samples and the evaluation rows after them are unchanged."""
     from gpsjax import gps
     from gpsjax import policy as policy_lib
 
@@ -182,7 +183,7 @@ def test_policy_samples_act_with_the_policy_and_its_own_noise():
     problem = GPSProblem(env=point_mass(), conditions=conditions, cost_fn=point_mass_cost,
                          condition_jitter_scale=jnp.array([1.0, 0.0]))
     state = init_gps_state(problem, config, jax.random.PRNGKey(0))
-    policy_cov = jnp.diag(jnp.array([0.04, 0.01]))
+    policy_cov = jnp.array([[0.04, 0.012], [0.012, 0.01]])
     state = state.replace(policy=policy_lib.set_covariance(state.policy, policy_cov))
     key = jax.random.PRNGKey(3)
     samples, policy_samples, evaluation = gps._sample_and_evaluate(problem, state, key)
@@ -195,16 +196,28 @@ def test_policy_samples_act_with_the_policy_and_its_own_noise():
     offsets = np.asarray(policy_samples.X[:, :, 0, :2] - conditions[:, None])
     assert np.all(np.abs(offsets[..., 0]) <= jitter) and np.all(offsets[..., 1] == 0)
     assert offsets[..., 0].std() > 0.4 * jitter
+    both = min(Mp, config.samples)
+    sample_offsets = np.asarray(samples.X[:, :both, 0, 0] - conditions[:, None, 0])
+    assert not np.allclose(offsets[:, :both, 0], sample_offsets)  # not the controllers' draws
     without = gps._sample(problem, config.replace(policy_samples=0), state.controllers, key)
     np.testing.assert_allclose(np.asarray(samples.X), np.asarray(without.X), rtol=1e-5, atol=1e-6)
+    # With evaluation rows after them (the one-rollout program): the same samples, and the
+    # evaluation of ``evaluate``.
+    tests = conditions[:2] * 0.5
+    samples_too, policy_too, evaluation = gps._sample_and_evaluate(problem, state, key, tests)
+    np.testing.assert_allclose(np.asarray(policy_too.X), np.asarray(policy_samples.X), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(samples_too.X), np.asarray(samples.X), rtol=1e-5, atol=1e-6)
+    alone = evaluate(problem, state, tests)
+    for name in ("local", "policy_train", "policy_test"):
+        np.testing.assert_allclose(np.asarray(evaluation[name].X), np.asarray(alone[name].X), rtol=1e-5, atol=1e-5)
 
 
 def test_policy_samples_teach_the_policy_where_it_goes_and_are_counted_when_they_diverge():
     """With policy_samples the S-step fits the controllers' actions at the states the
     policy itself visits (DAgger-style): after one iteration from a random policy, on a
     fresh draw of the old policy's rollouts its error against K x + k there is a fraction
-    of the error of a policy trained on the controllers' samples alone. A diverged
-    condition's policy samples are counted and kept out of the state."""
+    of the error of a policy trained on the controllers' samples alone. Diverged policy
+    samples are counted and kept out of the state."""
     from gpsjax import gps
 
     Mp = 10
@@ -215,6 +228,7 @@ def test_policy_samples_teach_the_policy_where_it_goes_and_are_counted_when_they
     # Controllers that act (a PD law) so that their labels differ from the random policy.
     K = jnp.broadcast_to(jnp.array([[-4.0, 0.0, -2.0, 0.0], [0.0, -4.0, 0.0, -2.0]]), start.controllers.K.shape)
     start = start.replace(controllers=start.controllers.replace(K=K))
+    _, fresh, _ = gps._sample_and_evaluate(problem, start, jax.random.PRNGKey(7))
     errors = {}
     for count in (0, Mp):
         state = start.replace(config=start.config.replace(policy_samples=count))
@@ -222,16 +236,15 @@ def test_policy_samples_teach_the_policy_where_it_goes_and_are_counted_when_they
         if count:
             assert int(metrics["invalid_policy_samples"]) == 0
             assert np.all(np.isfinite(np.asarray(metrics["policy_sample_cost"])))
-        _, fresh, _ = gps._sample_and_evaluate(problem, start, jax.random.PRNGKey(7))
         labels = jnp.einsum("ntux,nmtx->nmtu", new_state.controllers.K, fresh.X) + new_state.controllers.k[:, None]
         fitted = gps.policy_network(config, problem.env).mean(new_state.policy, fresh.O)
         errors[count] = float(jnp.mean(jnp.sum((fitted - labels) ** 2, -1)))
-    assert errors[Mp] < 0.5 * errors[0], errors
-    broken = np.array(conditions)
-    broken[1] = np.nan
-    new_state, metrics = gps_iteration(problem.replace(conditions=jnp.asarray(broken)), start,
-                                       jax.random.PRNGKey(2))
-    assert int(metrics["invalid_policy_samples"]) == Mp
+    assert errors[Mp] < 0.5 * errors[0], errors  # 0.0123 against 0.313 when written
+    # A policy whose noise factor is NaN diverges on its own rows only: counted, weighted 0,
+    # and the S-step sets a finite covariance afresh.
+    broken = start.replace(policy=start.policy.replace(chol=jnp.full_like(start.policy.chol, jnp.nan)))
+    new_state, metrics = gps_iteration(problem, broken, jax.random.PRNGKey(2))
+    assert int(metrics["invalid_policy_samples"]) == 4 * Mp and int(metrics["invalid_samples"]) == 0
     for leaf in jax.tree.leaves(new_state):
         if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
             assert bool(jnp.all(jnp.isfinite(leaf))), "a NaN policy sample leaked into the GPS state"
