@@ -11,6 +11,7 @@ import pytest
 import tasks
 from tasks import pointmass
 from gpsjax import experiment, gps, trace_cache
+from runs import fresh_process_outputs
 from scripts import train
 
 pytestmark = pytest.mark.slow  # MJX-free, but each test compiles a GPS iteration
@@ -120,10 +121,6 @@ def test_the_key_is_the_same_in_a_new_process(tmp_path):
     """Everything but the arguments' structure, computed in two fresh processes: a part
     of the key that changed between processes (an address, a set order) would make every
     start miss."""
-    import os
-    import subprocess
-    import sys
-
     code = ("import hashlib\n"
             "from gpsjax import gps, trace_cache\n"
             "from tasks import pointmass\n"
@@ -134,12 +131,7 @@ def test_the_key_is_the_same_in_a_new_process(tmp_path):
             "trace_cache._fingerprint(functions, digest)\n"
             f"cache = trace_cache.TraceCache({str(tmp_path)!r})\n"
             "print(digest.hexdigest(), hashlib.sha256(cache._environment_key(functions).encode()).hexdigest())\n")
-    keys = []
-    for _ in range(2):
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
-        assert out.returncode == 0, out.stderr[-2000:]
-        keys.append(out.stdout.split())
+    keys = [out.split() for out in fresh_process_outputs(code)]
     assert keys[0] == keys[1] and len(keys[0]) == 2
 
 

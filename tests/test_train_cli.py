@@ -13,7 +13,7 @@ import pytest
 
 import tasks
 from gpsjax import checkpoint
-from runs import metric_rows
+from runs import fresh_process_outputs, metric_rows
 from scripts import evaluate as evaluate_script
 from scripts import train
 
@@ -353,9 +353,6 @@ def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path,
 def test_compile_cache_counter_tells_a_compile_from_a_cache_read(tmp_path):
     """A fresh process compiles a program and stores it; a second one reads it back: the
     counter train.py reports after the first iteration sees a miss, then a hit."""
-    import subprocess
-    import sys
-
     code = (
         "import jax, jax.numpy as jnp\n"
         "from gpsjax import experiment\n"
@@ -364,12 +361,7 @@ def test_compile_cache_counter_tells_a_compile_from_a_cache_read(tmp_path):
         "with experiment.CompileCacheCounter() as counter:\n"
         "    jax.jit(lambda x: jnp.sin(x) * 3 + 1)(jnp.arange(7.0)).block_until_ready()\n"
         "print(counter.hits, counter.misses, '|', counter.describe(directory))\n")
-    outputs = []
-    for _ in range(2):
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
-        assert out.returncode == 0, out.stderr[-2000:]
-        outputs.append(out.stdout.strip().splitlines()[-1])
+    outputs = [out.strip().splitlines()[-1] for out in fresh_process_outputs(code)]
     (hits, misses), (hits_again, misses_again) = (map(int, o.split("|")[0].split()) for o in outputs)
     assert hits == 0 and misses >= 1 and f"{misses} program" in outputs[0] and "compiled and stored" in outputs[0]
     assert (hits_again, misses_again) == (misses, 0) and "read from the compile cache" in outputs[1], outputs
