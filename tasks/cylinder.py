@@ -102,6 +102,11 @@ noise of 3 mm std to the cylinder position the S-step fits from (``policy.train`
 the same reason; with +-2 mm jitter (2-core CPU, 2026-12-21) it lowered the unseen median
 over iterations 21-50 on seeds 0 and 1 (36.6 -> 34.3, 58.6 -> 47.8 deg) and raised it on
 seed 2 (28.2 -> 105), so it did not pay over the three seeds and stays off.
+``--set policy_samples=10`` (not the default; the thesis samples the controllers only)
+adds rollouts of the policy itself, labelled by the local controllers, to the S-step;
+with +-2 mm jitter (2-core CPU, 2026-12-21) it raised the unseen median over iterations
+21-50 on seeds 1 and 2 (58.6 -> 84.3, 28.2 -> 73.0 deg): the controllers' linear laws
+extrapolate badly at the states the policy drifts to, so it stays off.
 
 Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) is the
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
