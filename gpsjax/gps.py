@@ -529,9 +529,7 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
         samples, policy_samples, evaluation = _sample(problem, config, state.controllers, sample_key), None, None
     else:
         samples, policy_samples, evaluation = _sample_and_evaluate(problem, state, sample_key, test_conditions)
-    # The S-step's data: the controllers' samples, and the policy's where it has its own.
-    training_samples = samples if policy_samples is None else jax.tree.map(
-        lambda a, b: jnp.concatenate([a, b], axis=1), samples, policy_samples)
+    training_samples = _s_step_samples(samples, policy_samples)
     sample_costs = trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)  # [N, M]
 
     # 2. Quadratic cost expansion along the samples (autodiff).
@@ -681,8 +679,15 @@ def _policy_sampling_rows(problem: GPSProblem, state: GPSState, key):
     N, Mp, T, dU = config.conditions, config.policy_samples, config.T, problem.env.dU
     policy_key = jax.random.fold_in(key, 2)
     noise = exploration_noise(policy_key, (N, Mp, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
-    starts, controllers, row_noise = _sampling_rows(problem, config, state.controllers, noise, policy_key)
-    return starts, controllers, row_noise
+    return _sampling_rows(problem, config, state.controllers, noise, policy_key)
+
+
+def _s_step_samples(samples: Samples, policy_samples: Optional[Samples]) -> Samples:
+    """The S-step's data: the controllers' samples [N, M, ...], followed along the sample
+    axis by the policy's own [N, Mp, ...] where there are any -> [N, M + Mp, ...]."""
+    if policy_samples is None:
+        return samples
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), samples, policy_samples)
 
 
 def _sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditions: Optional[jax.Array] = None):

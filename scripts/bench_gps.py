@@ -169,7 +169,7 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
         samples, policy_samples, _ = phase("sampling (N x (M + Mp) rollouts)",
                                            gps._sample_and_evaluate, problem, state, keys[0],
                                            sequential=f"{T} control steps")
-        training_samples = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), samples, policy_samples)
+        training_samples = gps._s_step_samples(samples, policy_samples)
     else:
         samples = phase("sampling (N x M rollouts)", gps._sample, problem, config, state.controllers, keys[0],
                         sequential=f"{T} control steps")
