@@ -45,7 +45,8 @@ from gpsjax.run_config import (START_CHOICES, Run, RunError, TaskSource, check_t
                                make_config, merge_overrides, parse_overrides, resolve_task,
                                resolve_start, start_choices)
 from gpsjax.run_files import (BEST, BEST_RECORD, CHECKPOINTS, METRICS, PLOT, RUN_RECORD,  # noqa: F401
-                              best_choice, best_row, is_run_directory, prepare_directory, read_best,
+                              best_choice, best_row, discard_unstarted, is_run_directory, lock_directory,
+                              prepare_directory, read_best,
                               read_metrics, reconcile_best, repair_metrics, resume_settings, resume_step,
                               save_best, validation_score, warn)
 from gpsjax.report import (CURVES, PROBLEM_COUNTERS, learning_curve_figure, plot_learning_curve,  # noqa: F401
@@ -59,10 +60,35 @@ def enable_compile_cache(directory: Optional[str] = None) -> Optional[str]:
     """Turns on JAX's persistent compilation cache in ``directory`` (None: the
     GPSJAX_COMPILE_CACHE variable, else ~/.cache/gpsjax/xla; "" leaves it off). The first
     iteration's compile dominates a short run; a rerun with the same shapes reads it back."""
+    default = directory is None and "GPSJAX_COMPILE_CACHE" not in os.environ
     if directory is None:
         directory = os.environ.get("GPSJAX_COMPILE_CACHE", DEFAULT_COMPILE_CACHE)
     if not directory:
         return None
+    try:
+        return _checked_cache(directory)
+    except RunError as error:
+        if not default:
+            raise
+        # Nobody asked for this place: a read-only home costs the cache, not the run.
+        warn(f"{error}; running without it")
+        return None
+
+
+def _checked_cache(directory: str) -> str:
+    # Checked here, not when the first program is stored: JAX would then raise deep inside
+    # the first compile, or skip storing it while the run reports it stored.
+    if os.path.exists(directory) and not os.path.isdir(directory):
+        raise RunError(f"compile cache {directory} is not a directory; pass --compile-cache DIR, or '' to "
+                       f"turn the cache off")
+    try:
+        os.makedirs(directory, exist_ok=True)
+    except OSError as error:
+        raise RunError(f"cannot create the compile cache {directory}: {error.strerror or error}; pass "
+                       f"--compile-cache DIR, or '' to turn the cache off") from None
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise RunError(f"compile cache {directory} is not writable; pass --compile-cache DIR, or '' to turn "
+                       f"the cache off")
     jax.config.update("jax_compilation_cache_dir", directory)
     return directory
 
@@ -160,6 +186,42 @@ def augmented_environment(task, inputs):
     return _AUGMENTED[key]
 
 
+def batch_bytes(config, env, evaluated: int) -> int:
+    """A lower bound on the memory one iteration holds at once: the float32 trajectories
+    [.., T + 1, dX + dU + dO] of its N x M samples and of the evaluation's rollouts (local
+    and policy on the N training conditions, the policy on ``evaluated`` more). The
+    simulator's own state per rollout, the dynamics fit and the S-step come on top."""
+    per_step = 4 * (env.dX + env.dU + env.dO) * (config.T + 1)
+    return per_step * (config.conditions * config.samples + 2 * config.conditions + evaluated)
+
+
+def device_memory_bytes() -> Optional[int]:
+    """What the default device can hold: an accelerator's allocator limit, the machine's
+    physical memory for the CPU; None where neither is known."""
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        stats = device.memory_stats() or {}
+        return stats.get("bytes_limit")
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(config, env, evaluated: int, available: Optional[int] = None) -> None:
+    """RunError, before anything is sampled or compiled, where even ``batch_bytes``'s lower
+    bound exceeds the device's memory (``available``: ``device_memory_bytes()``): such a
+    batch would end minutes later in an out-of-memory error, or compile for as long."""
+    available = device_memory_bytes() if available is None else available
+    needed = batch_bytes(config, env, evaluated)
+    if available and needed > available:
+        gib = lambda n: f"{n / 2 ** 30:,.1f} GiB"
+        raise RunError(f"this batch needs more than {gib(needed)} ({config.conditions} conditions x "
+                       f"{config.samples} samples + {evaluated} evaluated, T = {config.T}), the "
+                       f"{jax.devices()[0].platform} has {gib(available)}; use fewer --conditions, --samples "
+                       f"or --test-conditions, or a shorter --horizon")
+
+
 def build_run(directory: str, task: Task, seed: int, overrides: dict, test_conditions: int,
               validation_conditions: int = 0, start: str = "task") -> Run:
     """A run of ``task`` (a ``gpsjax.task.Task``: one of tasks/ via ``tasks.get``, or your
@@ -174,7 +236,16 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
         raise RunError(f"test conditions must be positive, got {test_conditions}")
     if validation_conditions < 0:
         raise RunError(f"validation conditions must be non-negative, got {validation_conditions}")
-    # Conditions before the environment: a sampling the task cannot do is refused at once.
+    from gpsjax import policy_inputs
+
+    try:
+        inputs = policy_inputs.from_config(config, task.history_entries, task.privileged_state)
+        task_env = environment(task)
+        env, cost = augmented_environment(task, inputs)
+    except ValueError as error:
+        raise RunError(f"task {task.name!r}: {error}") from None
+    check_memory(config, env, test_conditions + validation_conditions)
+    # The memory check first: a batch no machine holds is refused before it is sampled.
     conditions = jnp.asarray(task.training_conditions(seed, config.conditions, config.condition_sampling))
     # An option at 0 gives the problem no scale, so the problem (and so the program) stays
     # as without the option.
@@ -185,14 +256,6 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
                 raise RunError(f"{option} is not defined for task {task.name!r} "
                                f"(it gives no {option}_scale)")
             scales[option + "_scale"] = jnp.asarray(getattr(task, option + "_scale"), conditions.dtype)
-    from gpsjax import policy_inputs
-
-    try:
-        inputs = policy_inputs.from_config(config, task.history_entries, task.privileged_state)
-        task_env = environment(task)
-        env, cost = augmented_environment(task, inputs)
-    except ValueError as error:
-        raise RunError(f"task {task.name!r}: {error}") from None
     if "policy_input_noise_scale" in scales:
         scales["policy_input_noise_scale"] = policy_inputs.pad_observation_scale(
             scales["policy_input_noise_scale"], task_env, env)

@@ -2,7 +2,9 @@
 
 A run directory holds
   run.json        what produced it (task, seed, config, iteration count), written first
-  metrics.jsonl   one JSON object per finished iteration
+  metrics.jsonl   one JSON object per finished iteration (its ``iteration`` counts from 0,
+                  the console's from 1)
+  .lock           while a process writes the run (RunLock)
   learning_curve.png  cost and the task's headline metric per iteration (thesis Fig. 11;
                   gpsjax.report draws it)
   checkpoints/    orbax checkpoints of the full GPS state, one per iteration
@@ -25,10 +27,13 @@ and choosing, saving and repairing best/. The loop that writes an iteration's fi
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import os
 import shutil
+import socket
 import sys
+import time
 from typing import Optional
 
 import numpy as np
@@ -45,6 +50,7 @@ PLOT = "learning_curve.png"
 CHECKPOINTS = "checkpoints"
 BEST = "best"
 BEST_RECORD = "best.json"
+LOCK = ".lock"  # held (fcntl.flock) while a process writes the run; names its holder
 
 
 def is_run_directory(directory: str) -> bool:
@@ -55,6 +61,106 @@ def is_run_directory(directory: str) -> bool:
 def warn(message: str) -> None:
     """One line on stderr: something was repaired or is suspect, and the run goes on."""
     print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+class RunLock:
+    """An exclusive lock on a run directory for as long as one process writes it, so two
+    writers (two ``--resume`` of one run) cannot interleave their iterations.
+
+    ``fcntl.flock`` on DIR/.lock, which holds who took it (pid, host, time) for the
+    refusal to name; the kernel lets it go when the process dies, even by kill -9, so a
+    stale file never blocks a resume. The file is removed on release."""
+
+    def __init__(self, directory: str):
+        self.path = os.path.join(directory, LOCK)
+        self._handle = None
+
+    def acquire(self) -> "RunLock":
+        while True:
+            handle = open(self.path, "a+")
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = handle.read().strip() or "another process"
+                handle.close()
+                raise RunError(f"{os.path.dirname(self.path)} is being written by {holder}; wait for it to end "
+                               f"or choose another --output") from None
+            # The holder before us may have removed the file between our open and our lock:
+            # then we hold a lock on a file nobody else can see. Start over on the new one.
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(handle.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            handle.close()
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()} on {socket.gethostname()} since "
+                     f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        handle.flush()
+        self._handle = handle
+        return self
+
+    def release(self) -> None:
+        if self._handle is not None:
+            try:
+                os.remove(self.path)
+            except OSError:
+                pass
+            self._handle.close()  # closing drops the flock
+            self._handle = None
+
+    def __enter__(self) -> "RunLock":
+        return self if self._handle is not None else self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def lock_directory(directory: str) -> RunLock:
+    """Creates ``directory`` if needed and locks it for this process (RunLock); RunError,
+    one line, when another process holds it or the directory cannot be made or written
+    (a file in the way, a read-only file system, no permission)."""
+    if os.path.exists(directory) and not os.path.isdir(directory):
+        raise RunError(f"{directory} exists and is not a directory")
+    try:
+        os.makedirs(directory, exist_ok=True)
+        return RunLock(directory).acquire()
+    except OSError as error:
+        raise RunError(f"cannot write the run directory {directory}: "
+                       f"{error.strerror or error} ({error.filename or directory})") from None
+
+
+def finished_nothing(directory: str) -> bool:
+    """Whether a run directory holds no finished iteration: no checkpoint and no metrics
+    row (a start that failed or was stopped before its first iteration ended)."""
+    checkpoints = os.path.join(directory, CHECKPOINTS)
+    if checkpoint.steps(checkpoints):
+        return False
+    path = os.path.join(directory, METRICS)
+    return not os.path.exists(path) or not open(path).read().strip()
+
+
+def discard_unstarted(directory: str, created: bool) -> bool:
+    """After a start that failed before its first iteration finished: removes what it
+    wrote (run.json, an empty checkpoints/, the directory itself if ``created`` and now
+    empty), so the corrected command into the same --output is not refused. Touches
+    nothing of a run that finished an iteration. Returns whether anything was removed."""
+    if not is_run_directory(directory) or not finished_nothing(directory):
+        return False
+    for name in (RUN_RECORD, METRICS, PLOT):
+        path = os.path.join(directory, name)
+        if os.path.isfile(path):
+            os.remove(path)
+    for name in (CHECKPOINTS, BEST):
+        path = os.path.join(directory, name)
+        if os.path.isdir(path) and not checkpoint.steps(path):
+            shutil.rmtree(path, ignore_errors=True)
+    if created and not [name for name in os.listdir(directory) if name != LOCK]:
+        shutil.rmtree(directory, ignore_errors=True)
+    return True
 
 
 def _plain(value):
@@ -113,15 +219,22 @@ def prepare_directory(run: Run, resume: bool) -> int:
 
     Never overwrites: a directory holding another run is refused unless ``resume`` and
     its record matches this run's task, seed and config (the first field that differs is
-    named). A resumed run continues from its last checkpoint; the checkpoints are the
-    truth and the rest is repaired to match them, with a one-line warning each: unfinished
-    saves are removed, an unsealed last step (killed before its seal) is dropped, later
-    and partial metrics lines are dropped, best/ and best.json are rebuilt from the
-    metrics where a kill left them behind. A corrupt last checkpoint is refused, naming
-    the last intact one: falling back silently would throw iterations away."""
+    named); only a run that never finished an iteration (a failed or stopped start) is
+    replaced, with a warning. A resumed run continues from its last checkpoint whose
+    iterations all have their metrics rows; the checkpoints are the truth and the rest is
+    repaired to match them, with a one-line warning each: unfinished saves are removed,
+    an unsealed last step (killed before its seal) is dropped, later, duplicate and
+    unreadable metrics lines are dropped (a checkpoint whose rows are gone is dropped
+    too, and its iterations run again), best/ and best.json are rebuilt from the metrics
+    where a kill left them behind. A corrupt last checkpoint is refused, naming the last
+    intact one, and so are metrics without any checkpoint: falling back silently would
+    throw iterations away. Call it holding the directory's lock (``lock_directory``)."""
     directory = run.directory
     if os.path.exists(directory) and not os.path.isdir(directory):
         raise RunError(f"{directory} exists and is not a directory")
+    if is_run_directory(directory) and not resume and finished_nothing(directory):
+        warn(f"replacing the record of a run in {directory} that never finished an iteration")
+        discard_unstarted(directory, created=False)
     if is_run_directory(directory):
         if not resume:
             raise RunError(f"{directory} already holds a run; pass --resume to continue it or choose "
@@ -146,25 +259,34 @@ def prepare_directory(run: Run, resume: bool) -> int:
                     key = f"{key} ({', '.join(f'{k}: {saved[key].get(k)!r} stored' for k in fields)})"
                 raise RunError(f"{directory} holds a run with a different {key}; resume it with the same "
                                f"settings or choose another --output")
-        step = resume_step(directory)
+        step, rows = repair_metrics(directory, resume_step(directory))
         if step > run.iterations:
             raise RunError(f"{directory} already ran {step} iterations, more than --iterations {run.iterations}")
         if step > 0:
             _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, step)
             run.state = place_state(restored)
-        rows = repair_metrics(directory, step)
         note = reconcile_best(directory, run.task, rows)
         if note:
             warn(note)
-        checkpoint.write_sidecar(os.path.join(directory, RUN_RECORD), {**saved, "iterations": run.iterations})
+        _write_record(directory, {**saved, "iterations": run.iterations})
         return step
     if resume:
         raise RunError(f"nothing to resume: {directory} holds no run")
-    if os.path.isdir(directory) and os.listdir(directory):
+    if os.path.isdir(directory) and [name for name in os.listdir(directory) if name != LOCK]:
         raise RunError(f"{directory} is not empty and holds no run; choose another --output")
-    os.makedirs(directory, exist_ok=True)
-    checkpoint.write_sidecar(os.path.join(directory, RUN_RECORD), run.record)
+    try:
+        os.makedirs(directory, exist_ok=True)
+    except OSError as error:
+        raise RunError(f"cannot create the run directory {directory}: {error.strerror or error}") from None
+    _write_record(directory, run.record)
     return 0
+
+
+def _write_record(directory: str, record: dict) -> None:
+    try:
+        checkpoint.write_sidecar(os.path.join(directory, RUN_RECORD), record)
+    except OSError as error:
+        raise RunError(f"cannot write {os.path.join(directory, RUN_RECORD)}: {error.strerror or error}") from None
 
 
 def resume_step(directory: str) -> int:
@@ -193,45 +315,70 @@ def resume_step(directory: str) -> int:
     return step
 
 
-def _parse_metrics(path: str) -> tuple[list[dict], bool]:
-    """The rows of a metrics file and whether its last line was partial (dropped: the
-    process died while writing it). Any other unreadable line is a RunError naming it."""
+def _parse_metrics(path: str) -> tuple[list[dict], list[int], bool]:
+    """The readable rows of a metrics file, the numbers of its unreadable lines, and
+    whether the unreadable one was its last (a process died while writing it)."""
     with open(path) as handle:
         lines = handle.read().split("\n")
     numbered = [(number, line) for number, line in enumerate(lines, 1) if line.strip()]
-    rows, partial = [], False
-    for index, (number, line) in enumerate(numbered):
+    rows, unreadable = [], []
+    for number, line in numbered:
         try:
             row = json.loads(line)
             if not isinstance(row, dict) or not isinstance(row.get("iteration"), int):
                 raise ValueError("no iteration")
-        except ValueError as error:
-            if index == len(numbered) - 1:
-                partial = True
-                break
-            raise RunError(f"{path} line {number} is unreadable ({error}); remove that line or the run") from None
+        except ValueError:
+            unreadable.append(number)
+            continue
         rows.append(row)
-    return rows, partial
+    return rows, unreadable, bool(numbered) and unreadable[-1:] == [numbered[-1][0]]
 
 
-def repair_metrics(directory: str, iterations: int) -> list[dict]:
-    """Keeps the metrics rows of the first ``iterations`` iterations (the checkpointed
-    ones) and returns them; a partial last line is dropped with a warning naming the file.
-    RunError if a checkpointed iteration has no row (the file was edited or lost)."""
+def repair_metrics(directory: str, step: int) -> tuple[int, list[dict]]:
+    """Makes metrics.jsonl hold one row for each of the first iterations and returns (the
+    step to resume from, those rows): ``step`` (the last intact checkpoint) when the rows
+    of iterations 1..step are all there, else the last checkpoint up to which they are,
+    the later checkpoints dropped so that their iterations run again (with one seed, the
+    same numbers). Unreadable, duplicate and later lines are dropped; each repair is a
+    warning naming the file. RunError if rows exist without any checkpoint (checkpoints/
+    was removed: resuming would silently start over) or the checkpoint to go back to is
+    gone."""
     path = os.path.join(directory, METRICS)
-    rows, partial = _parse_metrics(path) if os.path.exists(path) else ([], False)
+    rows, unreadable, partial = _parse_metrics(path) if os.path.exists(path) else ([], [], False)
     if partial:
         warn(f"dropped the partial last line of {path}: the run was stopped while writing it")
-    kept = [row for row in rows if row["iteration"] < iterations]
-    if [row["iteration"] for row in kept] != list(range(iterations)):
-        have = sorted({row["iteration"] + 1 for row in kept})
-        raise RunError(f"{path} lacks rows of iterations its checkpoints hold (checkpoint {iterations}; "
-                       f"rows for iterations {have or 'none'}); restore the file or start a new run")
-    if partial or len(kept) != len(rows):
+    other = unreadable[:-1] if partial else unreadable
+    if other:
+        warn(f"dropped unreadable line(s) {', '.join(map(str, other))} of {path}")
+    first = {}
+    for row in rows:
+        first.setdefault(row["iteration"], row)
+    if len(first) < len(rows):
+        warn(f"dropped {len(rows) - len(first)} repeated line(s) of {path} (two processes wrote the run)")
+    have = 0
+    while have in first:
+        have += 1
+    checkpoints = os.path.join(directory, CHECKPOINTS)
+    if step == 0 and rows:
+        raise RunError(f"{directory} holds metrics of {len(first)} iteration(s) but no checkpoint in {checkpoints}: "
+                       f"the run cannot continue; move {METRICS} away to start it over, or choose another --output")
+    if have < step:
+        back = max([s for s in checkpoint.steps(checkpoints) if s <= have], default=0)
+        if back == 0:  # going back to nothing would delete every checkpoint
+            raise RunError(f"{path} lacks the row of iteration {have + 1} and no checkpoint before it is left "
+                           f"to go back to; restore the file or start a new run")
+        for later in checkpoint.steps(checkpoints):
+            if later > back:
+                shutil.rmtree(os.path.join(checkpoints, str(later)))
+        again = f"iteration {step} runs" if back + 1 == step else f"iterations {back + 1}..{step} run"
+        warn(f"{path} lacks the row of iteration {have + 1}: went back to checkpoint {back}; {again} again")
+        step = back
+    kept = [first[i] for i in range(step)]
+    if kept != rows or unreadable:
         with open(path + ".tmp", "w") as handle:
             handle.writelines(json.dumps(row) + "\n" for row in kept)
         os.replace(path + ".tmp", path)
-    return kept
+    return step, kept
 
 
 def read_metrics(directory: str) -> list[dict]:
@@ -240,7 +387,11 @@ def read_metrics(directory: str) -> list[dict]:
     path = os.path.join(directory, METRICS)
     if not os.path.exists(path):
         return []
-    return _parse_metrics(path)[0]
+    rows, unreadable, partial = _parse_metrics(path)
+    if unreadable[:-1] if partial else unreadable:
+        raise RunError(f"{path} line {(unreadable[:-1] if partial else unreadable)[0]} is unreadable; "
+                       f"--resume repairs the file")
+    return rows
 
 
 def validation_score(task, row: dict) -> float:

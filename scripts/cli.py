@@ -6,6 +6,7 @@ import argparse
 import csv
 import os
 import sys
+from typing import Optional
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -61,6 +62,24 @@ def run_directory(text: str) -> str:
     return text
 
 
+def unwritable_reason(path: str) -> Optional[str]:
+    """Why a new file at ``path`` could not be written (its directory missing, not a
+    directory, read-only, no permission), or None where it can: checked before the work
+    that produces it, so a render or an evaluation is not lost at its end. Tried with a
+    probe file, which answers for a read-only file system and for root alike."""
+    import tempfile
+
+    directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        return f"its directory {directory} does not exist"
+    try:
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".gpsjax-probe-"):
+            pass
+    except OSError as error:
+        return f"its directory {directory} is not writable ({error.strerror or error})"
+    return None
+
+
 def add_compile_cache_argument(parser: argparse.ArgumentParser) -> None:
     """--compile-cache, the same for every script that compiles a GPS program: the first
     compile of a finger program takes a minute or more on a CPU, a cached one seconds.
@@ -105,8 +124,8 @@ def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_ca
     from gpsjax import experiment
     from gpsjax.checkpoint import CheckpointError
 
-    experiment.enable_compile_cache(compile_cache)
     try:
+        experiment.enable_compile_cache(compile_cache)
         return experiment.load_run(run_dir, tasks.get, best=best)
     except (experiment.RunError, CheckpointError) as error:
         parser.fail(str(error))

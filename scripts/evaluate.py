@@ -26,7 +26,8 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
-                         non_negative_int, positive_int, run_directory, write_new_csv)
+                         non_negative_int, positive_int, run_directory, unwritable_reason,
+                         write_new_csv)
 
 
 def main(argv=None) -> int:
@@ -47,6 +48,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.per_condition and os.path.exists(args.per_condition):
         parser.fail(f"{args.per_condition} exists; choose another --per-condition file")
+    if args.per_condition and unwritable_reason(args.per_condition):
+        parser.fail(f"cannot write --per-condition {args.per_condition}: {unwritable_reason(args.per_condition)}")
 
     import jax.numpy as jnp
     import numpy as np

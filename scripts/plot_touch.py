@@ -112,7 +112,10 @@ def main(argv=None) -> int:
     from gpsjax import checkpoint, experiment
     from tasks import cylinder
 
-    experiment.enable_compile_cache(args.compile_cache)
+    try:
+        experiment.enable_compile_cache(args.compile_cache)
+    except experiment.RunError as error:
+        parser.fail(str(error))
     try:
         record = checkpoint.read_sidecar(os.path.join(args.run_dir, experiment.RUN_RECORD))
         if not isinstance(record, dict):

@@ -27,7 +27,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
-                         positive_float, positive_int, run_directory)
+                         positive_float, positive_int, run_directory, unwritable_reason)
 
 GL_CANDIDATES = ("egl", "osmesa")
 GL_HINT = ("install an offscreen OpenGL library: EGL (apt-get install libegl1, with a GPU driver or Mesa) "
@@ -470,6 +470,10 @@ def main(argv=None) -> int:
             parser.fail(f"--output {output!r} must end in .mp4 or .gif")
         if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
             parser.fail(f"the directory of --output {output!r} does not exist")
+    for path in [output] if output is not None else final_frame_paths(args.final_frame, args.conditions):
+        reason = unwritable_reason(path)
+        if reason:
+            parser.fail(f"cannot write {path}: {reason}")
     if output is not None:
         _refuse_existing(parser, output, args.overwrite, "--output")
         if os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
@@ -487,7 +491,10 @@ def main(argv=None) -> int:
     import tasks
     from gpsjax import checkpoint, experiment  # heavy imports after the cheap checks
 
-    experiment.enable_compile_cache(args.compile_cache)
+    try:
+        experiment.enable_compile_cache(args.compile_cache)
+    except experiment.RunError as error:
+        parser.fail(str(error))
 
     # The task first, from the record alone: a task without a scene fails before the
     # (possibly slow) rebuild of its run.

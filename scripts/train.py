@@ -45,7 +45,8 @@ def main(argv=None) -> int:
             bar.close()
         output = where.get("output")
         if output is None or not os.path.exists(os.path.join(output, "run.json")):
-            print("interrupted before training started", file=sys.stderr, flush=True)
+            kept = "; nothing was kept" if where.get("discarded") else ""
+            print(f"interrupted before the first iteration finished{kept}", file=sys.stderr, flush=True)
             return INTERRUPTED
         from gpsjax import checkpoint
 
@@ -107,7 +108,10 @@ def _main(argv, where: dict) -> int:
     from gpsjax import experiment  # heavy imports after argument checks
     from gpsjax.checkpoint import CheckpointError
 
-    cache_directory = experiment.enable_compile_cache(args.compile_cache)
+    try:
+        cache_directory = experiment.enable_compile_cache(args.compile_cache)
+    except experiment.RunError as error:
+        parser.fail(str(error))
 
     task = args.task or "finger"
     seed = 0 if args.seed is None else args.seed
@@ -129,12 +133,58 @@ def _main(argv, where: dict) -> int:
                             validation_conditions=20 if args.validation_conditions is None
                             else args.validation_conditions, start=args.start or "task")
         run = experiment.build_run(output, **settings)
-        start = experiment.prepare_directory(run, args.resume)
-    except (experiment.RunError, CheckpointError, ValueError) as error:
+        created = not os.path.exists(output)
+        # Held until this process ends: a second writer of the run is refused, naming us.
+        lock = experiment.lock_directory(output)
+        try:
+            start = experiment.prepare_directory(run, args.resume)
+        except BaseException:
+            _remove_if_empty(output, created)
+            lock.release()
+            raise
+    except (experiment.RunError, CheckpointError, ValueError, MemoryError) as error:
         parser.fail(str(error))
+    try:
+        return _train(args, run, start, cache_directory, parser)
+    except BaseException as error:
+        # A start that failed or was stopped before its first iteration finished leaves
+        # nothing behind that would refuse the corrected command.
+        if start == 0 and experiment.discard_unstarted(output, created):
+            where["discarded"] = True
+        if isinstance(error, Exception) and _out_of_memory(error):
+            parser.fail(f"out of memory for this batch ({_first_line(error)}); use fewer --conditions, "
+                        f"--samples or --test-conditions, or a shorter --horizon")
+        raise
+    finally:
+        lock.release()
 
+
+def _out_of_memory(error: Exception) -> bool:
+    return isinstance(error, MemoryError) or "RESOURCE_EXHAUSTED" in str(error)
+
+
+def _first_line(error: Exception) -> str:
+    text = str(error).strip().splitlines()
+    return (text[0] if text else type(error).__name__)[:200]
+
+
+def _remove_if_empty(directory: str, created: bool) -> None:
+    """The directory lock_directory made for a start refused before it wrote anything."""
+    from gpsjax.run_files import LOCK
+
+    if created and os.path.isdir(directory) and not [n for n in os.listdir(directory) if n != LOCK]:
+        import shutil
+
+        shutil.rmtree(directory, ignore_errors=True)
+
+
+def _train(args, run, start: int, cache_directory, parser) -> int:
     import jax
     from tqdm import tqdm
+
+    from gpsjax import experiment
+
+    output = run.directory
 
     print(f"{run.task.name}: {run.iterations} iterations, N={run.config.conditions} x M={run.config.samples}, "
           f"T={run.config.T}, {run.config.algorithm}, device {_device(args.deterministic)}; writing {output}",
@@ -142,11 +192,10 @@ def _main(argv, where: dict) -> int:
     headline = run.task.headline
     rows = experiment.read_metrics(output)
     if start < run.iterations:
-        print(compile_notice(run.task, jax.devices()[0].platform), flush=True)
-    # smoothing=0: the rate is iterations over time since the bar's start, which is reset
-    # after the first iteration, so the compile does not inflate the ETA.
-    bar = tqdm(total=run.iterations, initial=start, unit="it", disable=args.no_progress, dynamic_ncols=True,
-               smoothing=0, desc="compiling")
+        print(compile_notice(run.task, jax.devices()[0].platform, cache_directory), flush=True)
+    # The bar starts after the first iteration, which holds the compile: its rate and ETA
+    # then count training alone, and no "compiling 0%" bar is left above the first line.
+    bar = None
     traced = experiment.make_trace_cache(cache_directory) if args.trace_cache else None
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
     for row in experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced):
@@ -156,29 +205,39 @@ def _main(argv, where: dict) -> int:
             cache.stop()
             said = [cache.describe(cache_directory), traced.describe() if traced else ""]
             cached, cache = f" ({'; '.join(part for part in said if part)})", None
-        status = {"cost": f"{row['local_cost']:.3g}", "local": f"{row[f'local_{headline}']:.3g}",
-                  "seen": f"{row[f'policy_train_{headline}']:.3g}",
-                  "unseen": f"{row[f'policy_test_{headline}']:.3g}", "s": f"{row['seconds']:.1f}"}
+        unit = headline_unit(headline)
+        status = {"cost": f"{row['local_cost']:.3g}", "local": f"{row[f'local_{headline}']:.3g}{unit}",
+                  "seen": f"{row[f'policy_train_{headline}']:.3g}{unit}",
+                  "unseen": f"{row[f'policy_test_{headline}']:.3g}{unit}", "s": f"{row['seconds']:.1f}"}
         problems = experiment.problem_status(row)
         if problems:  # only when non-zero: a run that learns nothing must not look fine
             status["PROBLEMS"] = problems
         if args.no_progress:
             print(f"iteration {row['iteration'] + 1}: " + " ".join(f"{k}={v}" for k, v in status.items()) + cached,
                   flush=True)
-        elif bar.n == start:  # the first iteration held the compile: time only the rest
-            bar.write(f"iteration {row['iteration'] + 1}: {row['seconds']:.0f} s, compile included{cached}",
-                      file=sys.stderr)
-            bar.set_description("training", refresh=False)
-            bar.n = bar.initial = start + 1
-            bar.start_t = bar.last_print_t = bar._time()
+        elif bar is None:
+            print(f"iteration {row['iteration'] + 1}: {row['seconds']:.0f} s, compile included{cached}",
+                  file=sys.stderr, flush=True)
+            # smoothing=0: the rate is iterations over the time since this first row.
+            bar = tqdm(total=run.iterations, initial=row["iteration"] + 1, unit="it", dynamic_ncols=True,
+                       smoothing=0, desc="training")
             bar.set_postfix(status)
         else:
             bar.set_postfix(status, refresh=False)
             bar.update(1)
-    bar.close()
+    if bar is not None:
+        bar.close()
     print(experiment.summary_table(run.task, rows, output))
     print(f"plot: {os.path.join(output, experiment.PLOT)}")
     return 0
+
+
+# The unit a headline metric's name ends with, as the progress line writes it.
+UNITS = {"deg": "deg", "cm": "cm", "mm": "mm", "m": "m"}
+
+
+def headline_unit(headline: str) -> str:
+    return UNITS.get(headline.rsplit("_", 1)[-1], "")
 
 
 def _device(deterministic: bool) -> str:
@@ -190,10 +249,13 @@ def _device(deterministic: bool) -> str:
         if platform == "gpu" else platform
 
 
-def compile_notice(task, platform: str) -> str:
+def compile_notice(task, platform: str, cache_directory=None) -> str:
     """The line printed before the first iteration, which compiles the whole GPS iteration
-    first (minutes on a CPU for an MJX task): says so, with the task's measured CPU figure."""
+    first (minutes on a CPU for an MJX task): says so, with the task's measured CPU figure
+    where the compile cache is empty (else the programs may well be read back in seconds)."""
     seconds = getattr(task, "cpu_compile_seconds", None)
+    if cache_directory and os.path.isdir(cache_directory) and os.listdir(cache_directory):
+        return "compiling the first iteration, or reading it from the compile cache..."
     if platform == "cpu" and seconds:
         estimate = f"about {seconds / 60:.0f} min" if seconds >= 120 else f"about {seconds:.0f} s"
         return (f"compiling the first iteration ({estimate} on a 2-core CPU; seconds when the compile "

@@ -236,15 +236,108 @@ def test_unsealed_truncated_checkpoint_and_edited_run_record_are_one_line(straig
         assert "of shape (64,) where this run expects (32,)" in err and "run.json" in err
 
 
-def test_unreadable_metrics_line_is_named(straight, copy, capsys):
+# --- metrics that lost rows: back to the last checkpoint they cover, and run again --------
+
+def _lose_line(d, index, keep=0):
+    """Line ``index`` of metrics.jsonl cut to its first ``keep`` characters (0: garbage)."""
+    path = os.path.join(d, "metrics.jsonl")
+    lines = open(path).read().splitlines(keepends=True)
+    lines[index] = (lines[index][:keep] if keep else "#?!garbage") + "\n"
+    open(path, "w").write("".join(lines))
+
+
+@pytest.mark.parametrize("index, keep, warning", [
+    (1, 0, "dropped unreadable line(s) 2"),  # a garbage line between two good ones
+    (2, 40, "dropped the partial last line"),  # truncated, though checkpoint 3 was written
+], ids=["garbage-middle-line", "truncated-last-line-with-its-checkpoint"])
+def test_lost_metrics_rows_go_back_to_their_checkpoint_and_run_again(index, keep, warning, straight, copy,
+                                                                       capsys):
     directory = copy()
-    lines = open(os.path.join(directory, "metrics.jsonl")).read().splitlines(keepends=True)
-    lines[1] = lines[1][:40] + "\n"
-    open(os.path.join(directory, "metrics.jsonl"), "w").write("".join(lines))
+    _lose_line(directory, index, keep)
+    capsys.readouterr()
+    assert train.main(["--resume", "--output", directory, "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert warning in err and f"went back to checkpoint {index}" in err and "Traceback" not in err
+    _assert_same_run(directory, straight)
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda d: shutil.rmtree(_checkpoints(d)), "holds metrics of 3 iteration(s) but no checkpoint"),
+    (lambda d: os.remove(os.path.join(d, "metrics.jsonl")), "lacks the row of iteration 1"),
+], ids=["checkpoints-deleted", "metrics-deleted"])
+def test_resume_never_silently_starts_over(damage, message, straight, copy, capsys):
+    directory = copy()
+    damage(directory)
+    files = {name: open(os.path.join(directory, name), "rb").read() for name in ("metrics.jsonl", "run.json")
+             if os.path.exists(os.path.join(directory, name))}
+    checkpoints = checkpoint.steps(_checkpoints(directory))
     with pytest.raises(SystemExit) as exit_info:
         train.main(["--resume", "--output", directory])
+    assert exit_info.value.code == 2 and message in _one_line(capsys)
+    assert files == {name: open(os.path.join(directory, name), "rb").read() for name in files}
+    assert checkpoint.steps(_checkpoints(directory)) == checkpoints
+
+
+# --- one writer per run ------------------------------------------------------------------
+
+def test_a_second_writer_is_refused_naming_the_holder(straight, copy, capsys):
+    directory = copy()
+    before = open(os.path.join(directory, "metrics.jsonl")).read()
+    with experiment.lock_directory(directory):
+        for argv in (["--resume", "--output", directory, "--iterations", "4"],
+                     ["--task", "pointmass", "--test-conditions", "8", "--output", directory]):
+            with pytest.raises(SystemExit) as exit_info:
+                train.main(argv)
+            assert exit_info.value.code == 2
+            assert f"is being written by pid {os.getpid()} on " in _one_line(capsys)
+    assert open(os.path.join(directory, "metrics.jsonl")).read() == before
+    # The holder gone (its lock file left behind, as by kill -9, which drops the lock
+    # itself), the run resumes; done, the lock file is gone.
+    open(os.path.join(directory, ".lock"), "w").write("pid 1 on elsewhere since long ago\n")
+    assert train.main(["--resume", "--output", directory, "--no-progress"]) == 0
+    assert not os.path.exists(os.path.join(directory, ".lock"))
+    _assert_same_run(directory, straight)
+
+
+# --- a start that fails leaves nothing that blocks the corrected command -------------------
+
+def test_a_failed_start_leaves_nothing_behind(straight, tmp_path, monkeypatch, capsys):
+    directory = str(tmp_path / "fresh")
+
+    def out_of_memory(*args, **kwargs):
+        raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 812.00GiB.\nmore")
+        yield  # a generator, as experiment.iterate is
+
+    with monkeypatch.context() as patch:
+        patch.setattr(experiment, "iterate", out_of_memory)
+        with pytest.raises(SystemExit) as exit_info:
+            _train("--iterations", "3", "--output", directory)
     assert exit_info.value.code == 2
-    assert "metrics.jsonl line 2 is unreadable" in _one_line(capsys)
+    assert "out of memory for this batch (RESOURCE_EXHAUSTED: Out of memory" in _one_line(capsys)
+    assert not os.path.exists(directory)
+    # A record left by a failed start of an older version: the new command replaces it.
+    os.makedirs(directory)
+    shutil.copy(os.path.join(straight, "run.json"), directory)
+    assert _train("--iterations", "3", "--output", directory) == 0
+    assert "replacing the record of a run" in capsys.readouterr().err
+    _assert_same_run(directory, straight)
+
+
+def test_unwritable_outputs_are_one_line_before_any_work(straight, tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    for argv, message in [
+        (["--task", "pointmass", "--output", str(blocker / "run")], "cannot write the run directory"),
+        (["--task", "pointmass", "--output", str(tmp_path / "r"), "--compile-cache", str(blocker)],
+         "is not a directory"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            train.main(argv)
+        assert exit_info.value.code == 2 and message in _one_line(capsys)
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([straight, "--per-condition", str(blocker / "rows.csv")])
+    assert exit_info.value.code == 2 and "cannot write --per-condition" in _one_line(capsys)
 
 
 # --- Ctrl-C -----------------------------------------------------------------------------

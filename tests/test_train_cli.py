@@ -254,6 +254,10 @@ def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsy
     (["--set", "policy_history=-1"], "policy_history must be"),
     (["--set", "memory_states=2.5"], "not a valid int"),
     (["--set", "policy_state_input=true"], "privileged_state"),
+    # Batches no machine holds: refused before anything is sampled or compiled.
+    (["--samples", "1000000000"], "this batch needs more than"),
+    (["--test-conditions", "10000000000"], "this batch needs more than"),
+    (["--conditions", "1000000000"], "this batch needs more than"),
 ])
 def test_bad_arguments_get_one_line_and_exit_2(args, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_info:
@@ -342,8 +346,16 @@ def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path,
     assert train.main(["--task", "pointmass", "--test-conditions", "8", "--iterations", "2",
                        "--output", directory]) == 0
     captured = capsys.readouterr()
-    assert "compiling the first iteration (about 30 s on a 2-core CPU" in captured.out
+    assert "compiling the first iteration" in captured.out
+    # The CPU estimate only where the compile cache cannot hold the programs yet.
+    assert train.compile_notice(tasks.get("pointmass"), "cpu").startswith(
+        "compiling the first iteration (about 30 s on a 2-core CPU")
+    (tmp_path / "warm").mkdir()
+    (tmp_path / "warm" / "entry").write_text("a stored program")
+    assert "reading it from the compile cache" in train.compile_notice(tasks.get("pointmass"), "cpu",
+                                                                       str(tmp_path / "warm"))
     assert train.compile_notice(tasks.get("finger"), "gpu") == "compiling the first iteration..."
+    assert train.headline_unit("final_angle_error_deg") == "deg" and train.headline_unit("final_distance") == ""
     assert "iteration 1: " in captured.err and "s, compile included" in captured.err  # the bar's line
     assert "PROBLEMS=eval_unseen_invalid=2" in captured.err
     assert "WARNING: problems in 2 of 2 iterations" in captured.out
@@ -383,3 +395,21 @@ def test_the_plot_is_redrawn_first_last_and_at_most_every_interval():
     due = [experiment.plot_due(directory, i, len(times), now) for i, now in enumerate(times)]
     # first, then nothing until the interval has passed since it, then the last one
     assert due == [True, False, False, True, False, True]
+
+
+def test_the_memory_check_is_a_lower_bound_on_the_trajectories():
+    """batch_bytes counts the float32 trajectories an iteration holds (N x M samples, local
+    and policy rollouts of the N conditions, the evaluated ones), T + 1 steps of
+    dX + dU + dO each; check_memory refuses only above the memory it is given."""
+    from types import SimpleNamespace
+
+    from gpsjax import experiment
+
+    config = SimpleNamespace(conditions=4, samples=30, T=100)
+    env = SimpleNamespace(dX=14, dU=6, dO=60)
+    expected = 4 * (14 + 6 + 60) * 101 * (4 * 30 + 2 * 4 + 120)
+    assert experiment.batch_bytes(config, env, 120) == expected
+    experiment.check_memory(config, env, 120, available=expected)  # fits exactly: no error
+    with pytest.raises(experiment.RunError, match="4 conditions x 30 samples"):
+        experiment.check_memory(config, env, 120, available=expected - 1)
+
