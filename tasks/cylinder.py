@@ -87,17 +87,23 @@ carried over; docs/results.md has runs with them and with the thesis' values bes
     taxels share one input scale, set at the first S-step, so a taxel that never fired
     in the first rollouts is not divided by the 1e-3 std floor (with the per-entry
     scale such taxels reached |z| = 85,355 on unseen placements).
-``--set init_var=1e-4 --set nu_min=1e-6 --set obs_scale=dim`` restores the thesis values.
-Further options, none a default (the thesis has none; docs/algorithm.md explains each and
-docs/results.md has the runs):
+  * What the policy sees besides o (the thesis: o alone): the time step
+    (``policy_time_input``), the last 3 observations of joints and taxels
+    (``policy_history = 3``, entries ``history_entries``) and 4 memory states that it
+    writes and reads (``memory_states = 4``; GPS with memory states, Zhang et al. 2016).
+    The cylinder is axisymmetric: no taxel says how far it has turned, and without these
+    the policy cannot follow time-varying controllers that act on the angle.
+  * 16 training conditions (thesis 4, from its narrow placement range).
+``--set init_var=1e-4 --set nu_min=1e-6 --set obs_scale=dim`` restores the thesis' GPS
+values, ``--set policy_time_input=false --set policy_history=0 --set memory_states=0`` its
+policy input; ``--task cylinder-thesis`` is the thesis code's setting in full.
+Further options, none a default (docs/algorithm.md explains each and docs/results.md has
+the runs):
   * ``condition_jitter`` (metres of placement): each sample starts near its condition;
   * ``policy_input_noise`` (metres): the S-step fits from a blurred position;
   * ``policy_samples``: rollouts of the policy itself, labelled by the controllers;
-  * ``policy_time_input``, ``policy_history`` (joints and taxels: ``history_entries``) and
-    ``memory_states``: what lets a tactile policy know how far it has rolled;
   * ``policy_state_input``: the cylinder's angle and angular velocity
     (``privileged_state``), a diagnostic ceiling, never a tactile result.
-``--task cylinder-thesis`` (tasks/cylinder_thesis.py) is the thesis code's setting in full.
 
 Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I) is the
 default; ``--start press`` is a PD law toward the settle targets (the fingers keep pressing
@@ -382,9 +388,10 @@ TASK = CylinderTask(
     privileged_state=(ANGLE, ANGLE + 1),
     metrics=metrics,
     headline="final_angle_error_deg",
-    defaults=dict(iterations=50, T=100, conditions=4, samples=30, algorithm="badmm",
+    defaults=dict(iterations=50, T=100, conditions=16, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
-                  init_var=1e-3, nu_min=5e-3, obs_scale="group"),
+                  init_var=1e-3, nu_min=5e-3, obs_scale="group",
+                  policy_time_input=True, policy_history=3, memory_states=4),
     starts={"press": press_controllers},
     render_scene="cylinder",
     render_target=render_target,

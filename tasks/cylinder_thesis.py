@@ -54,6 +54,9 @@ TASK = dataclasses.replace(
     make_env=make_env,
     policy_input_noise_scale=None,  # no position input to blur
     history_entries=(0, OBSERVATIONS),
+    # The thesis' policy input (o alone) and its four conditions, where the cylinder's
+    # defaults add the time step, history and memory and train on 16.
     defaults={**cylinder.TASK.defaults, "init_var": 1e-4, "nu_min": 1e-6, "obs_scale": "dim",
-              "condition_sampling": "thesis", "policy_steps": 10000},
+              "condition_sampling": "thesis", "policy_steps": 10000, "conditions": 4,
+              "policy_time_input": False, "policy_history": 0, "memory_states": 0},
 )

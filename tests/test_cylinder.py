@@ -307,7 +307,11 @@ def test_render_draws_the_taxel_readings_on_the_fingertips():
 # child inherits conftest's fast-compile XLA_FLAGS.
 E2E_ITERATIONS = 4
 # 10 samples (not finger's 4): with 4 the local cost rose 1 % over 4 iterations at T = 20.
-TINY = ["--horizon", "20", "--samples", "10", "--conditions", "2", "--test-conditions", "2",
+# The policy sees o alone (the thesis' input): the defaults' time step, history and memory
+# are tested in tests/test_policy_inputs.py, and leaving them out keeps this compile (the
+# suite's slowest) to the plain observation whose layout the tests below check entry by entry.
+PLAIN_INPUT = ["--set", "policy_time_input=false", "--set", "policy_history=0", "--set", "memory_states=0"]
+TINY = PLAIN_INPUT + ["--horizon", "20", "--samples", "10", "--conditions", "2", "--test-conditions", "2",
         "--validation-conditions", "2", "--set", "policy_hidden=16", "--set", "policy_steps=20",
         "--set", "policy_batch=16", "--set", "dynamics_buffer=20", "--set", "policy_buffer=20",
         "--set", "dynamics_clusters=2", "--set", "policy_clusters=2", "--set", "em_iterations=2", "--no-progress"]
@@ -480,7 +484,7 @@ def test_default_start_is_the_thesis_zero_start_and_press_is_named(tmp_path):
     from gpsjax import experiment
 
     sizes = dict(T=4, samples=2, conditions=2, policy_hidden=(8,), dynamics_buffer=4, policy_buffer=4,
-                 dynamics_clusters=2, policy_clusters=2, iterations=1)
+                 dynamics_clusters=2, policy_clusters=2, iterations=1, memory_states=0)
     task = tasks.get("cylinder")
     assert task.initial_controllers is None and set(task.starts) == {"press"}
     zero = experiment.build_run(str(tmp_path / "z"), task, 0, dict(sizes), 2, 0)
@@ -555,6 +559,12 @@ def test_the_thesis_preset_drops_the_position_and_takes_the_thesis_physics(tmp_p
     joints = [mj_model.joint(name) for name in sim.HAND_JOINTS]
     np.testing.assert_allclose([mj_model.dof_armature[j.dofadr[0]] for j in joints], sim.THESIS_ARMATURE)
     assert run.config.init_var == pytest.approx(1e-4) and run.config.policy_steps == 10000
+    # The thesis' policy input and its 4 conditions, not the cylinder's time, history and memory.
+    assert (run.config.conditions, run.config.policy_time_input, run.config.policy_history,
+            run.config.memory_states) == (4, False, 0, 0)
+    defaults, _ = experiment.make_config(tasks.get("cylinder"), {})
+    assert (defaults.conditions, defaults.policy_time_input, defaults.policy_history, defaults.memory_states) \
+        == (16, True, 3, 4)
     # Its observation is the cylinder's own without the two position entries.
     env = run.problem.env
     state = jax.jit(env.reset)(env.params, run.problem.conditions[0])
