@@ -79,7 +79,7 @@ Differences from the thesis code, and why:
     MuJoCo C (tests/test_sim.py, tests/test_cylinder.py compare the two).
 
 GPS settings that differ from the thesis code (the first two are the finger task's,
-carried over; docs/results.md has runs with them and with the thesis' values beside):
+carried over; docs/experiments.md has runs with them and with the thesis' values beside):
   * init_var = 1e-3 (thesis 1e-4): exploration std 0.03 N m against our +-0.7 N m range.
   * nu_min = 5e-3 (thesis: no floor): keeps BADMM's policy-KL term tying the local
     controllers to the policy (finger lost its generality without it).
@@ -97,7 +97,7 @@ carried over; docs/results.md has runs with them and with the thesis' values bes
 ``--set init_var=1e-4 --set nu_min=1e-6 --set obs_scale=dim`` restores the thesis' GPS
 values, ``--set policy_time_input=false --set policy_history=0 --set memory_states=0`` its
 policy input; ``--task cylinder-thesis`` is the thesis code's setting in full.
-Further options, none a default (docs/algorithm.md explains each and docs/results.md has
+Further options, none a default (docs/algorithm.md explains each and docs/experiments.md has
 the runs):
   * ``condition_jitter`` (metres of placement): each sample starts near its condition;
   * ``policy_input_noise`` (metres): the S-step fits from a blurred position;

@@ -11,7 +11,7 @@ our simulator enforces joint limits: the thumb's proximal target 0.25 lies 0.013
 its 0.263 limit and is clipped to the limit, and initial angles are clipped 0.01 rad inside
 the ranges (a start beyond a limit would begin with a large constraint impulse).
 
-Five GPS settings differ from the thesis code (docs/results.md has runs with them and
+Five GPS settings differ from the thesis code (docs/experiments.md has runs with them and
 without):
   * init_var = 5e-3 (thesis 1e-4): exploration std 0.07 N m, 10 % of our symmetric
     0.7 N m torque range, as the thesis' 0.01 N m was of its 0.1 N m clip. With the
@@ -73,7 +73,7 @@ INITIAL_VARIANCE = 0.05
 # The named PD start (--start pd; u = KP (q* - q) - KD qdot): keeps the first samples near
 # the target instead of letting gravity throw every finger into its joint limits, so GPS
 # starts at 0.5 deg and only learns the gravity compensation. The default is the thesis'
-# zero-gain start; docs/results.md has both.
+# zero-gain start; docs/experiments.md has both.
 KP = 1.0  # N m / rad: 0.2 rad error -> 0.2 N m, inside the 0.7 N m limit
 KD = 0.05  # N m s / rad: damping ratio ~0.6 with ~0.002 kg m^2 reflected inertia
 LIMIT_MARGIN = 0.01
@@ -150,7 +150,7 @@ TASK = Task(
                   init_var=5e-3, nu_min=5e-3, entropy_bonus=5e-3, policy_steps=1000,
                   policy_weight_decay=0.1),
     # MDGPS (no nu_t) needs its own floor on the policy-KL weight: without it (and the
-    # bonus) it diverged from the PD start (policy loss 7e30, NaN KLs; docs/results.md).
+    # bonus) it diverged from the PD start (policy loss 7e30, NaN KLs; docs/experiments.md).
     algorithm_defaults={"mdgps": dict(eta_min=5e-3)},
     # The PD law starts near the target and explores less (init_var 5e-3 is for zero gains,
     # whose samples must find the target from the joint limits).
