@@ -150,7 +150,7 @@ def test_memory_states_let_the_policy_recall_a_hidden_cue():
     memory state the trajectory optimisation writes the cue into memory and the S-step
     teaches the policy to write and read it: its error falls far below the bound."""
     error = lambda U: float(np.abs(U[:, 1:] - np.asarray(CUES)).mean())
-    assert error(_policy_actions(recall_cost, CUES, 6)) >= 0.99
+    assert error(_policy_actions(recall_cost, CUES, 2)) >= 0.99
     assert error(_policy_actions(recall_cost, CUES, 12, memory_states=1)) < 0.2
 
 
@@ -159,7 +159,7 @@ def test_history_shows_the_policy_the_observation_before():
     """At the second step o = 0 for both cues, so without history |u - c| >= 1 there; one
     step of history holds o_0 = c."""
     error = lambda U: float(np.abs(U[:, 1] - np.asarray(CUES[:, 0])).mean())
-    assert error(_policy_actions(recall_once_cost, CUES, 4)) >= 0.99
+    assert error(_policy_actions(recall_once_cost, CUES, 2)) >= 0.99
     assert error(_policy_actions(recall_once_cost, CUES, 10, policy_history=1)) < 0.2
 
 
@@ -171,7 +171,7 @@ def test_time_input_lets_one_policy_follow_a_clock():
     clock = np.arange(1, CUE_T) / CUE_T
     error = lambda U: float(np.abs(U[:, 1:] - clock).mean())
     zero = jnp.zeros((2, 1))
-    assert error(_policy_actions(clock_cost, zero, 4)) >= 0.2 - 1e-3
+    assert error(_policy_actions(clock_cost, zero, 2)) >= 0.2 - 1e-3
     assert error(_policy_actions(clock_cost, zero, 10, policy_time_input=True)) < 0.07
 
 

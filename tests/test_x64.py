@@ -23,6 +23,8 @@ def test_numeric_tests_pass_in_float64():
     env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *NUMERIC,
-         "-k", "not subprocess and not wedge"],
+         # Not the lowering of a whole GPS iteration (test_linalg's lapack check: a dtype-free
+         # question of which custom calls appear, and 30 s of compiling in float64 too).
+         "-k", "not subprocess and not wedge and not calls_no_lapack"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stdout[-3000:]
