@@ -22,7 +22,6 @@ resolver name -> Task (the scripts pass ``tasks.get``, the registry of ``tasks/`
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import os
 import signal

@@ -18,7 +18,6 @@ import numpy as np
 from gpsjax.config import CONDITION_SAMPLINGS
 from gpsjax.cost import CostFn
 from gpsjax.env import Environment
-from gpsjax.types import LinearGaussianController
 
 
 @dataclasses.dataclass(frozen=True)

@@ -102,8 +102,8 @@ def main(argv=None) -> int:
                "compiles": gps_iteration._cache_size()}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    print(f"\n| task | device | N x M | T | policy steps | 1st iteration (incl. compile) s | iteration s | "
-          f"evaluation s | iteration + evaluation, one rollout: 1st s | s |")
+    print("\n| task | device | N x M | T | policy steps | 1st iteration (incl. compile) s | iteration s | "
+          "evaluation s | iteration + evaluation, one rollout: 1st s | s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['task']} | {r['device']} | {r['conditions']} x {r['samples']} | {r['T']} | {r['policy_steps']} | "
@@ -160,7 +160,7 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
                      "sequential": sequential})
         return out
 
-    T, N, M = config.T, config.conditions, config.samples
+    T = config.T
     if config.policy_samples:
         # The policy's own rollouts share the sampling batch and go to the S-step only.
         samples, policy_samples, _ = phase("sampling (N x (M + Mp) rollouts)",

@@ -19,7 +19,6 @@ which training condition a run has not learned.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 

@@ -116,7 +116,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from gpsjax import sim, tactile

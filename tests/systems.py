@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 
-from tasks.pointmass import ACTION_WEIGHT, TARGET, cost as point_mass_cost, make_env as point_mass
+from tasks.pointmass import ACTION_WEIGHT, TARGET, cost as point_mass_cost, make_env as point_mass  # noqa: F401 (re-exported to the tests)
 from tasks.pointmass import matrices as point_mass_matrices
 
 

@@ -6,7 +6,6 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from scipy.stats import multivariate_normal
 
 from gpsjax import gmm as G

@@ -149,7 +149,6 @@ def test_condition_jitter_moves_each_sampling_start_within_its_bound_and_keeps_t
     uniform draw within +-jitter * scale of the condition (only where the scale is > 0);
     the exploration noise is the one without jitter (zero gains: the same actions); the
     one-rollout program samples the same starts."""
-    from gpsjax import gps
 
     jitter = 0.05
     config = _config("badmm", condition_jitter=jitter)
@@ -331,7 +330,6 @@ def test_a_search_that_fell_back_restarts_from_the_configured_eta():
     search from config.eta_init, not from eta_max: there a pass is non-PD in round-off, and
     on an H200 (cylinder seed 0, 2026-12-20) each later search stopped after that one round
     and fell back again, 40 iterations in a row. The other conditions keep their eta."""
-    from gpsjax import gps
     from test_cstep import _jax_problem, _system
 
     cost, dynamics, anchor, _ = jax.tree.map(lambda *a: jnp.stack(a), *(_jax_problem(_system(s)) for s in (0, 1)))

@@ -11,11 +11,6 @@ from scipy.stats import multivariate_normal
 import builders
 from gpsjax import lqr
 from gpsjax.trajopt import augmented_cost
-from gpsjax.types import (
-    LinearGaussianController,
-    LinearGaussianDynamics,
-    QuadraticCost,
-)
 
 T, DX, DU = 10, 3, 2
 DXU = DX + DU

@@ -1,13 +1,11 @@
 """The MJCF hand and scenes against the reference numbers (no MJX compilation here)."""
 
 import importlib.util
-import pathlib
 
 import mujoco
 import numpy as np
 import pytest
 
-import sim_fixtures as sf
 from gpsjax import sim
 
 # allegro-hand-numbers.md, joints in actuator (thesis) order: (axis, range)

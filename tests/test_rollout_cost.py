@@ -92,7 +92,6 @@ def test_lqr_optimum_reference_is_a_minimum():
     """The numpy Riccati reference (used by the end-to-end tests) beats perturbed gains."""
     x0 = np.array([0.2, 0.4, 0.0, 0.0])
     best, K, k = lqr_optimum(x0, T)
-    env = point_mass()
     A, B = point_mass_matrices()
 
     def simulate(K, k):

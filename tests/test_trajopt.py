@@ -14,8 +14,6 @@ import builders
 from gpsjax import lqr, trajopt
 from gpsjax.types import (
     LinearGaussianController,
-    LinearGaussianDynamics,
-    QuadraticCost,
 )
 
 T, DX, DU = 10, 3, 2
