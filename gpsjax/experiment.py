@@ -186,12 +186,13 @@ def augmented_environment(task, inputs):
 
 
 def batch_bytes(config, env, evaluated: int) -> int:
-    """A lower bound on the memory one iteration holds at once: the float32 trajectories
-    [.., T + 1, dX + dU + dO] of its N x M samples and of the evaluation's rollouts (local
-    and policy on the N training conditions, the policy on ``evaluated`` more). The
-    simulator's own state per rollout, the dynamics fit and the S-step come on top."""
-    per_step = 4 * (env.dX + env.dU + env.dO) * (config.T + 1)
-    return per_step * (config.conditions * config.samples + 2 * config.conditions + evaluated)
+    """A lower bound on the memory an iteration holds at once: the float32 trajectories
+    [.., T, dX + dU + dO] of the larger of its two rollout batches, the N x M samples or
+    the evaluation's (local and policy on the N training conditions, the policy on
+    ``evaluated`` more; the default loop runs them as two programs, one after the other).
+    The simulator's own state per rollout, the dynamics fit and the S-step come on top."""
+    per_rollout = 4 * (env.dX + env.dU + env.dO) * config.T
+    return per_rollout * max(config.conditions * config.samples, 2 * config.conditions + evaluated)
 
 
 def device_memory_bytes() -> Optional[int]:
@@ -216,9 +217,9 @@ def check_memory(config, env, evaluated: int, available: Optional[int] = None) -
     if available and needed > available:
         gib = lambda n: f"{n / 2 ** 30:,.1f} GiB"
         raise RunError(f"this batch needs more than {gib(needed)} ({config.conditions} conditions x "
-                       f"{config.samples} samples + {evaluated} evaluated, T = {config.T}), the "
-                       f"{jax.devices()[0].platform} has {gib(available)}; use fewer --conditions, --samples "
-                       f"or --test-conditions, or a shorter --horizon")
+                       f"{config.samples} samples, or {2 * config.conditions + evaluated} evaluation rollouts, "
+                       f"of T = {config.T}), the {jax.devices()[0].platform} has {gib(available)}; use fewer "
+                       f"--conditions, --samples or --test-conditions, or a shorter --horizon")
 
 
 def build_run(directory: str, task: Task, seed: int, overrides: dict, test_conditions: int,

@@ -106,7 +106,10 @@ class RunLock:
     def release(self) -> None:
         if self._handle is not None:
             try:
-                os.remove(self.path)
+                # Only our own file: a failed start may have removed the directory with it,
+                # and another writer may since hold a new one under the same name.
+                if os.stat(self.path).st_ino == os.fstat(self._handle.fileno()).st_ino:
+                    os.remove(self.path)
             except OSError:
                 pass
             self._handle.close()  # closing drops the flock
@@ -134,10 +137,12 @@ def lock_directory(directory: str) -> RunLock:
 
 
 def finished_nothing(directory: str) -> bool:
-    """Whether a run directory holds no finished iteration: no checkpoint and no metrics
-    row (a start that failed or was stopped before its first iteration ended)."""
-    checkpoints = os.path.join(directory, CHECKPOINTS)
-    if checkpoint.steps(checkpoints):
+    """Whether a run directory holds no finished iteration: no checkpoint, no best/ or
+    best.json and no metrics row (a start that failed or was stopped before its first
+    iteration ended)."""
+    if checkpoint.steps(os.path.join(directory, CHECKPOINTS)) or checkpoint.steps(os.path.join(directory, BEST)):
+        return False
+    if os.path.exists(os.path.join(directory, BEST_RECORD)):
         return False
     path = os.path.join(directory, METRICS)
     return not os.path.exists(path) or not open(path).read().strip()
@@ -259,12 +264,11 @@ def prepare_directory(run: Run, resume: bool) -> int:
                     key = f"{key} ({', '.join(f'{k}: {saved[key].get(k)!r} stored' for k in fields)})"
                 raise RunError(f"{directory} holds a run with a different {key}; resume it with the same "
                                f"settings or choose another --output")
-        step, rows = repair_metrics(directory, resume_step(directory))
-        if step > run.iterations:
-            raise RunError(f"{directory} already ran {step} iterations, more than --iterations {run.iterations}")
-        if step > 0:
+        def restore(step: int) -> None:
             _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, step)
             run.state = place_state(restored)
+
+        step, rows = repair_metrics(directory, resume_step(directory), run.iterations, restore)
         note = reconcile_best(directory, run.task, rows)
         if note:
             warn(note)
@@ -334,55 +338,85 @@ def _parse_metrics(path: str) -> tuple[list[dict], list[int], bool]:
     return rows, unreadable, bool(numbered) and unreadable[-1:] == [numbered[-1][0]]
 
 
-def repair_metrics(directory: str, step: int) -> tuple[int, list[dict]]:
+def repair_metrics(directory: str, step: int, iterations: Optional[int] = None,
+                   restore=None) -> tuple[int, list[dict]]:
     """Makes metrics.jsonl hold one row for each of the first iterations and returns (the
     step to resume from, those rows): ``step`` (the last intact checkpoint) when the rows
     of iterations 1..step are all there, else the last checkpoint up to which they are,
     the later checkpoints dropped so that their iterations run again (with one seed, the
     same numbers). Unreadable, duplicate and later lines are dropped; each repair is a
-    warning naming the file. RunError if rows exist without any checkpoint (checkpoints/
-    was removed: resuming would silently start over) or the checkpoint to go back to is
-    gone."""
+    warning naming the file.
+
+    Nothing is removed before the step to go back to is known to be good: it must be
+    sealed and intact, within ``iterations`` (the run's count, if given), and ``restore``
+    (called with it, if given) must succeed. RunError, with every file as it was, if rows
+    exist without any checkpoint beyond the one row a kill before the first checkpoint
+    leaves (checkpoints/ was removed: resuming would silently start over), if best/ or
+    best.json exist without a checkpoint, or if the step to go back to is missing or
+    corrupt."""
     path = os.path.join(directory, METRICS)
+    checkpoints = os.path.join(directory, CHECKPOINTS)
     rows, unreadable, partial = _parse_metrics(path) if os.path.exists(path) else ([], [], False)
-    if partial:
-        warn(f"dropped the partial last line of {path}: the run was stopped while writing it")
-    other = unreadable[:-1] if partial else unreadable
-    if other:
-        warn(f"dropped unreadable line(s) {', '.join(map(str, other))} of {path}")
     first = {}
     for row in rows:
         first.setdefault(row["iteration"], row)
-    if len(first) < len(rows):
-        warn(f"dropped {len(rows) - len(first)} repeated line(s) of {path} (two processes wrote the run)")
     have = 0
     while have in first:
         have += 1
-    checkpoints = os.path.join(directory, CHECKPOINTS)
-    if step == 0 and rows:
-        raise RunError(f"{directory} holds metrics of {len(first)} iteration(s) but no checkpoint in {checkpoints}: "
-                       f"the run cannot continue; move {METRICS} away to start it over, or choose another --output")
+    if step == 0:
+        best_left = os.path.exists(os.path.join(directory, BEST_RECORD)) or checkpoint.steps(
+            os.path.join(directory, BEST))
+        # A kill between iteration 1's metrics line and its checkpoint leaves that one row.
+        if len(first) > 1 or best_left or (first and 0 not in first):
+            what = f"metrics of {len(first)} iteration(s)" if first else f"{BEST}/"
+            raise RunError(f"{directory} holds {what} but no checkpoint in {checkpoints}: the run cannot "
+                           f"continue; move {METRICS} and {BEST}/ away to start it over, or choose another "
+                           f"--output")
+    back = step
     if have < step:
         back = max([s for s in checkpoint.steps(checkpoints) if s <= have], default=0)
         if back == 0:  # going back to nothing would delete every checkpoint
             raise RunError(f"{path} lacks the row of iteration {have + 1} and no checkpoint before it is left "
                            f"to go back to; restore the file or start a new run")
+        reason = checkpoint.check(checkpoints, back)
+        if reason is not None and not (reason == checkpoint.NOT_SEALED and not checkpoint.is_sealed(checkpoints)):
+            raise RunError(f"{path} lacks the row of iteration {have + 1}, and checkpoint {back}, the one to go "
+                           f"back to, is corrupt ({reason}); restore the file or start a new run")
+    if iterations is not None and back > iterations:
+        raise RunError(f"{directory} already ran {back} iterations, more than --iterations {iterations}")
+    if restore is not None and back > 0:
+        restore(back)
+    # Only now, with the step to go back to known good, is anything changed.
+    if partial:
+        warn(f"dropped the unreadable last line of {path} (the run was stopped while writing it)")
+    other = unreadable[:-1] if partial else unreadable
+    if other:
+        warn(f"dropped unreadable line(s) {', '.join(map(str, other))} of {path}")
+    if len(first) < len(rows):
+        warn(f"dropped {len(rows) - len(first)} repeated line(s) of {path} (two processes wrote the run)")
+    if step == 0 and first:
+        warn(f"dropped the metrics line of iteration 1 in {path}: the run was stopped before its checkpoint "
+             f"was written")
+    if back < step:
         for later in checkpoint.steps(checkpoints):
             if later > back:
-                shutil.rmtree(os.path.join(checkpoints, str(later)))
+                # Renamed first: a kill inside the deletion leaves an unfinished save, which the
+                # next resume removes, never a half-deleted step that looks like a checkpoint.
+                doomed = os.path.join(checkpoints, f"{later}{checkpoint.UNFINISHED}-rollback")
+                os.rename(os.path.join(checkpoints, str(later)), doomed)
+                shutil.rmtree(doomed)
         again = f"iteration {step} runs" if back + 1 == step else f"iterations {back + 1}..{step} run"
         warn(f"{path} lacks the row of iteration {have + 1}: went back to checkpoint {back}; {again} again")
-        step = back
-    kept = [first[i] for i in range(step)]
+    kept = [first[i] for i in range(back)]
     if kept != rows or unreadable:
         with open(path + ".tmp", "w") as handle:
             handle.writelines(json.dumps(row) + "\n" for row in kept)
         os.replace(path + ".tmp", path)
-    return step, kept
+    return back, kept
 
 
 def read_metrics(directory: str) -> list[dict]:
-    """The metrics rows of a run (a partial last line, from a process killed while
+    """The metrics rows of a run (an unreadable last line, from a process killed while
     writing it, left out: a resume drops it for good)."""
     path = os.path.join(directory, METRICS)
     if not os.path.exists(path):

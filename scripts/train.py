@@ -143,7 +143,7 @@ def _main(argv, where: dict) -> int:
             lock.release()
             raise
     except (experiment.RunError, CheckpointError, ValueError, MemoryError) as error:
-        parser.fail(str(error))
+        parser.fail(str(error) or f"out of memory while building the run ({type(error).__name__})")
     try:
         return _train(args, run, start, cache_directory, parser)
     except BaseException as error:
@@ -152,8 +152,8 @@ def _main(argv, where: dict) -> int:
         if start == 0 and experiment.discard_unstarted(output, created):
             where["discarded"] = True
         if isinstance(error, Exception) and _out_of_memory(error):
-            parser.fail(f"out of memory for this batch ({_first_line(error)}); use fewer --conditions, "
-                        f"--samples or --test-conditions, or a shorter --horizon")
+            parser.fail(f"out of memory for this batch ({_first_line(error)}); a run with fewer --conditions, "
+                        f"--samples or --test-conditions, or a shorter --horizon, needs less")
         raise
     finally:
         lock.release()

@@ -104,7 +104,7 @@ def _kill_mid_metrics_line(d):
     open(os.path.join(d, "metrics.jsonl"), "w").write("".join(lines[:2]) + lines[2][:len(lines[2]) // 2])
     _undo_checkpoint_3(d)
     _best_after_two(d)
-    return "partial last line"
+    return "dropped the unreadable last line"
 
 
 def _kill_during_checkpoint_save(d):
@@ -145,7 +145,17 @@ def _kill_before_old_best_removed(d):
     return None  # nothing to warn about: only the old step is left to remove
 
 
-KILL_POINTS = [_kill_mid_metrics_line, _kill_during_checkpoint_save, _kill_before_seal, _kill_before_best,
+def _kill_before_the_first_checkpoint(d):
+    """Iteration 1's metrics line written, its checkpoint not: one row, nothing else."""
+    lines = open(os.path.join(d, "metrics.jsonl")).read().splitlines(keepends=True)
+    open(os.path.join(d, "metrics.jsonl"), "w").write(lines[0])
+    for name in ("checkpoints", "best"):
+        shutil.rmtree(os.path.join(d, name))
+    os.remove(os.path.join(d, "best.json"))
+    return "dropped the metrics line of iteration 1"
+
+
+KILL_POINTS = [_kill_before_the_first_checkpoint, _kill_mid_metrics_line, _kill_during_checkpoint_save, _kill_before_seal, _kill_before_best,
                _kill_during_best_copy, _kill_between_best_and_record, _kill_before_old_best_removed]
 
 
@@ -248,7 +258,7 @@ def _lose_line(d, index, keep=0):
 
 @pytest.mark.parametrize("index, keep, warning", [
     (1, 0, "dropped unreadable line(s) 2"),  # a garbage line between two good ones
-    (2, 40, "dropped the partial last line"),  # truncated, though checkpoint 3 was written
+    (2, 40, "dropped the unreadable last line"),  # truncated, though checkpoint 3 was written
 ], ids=["garbage-middle-line", "truncated-last-line-with-its-checkpoint"])
 def test_lost_metrics_rows_go_back_to_their_checkpoint_and_run_again(index, keep, warning, straight, copy,
                                                                        capsys):
@@ -261,10 +271,24 @@ def test_lost_metrics_rows_go_back_to_their_checkpoint_and_run_again(index, keep
     _assert_same_run(directory, straight)
 
 
+def _only_best_left(d):
+    shutil.rmtree(_checkpoints(d))
+    os.remove(os.path.join(d, "metrics.jsonl"))
+
+
+def _garbage_line_and_corrupt_checkpoint_to_go_back_to(d):
+    _lose_line(d, 1)
+    with open(_data_file(os.path.join(_checkpoints(d), "1")), "r+b") as handle:
+        handle.seek(64)
+        handle.write(b"\xff" * 64)
+
+
 @pytest.mark.parametrize("damage, message", [
     (lambda d: shutil.rmtree(_checkpoints(d)), "holds metrics of 3 iteration(s) but no checkpoint"),
     (lambda d: os.remove(os.path.join(d, "metrics.jsonl")), "lacks the row of iteration 1"),
-], ids=["checkpoints-deleted", "metrics-deleted"])
+    (_only_best_left, "holds best/ but no checkpoint"),
+    (_garbage_line_and_corrupt_checkpoint_to_go_back_to, "checkpoint 1, the one to go back to, is corrupt"),
+], ids=["checkpoints-deleted", "metrics-deleted", "only-best-left", "go-back-target-corrupt"])
 def test_resume_never_silently_starts_over(damage, message, straight, copy, capsys):
     directory = copy()
     damage(directory)
@@ -276,6 +300,11 @@ def test_resume_never_silently_starts_over(damage, message, straight, copy, caps
     assert exit_info.value.code == 2 and message in _one_line(capsys)
     assert files == {name: open(os.path.join(directory, name), "rb").read() for name in files}
     assert checkpoint.steps(_checkpoints(directory)) == checkpoints
+    # Nor does a plain start into it replace the run's record.
+    with pytest.raises(SystemExit) as exit_info:
+        _train("--iterations", "3", "--output", directory)
+    assert exit_info.value.code == 2 and "already holds a run" in _one_line(capsys)
+    assert files == {name: open(os.path.join(directory, name), "rb").read() for name in files}
 
 
 # --- one writer per run ------------------------------------------------------------------

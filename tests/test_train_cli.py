@@ -398,17 +398,19 @@ def test_the_plot_is_redrawn_first_last_and_at_most_every_interval():
 
 
 def test_the_memory_check_is_a_lower_bound_on_the_trajectories():
-    """batch_bytes counts the float32 trajectories an iteration holds (N x M samples, local
-    and policy rollouts of the N conditions, the evaluated ones), T + 1 steps of
-    dX + dU + dO each; check_memory refuses only above the memory it is given."""
+    """batch_bytes counts the float32 trajectories of an iteration's larger rollout batch
+    (N x M samples, or the local and policy rollouts of the N conditions and the evaluated
+    ones), T steps of dX + dU + dO each; check_memory refuses only above the memory it is
+    given."""
     from types import SimpleNamespace
 
     from gpsjax import experiment
 
     config = SimpleNamespace(conditions=4, samples=30, T=100)
     env = SimpleNamespace(dX=14, dU=6, dO=60)
-    expected = 4 * (14 + 6 + 60) * 101 * (4 * 30 + 2 * 4 + 120)
+    expected = 4 * (14 + 6 + 60) * 100 * (2 * 4 + 120)  # the evaluation: 128 rollouts against 120 samples
     assert experiment.batch_bytes(config, env, 120) == expected
+    assert experiment.batch_bytes(config, env, 10) == 4 * (14 + 6 + 60) * 100 * (4 * 30)
     experiment.check_memory(config, env, 120, available=expected)  # fits exactly: no error
     with pytest.raises(experiment.RunError, match="4 conditions x 30 samples"):
         experiment.check_memory(config, env, 120, available=expected - 1)
