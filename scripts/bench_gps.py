@@ -148,16 +148,23 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
     tests = jnp.asarray(experiment.evaluation_conditions(run))
     # One real iteration first: the priors' buffers, the previous iteration and the policy
     # then hold what they hold in a run, so each phase does its real work.
+    # Progress on stderr as each piece finishes: a contact task's compiles take minutes on
+    # a CPU, and a silent bench cannot be told from a hung one.
+    say = lambda text: print(text, file=sys.stderr, flush=True)
+    say("one whole iteration first (compile and run)...")
     began = time.perf_counter()
     state, _ = jax.block_until_ready(gps.gps_iteration(problem, run.state, jax.random.PRNGKey(0)))
     whole_first = time.perf_counter() - began
+    say(f"  whole iteration, compile included: {whole_first:.1f} s")
     keys = jax.random.split(jax.random.PRNGKey(1), 4)
     rows = []
 
     def phase(name, fn, *args, sequential=""):
+        say(f"{name}: compiling and timing...")
         out, first, mean = _timed(jax.jit(fn), repeat, *args)
         rows.append({"phase": name, "seconds": mean, "compile_seconds": max(first - mean, 0.0),
                      "sequential": sequential})
+        say(f"  {name}: compile {max(first - mean, 0.0):.1f} s, run {mean:.4f} s")
         return out
 
     T = config.T
