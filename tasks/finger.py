@@ -11,51 +11,37 @@ our simulator enforces joint limits: the thumb's proximal target 0.25 lies 0.013
 its 0.263 limit and is clipped to the limit, and initial angles are clipped 0.01 rad inside
 the ranges (a start beyond a limit would begin with a large constraint impulse).
 
-Five GPS settings differ from the thesis code (docs/experiments.md has runs with them and
-without):
+Five GPS settings differ from the thesis code; each was kept because runs without it lost
+the policy's accuracy on unseen starts (docs/experiments.md has those runs, docs/results.md
+the current ones):
   * init_var = 5e-3 (thesis 1e-4): exploration std 0.07 N m, 10 % of our symmetric
     0.7 N m torque range, as the thesis' 0.01 N m was of its 0.1 N m clip. With the
-    thesis' 1e-4 the fingers stay on their joint limits from zero gains (20 deg unseen
-    after 30 iterations).
+    thesis' value the fingers stay on their joint limits from zero gains.
   * nu_min = 5e-3 (thesis: no floor): BADMM's nu_t otherwise decays by x0.75 per
     iteration to ~3e-4 and the policy-KL term stops tying the local controllers to the
-    policy. Without the floor the unseen error grew from 0.15 to 18 deg after iteration
-    ~11 (PD start, seed 0, H100), and, with every other default of now, from 0.12-0.33
-    to 22 deg after iteration 16 (zero start, seed 0, CPU, 2026-12-17).
+    policy, which then loses its unseen conditions.
   * entropy_bonus = 5e-3 (thesis: none), for BADMM and MDGPS: without it the C-step ->
     S-step loop shrinks the controllers' covariance without bound (precision + R / (eta +
-    nu) per iteration; docs/algorithm.md derives it, tests/test_cstep.py checks it), the
-    samples cover ever less around the training trajectories and the policy's unseen
-    cost rises while its seen cost falls (BADMM, zero start, CPU: noise 0.070 -> 0.022
-    N m, unseen cost 3.2 -> 7.6, unseen error 0.14 -> 0.75 deg from iteration 18 to 30).
-    MDGPS diverged without it (NaN policy KLs).
-  * policy_steps = 1000 (thesis code 10 000; ours was 4000): 4000 Adam
-    steps per S-step over the 12 000 pairs of one iteration overfit the four training
-    tubes, and 4 of 5 zero-start MDGPS runs lost their unseen conditions after iteration
-    5-10; with 1000, 3 of 3 zero-start runs stayed general (CPU, 14 iterations).
+    nu) per iteration; docs/algorithm.md derives it, tests/test_cstep.py checks it), so
+    the samples cover ever less around the training trajectories. MDGPS diverged without
+    it (NaN policy KLs).
+  * policy_steps = 1000 (thesis code 10 000): more Adam steps per S-step over one
+    iteration's pairs overfit the four training tubes.
   * policy_weight_decay = 0.1 (thesis: none; decoupled, AdamW-style): without it the
-    policy, once converged on the four training tubes, kept drifting (parameter norm
-    29.3 -> 32.3 from iteration 10 to 30 at a flat loss: Adam's normalised steps in
-    directions the data no longer constrain) until some unseen starts fell into a second
-    equilibrium at the joint limits: 5 of 7 runs with the other defaults lost generality
-    between iterations 17 and 26 (2.0-7.5 deg unseen at 30, seen 0.05-0.12); the
-    four of them rerun with the decay held it to the end (CPU, 2026-12-17).
+    policy, once converged on the training tubes, keeps drifting in directions the data
+    no longer constrain (Adam's normalised steps at a flat loss) until some unseen starts
+    fall into a second equilibrium at the joint limits.
 ``--set init_var=1e-4 --set nu_min=1e-6 --set entropy_bonus=0 --set policy_weight_decay=0
---policy-steps 10000`` restores the thesis values. With these defaults BADMM from the
-thesis' zero-gain start reached 0.2, 0.22 and 0.152 deg unseen after 30 iterations
-(seeds 0-2; 20.1, 15.7 and 17.4 at the first; thesis 0.89; CPU, 2026-12-17).
+--policy-steps 10000`` restores the thesis values.
 
 With ``--algorithm mdgps`` one more default applies (``algorithm_defaults``): eta_min
 5e-3, MDGPS' counterpart of BADMM's nu floor (the KL to the policy has no other weight
-than eta there). From the zero start, with every default of now, MDGPS reached 0.232,
-0.149 and 0.142 deg unseen after 30 iterations (seeds 0-2; 20.7, 16.1 and 17.4 at the
-first; CPU, 2026-12-17).
+than eta there).
 
 The default start is the thesis' (K = 0, k = 0, Sigma = init_var I). ``--start pd`` starts
 from a PD law toward the target instead, with init_var 1e-3 unless one is given
-(``start_defaults``): a helpful start, at 0.5 deg unseen before GPS has learned anything;
-with the decay it ended at 0.079 and 0.069 deg (seeds 0 and 2; CPU, 2026-12-17). Until
-2026-12-17 it was the default.
+(``start_defaults``): a helpful start, already under the thesis' final error before GPS
+has learned anything.
 """
 
 from __future__ import annotations
