@@ -13,18 +13,14 @@ import importlib
 
 REGISTRY = {"finger": "tasks.finger", "cylinder": "tasks.cylinder", "cylinder-thesis": "tasks.cylinder_thesis",
             "cuboid": "tasks.cuboid", "pointmass": "tasks.pointmass"}
-PLANNED = ()  # names with a scene in models/ but no task yet
 NAMES = tuple(REGISTRY)
 
 
 def get(name: str):
     """The registered ``Task`` called ``name``; ``gpsjax.experiment.RunError`` (one line)
-    for a planned or unknown name."""
+    for an unknown name."""
     if name not in REGISTRY:
         from gpsjax.experiment import RunError
 
-        if name in PLANNED:
-            raise RunError(f"task {name!r} is not implemented yet (its scene is in models/); "
-                           f"choose one of {', '.join(NAMES)}")
         raise RunError(f"unknown task {name!r}; choose one of {', '.join(NAMES)}")
     return importlib.import_module(REGISTRY[name]).TASK

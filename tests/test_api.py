@@ -47,15 +47,12 @@ def test_gpsjax_sources_import_neither_tasks_nor_scripts():
     assert not found, found
 
 
-def test_task_registry_errors_are_one_line(monkeypatch):
+def test_task_registry_errors_are_one_line():
     import tasks
     from gpsjax.experiment import RunError
 
     assert set(tasks.REGISTRY) >= {"finger", "cylinder", "cuboid", "pointmass"}
     with pytest.raises(RunError, match=r"^unknown task 'juggling'; choose one of finger, cylinder, cylinder-thesis, cuboid, pointmass$"):
-        tasks.get("juggling")
-    monkeypatch.setattr(tasks, "PLANNED", ("juggling",))  # a task announced, not yet written
-    with pytest.raises(RunError, match=r"^task 'juggling' is not implemented yet"):
         tasks.get("juggling")
 
 
