@@ -45,7 +45,7 @@ from gpsjax.run_config import (START_CHOICES, Run, RunError, TaskSource, check_t
                                resolve_start, start_choices)
 from gpsjax.run_files import (BEST, BEST_RECORD, CHECKPOINTS, METRICS, PLOT, RUN_RECORD,  # noqa: F401
                               best_choice, best_row, discard_unstarted, is_run_directory, lock_directory,
-                              prepare_directory, read_best,
+                              prepare_directory, read_best, remove_if_created_and_empty,
                               read_metrics, reconcile_best, repair_metrics, resume_settings, resume_step,
                               save_best, validation_score, warn)
 from gpsjax.report import (CURVES, PROBLEM_COUNTERS, learning_curve_figure, plot_learning_curve,  # noqa: F401

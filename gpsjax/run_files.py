@@ -136,6 +136,18 @@ def lock_directory(directory: str) -> RunLock:
                        f"{error.strerror or error} ({error.filename or directory})") from None
 
 
+def holds_nothing(directory: str) -> bool:
+    """Whether ``directory`` is empty but for a run lock (a missing one counts as empty)."""
+    return not os.path.isdir(directory) or not [name for name in os.listdir(directory) if name != LOCK]
+
+
+def remove_if_created_and_empty(directory: str, created: bool) -> None:
+    """Removes ``directory`` where this start made it (``created``) and it holds nothing
+    but the lock: a refused or failed start leaves no empty directory behind."""
+    if created and os.path.isdir(directory) and holds_nothing(directory):
+        shutil.rmtree(directory, ignore_errors=True)
+
+
 def finished_nothing(directory: str) -> bool:
     """Whether a run directory holds no finished iteration: no checkpoint, no best/ or
     best.json and no metrics row (a start that failed or was stopped before its first
@@ -163,8 +175,7 @@ def discard_unstarted(directory: str, created: bool) -> bool:
         path = os.path.join(directory, name)
         if os.path.isdir(path) and not checkpoint.steps(path):
             shutil.rmtree(path, ignore_errors=True)
-    if created and not [name for name in os.listdir(directory) if name != LOCK]:
-        shutil.rmtree(directory, ignore_errors=True)
+    remove_if_created_and_empty(directory, created)
     return True
 
 
@@ -276,7 +287,7 @@ def prepare_directory(run: Run, resume: bool) -> int:
         return step
     if resume:
         raise RunError(f"nothing to resume: {directory} holds no run")
-    if os.path.isdir(directory) and [name for name in os.listdir(directory) if name != LOCK]:
+    if not holds_nothing(directory):
         raise RunError(f"{directory} is not empty and holds no run; choose another --output")
     try:
         os.makedirs(directory, exist_ok=True)
@@ -320,8 +331,8 @@ def resume_step(directory: str) -> int:
 
 
 def _parse_metrics(path: str) -> tuple[list[dict], list[int], bool]:
-    """The readable rows of a metrics file, the numbers of its unreadable lines, and
-    whether the unreadable one was its last (a process died while writing it)."""
+    """The readable rows of a metrics file, the numbers of its unreadable lines but the
+    last, and whether the last line was unreadable (a process died while writing it)."""
     with open(path) as handle:
         lines = handle.read().split("\n")
     numbered = [(number, line) for number, line in enumerate(lines, 1) if line.strip()]
@@ -335,7 +346,8 @@ def _parse_metrics(path: str) -> tuple[list[dict], list[int], bool]:
             unreadable.append(number)
             continue
         rows.append(row)
-    return rows, unreadable, bool(numbered) and unreadable[-1:] == [numbered[-1][0]]
+    partial = bool(numbered) and unreadable[-1:] == [numbered[-1][0]]
+    return rows, unreadable[:-1] if partial else unreadable, partial
 
 
 def repair_metrics(directory: str, step: int, iterations: Optional[int] = None,
@@ -389,9 +401,8 @@ def repair_metrics(directory: str, step: int, iterations: Optional[int] = None,
     # Only now, with the step to go back to known good, is anything changed.
     if partial:
         warn(f"dropped the unreadable last line of {path} (the run was stopped while writing it)")
-    other = unreadable[:-1] if partial else unreadable
-    if other:
-        warn(f"dropped unreadable line(s) {', '.join(map(str, other))} of {path}")
+    if unreadable:
+        warn(f"dropped unreadable line(s) {', '.join(map(str, unreadable))} of {path}")
     if len(first) < len(rows):
         warn(f"dropped {len(rows) - len(first)} repeated line(s) of {path} (two processes wrote the run)")
     if step == 0 and first:
@@ -408,7 +419,7 @@ def repair_metrics(directory: str, step: int, iterations: Optional[int] = None,
         again = f"iteration {step} runs" if back + 1 == step else f"iterations {back + 1}..{step} run"
         warn(f"{path} lacks the row of iteration {have + 1}: went back to checkpoint {back}; {again} again")
     kept = [first[i] for i in range(back)]
-    if kept != rows or unreadable:
+    if kept != rows or unreadable or partial:
         with open(path + ".tmp", "w") as handle:
             handle.writelines(json.dumps(row) + "\n" for row in kept)
         os.replace(path + ".tmp", path)
@@ -421,10 +432,9 @@ def read_metrics(directory: str) -> list[dict]:
     path = os.path.join(directory, METRICS)
     if not os.path.exists(path):
         return []
-    rows, unreadable, partial = _parse_metrics(path)
-    if unreadable[:-1] if partial else unreadable:
-        raise RunError(f"{path} line {(unreadable[:-1] if partial else unreadable)[0]} is unreadable; "
-                       f"--resume repairs the file")
+    rows, unreadable, _ = _parse_metrics(path)
+    if unreadable:
+        raise RunError(f"{path} line {unreadable[0]} is unreadable; --resume repairs the file")
     return rows
 
 

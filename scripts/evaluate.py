@@ -47,8 +47,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.per_condition and os.path.exists(args.per_condition):
         parser.fail(f"{args.per_condition} exists; choose another --per-condition file")
-    if args.per_condition and unwritable_reason(args.per_condition):
-        parser.fail(f"cannot write --per-condition {args.per_condition}: {unwritable_reason(args.per_condition)}")
+    reason = unwritable_reason(args.per_condition) if args.per_condition else None
+    if reason:
+        parser.fail(f"cannot write --per-condition {args.per_condition}: {reason}")
 
     import jax.numpy as jnp
     import numpy as np

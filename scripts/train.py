@@ -139,7 +139,7 @@ def _main(argv, where: dict) -> int:
         try:
             start = experiment.prepare_directory(run, args.resume)
         except BaseException:
-            _remove_if_empty(output, created)
+            experiment.remove_if_created_and_empty(output, created)
             lock.release()
             raise
     except (experiment.RunError, CheckpointError, ValueError, MemoryError) as error:
@@ -168,16 +168,6 @@ def _first_line(error: Exception) -> str:
     return (text[0] if text else type(error).__name__)[:200]
 
 
-def _remove_if_empty(directory: str, created: bool) -> None:
-    """The directory lock_directory made for a start refused before it wrote anything."""
-    from gpsjax.run_files import LOCK
-
-    if created and os.path.isdir(directory) and not [n for n in os.listdir(directory) if n != LOCK]:
-        import shutil
-
-        shutil.rmtree(directory, ignore_errors=True)
-
-
 def _train(args, run, start: int, cache_directory, parser) -> int:
     import jax
     from tqdm import tqdm
@@ -196,6 +186,7 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     # The bar starts after the first iteration, which holds the compile: its rate and ETA
     # then count training alone, and no "compiling 0%" bar is left above the first line.
     bar = None
+    unit = headline_unit(headline)
     traced = experiment.make_trace_cache(cache_directory) if args.trace_cache else None
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
     for row in experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced):
@@ -205,7 +196,6 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
             cache.stop()
             said = [cache.describe(cache_directory), traced.describe() if traced else ""]
             cached, cache = f" ({'; '.join(part for part in said if part)})", None
-        unit = headline_unit(headline)
         status = {"cost": f"{row['local_cost']:.3g}", "local": f"{row[f'local_{headline}']:.3g}{unit}",
                   "seen": f"{row[f'policy_train_{headline}']:.3g}{unit}",
                   "unseen": f"{row[f'policy_test_{headline}']:.3g}{unit}", "s": f"{row['seconds']:.1f}"}
@@ -232,12 +222,13 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     return 0
 
 
-# The unit a headline metric's name ends with, as the progress line writes it.
-UNITS = {"deg": "deg", "cm": "cm", "mm": "mm", "m": "m"}
+# The units a headline metric's name may end with; the progress line writes it after each value.
+UNITS = ("deg", "cm", "mm", "m")
 
 
 def headline_unit(headline: str) -> str:
-    return UNITS.get(headline.rsplit("_", 1)[-1], "")
+    suffix = headline.rsplit("_", 1)[-1]
+    return suffix if suffix in UNITS else ""
 
 
 def _device(deterministic: bool) -> str:
