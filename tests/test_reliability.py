@@ -369,6 +369,27 @@ def test_unwritable_outputs_are_one_line_before_any_work(straight, tmp_path, cap
     assert exit_info.value.code == 2 and "cannot write --per-condition" in _one_line(capsys)
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc stands in for a read-only place")
+def test_places_nobody_may_write_are_one_line_before_any_work(straight, capsys):
+    """/proc takes no new file or directory, not even from root: the read-only file
+    system and no-permission cases of every output, without mounting anything."""
+    from scripts import render
+
+    for command, message in [
+        (lambda: train.main(["--task", "pointmass", "--output", "/proc/gpsjax-run"]),
+         "cannot write the run directory /proc/gpsjax-run"),
+        (lambda: train.main(["--task", "pointmass", "--output", "/proc/x", "--compile-cache", "/proc/gpsjax-xla"]),
+         "cannot create the compile cache /proc/gpsjax-xla"),
+        (lambda: evaluate_script.main([straight, "--per-condition", "/proc/rows.csv"]),
+         "its directory /proc is not writable"),
+        (lambda: render.main([straight, "--final-frame", "/proc/final.png"]), "cannot write /proc/final-1.png"),
+        (lambda: render.main([straight, "--output", "/proc/policy.gif"]), "cannot write /proc/policy.gif"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            command()
+        assert exit_info.value.code == 2 and message in _one_line(capsys)
+
+
 # --- Ctrl-C -----------------------------------------------------------------------------
 
 @pytest.fixture
