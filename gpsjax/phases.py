@@ -192,9 +192,10 @@ def c_step(config: GPSConfig, cost, dynamics, anchor, step_mult, eta_init, nu=No
         cost, dynamics, anchor, kl_target, eta_init, nu, policy, lagrange)
     # A search that fell back returns the anchor with eta = eta_max, which is no place to
     # start the next one: there the backward pass is non-PD in round-off, so that search
-    # stopped saturated after its first round and fell back again, every iteration (cylinder
-    # seed 0 on an H200, 2026-12-20: one condition's controller frozen from iteration 11 to
-    # 50, its step size driven to the floor). It starts afresh from the configured eta.
+    # stopped saturated after its first round and fell back again, every iteration, the
+    # condition's controller frozen and its step size driven to the floor
+    # (docs/experiments.md, the cylinder's first GPU run). It starts afresh from the
+    # configured eta.
     warm_start = jnp.where(search.fallback, jnp.asarray(config.eta_init, eta.dtype), eta)
     return CStep(controllers=controllers, eta=eta, warm_start=warm_start, kl=kl, kl_target=kl_target,
                  search=search)

@@ -1,8 +1,8 @@
 """A persistent cache of traced programs, so a warm start skips Python tracing too.
 
 JAX's compile cache keys a program by its lowered form, so every start traces it first:
-for the contact scenes about 90 s of a resumed run's first iteration (cuboid, one H200,
-2026-12-21) and most of a warm CPU start (docs/performance.md). This cache stores the
+for the contact scenes most of a resumed run's first iteration (docs/performance.md has
+the figures). This cache stores the
 traced program itself (``jax.export``: StableHLO, serialised) with the tree structure of
 its outputs; a later process with the same key calls the stored program, whose compile
 the compile cache then serves.
