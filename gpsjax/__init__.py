@@ -12,8 +12,8 @@ gps_iteration``). Names are loaded lazily, on first use, so ``import gpsjax`` st
     Environment                                               a system as pure JAX functions
     Task                                                      a system + cost + conditions + metrics
     LinearGaussianController, Samples                         the controllers and rollouts
-    rollout_controllers, rollout_policy                       batched rollouts (gpsjax.rollout)
-    load_model, make_environment                              an MJCF system (gpsjax.sim)
+    rollout_controllers, rollout_policy                       batched rollouts (gpsjax.core.rollout)
+    load_model, make_environment                              an MJCF system (gpsjax.mjx)
 """
 
 from __future__ import annotations
@@ -24,22 +24,22 @@ __version__ = "0.1.0"
 
 # name -> the module that defines it
 _EXPORTS = {
-    "gps_iteration": "gpsjax.gps",
-    "init_gps_state": "gpsjax.gps",
-    "evaluate": "gpsjax.gps",
-    "init_controllers": "gpsjax.gps",
-    "policy_network": "gpsjax.phases",
-    "GPSProblem": "gpsjax.state",
-    "GPSState": "gpsjax.state",
-    "GPSConfig": "gpsjax.config",
-    "Environment": "gpsjax.env",
-    "Task": "gpsjax.task",
-    "LinearGaussianController": "gpsjax.types",
-    "Samples": "gpsjax.types",
-    "rollout_controllers": "gpsjax.rollout",
-    "rollout_policy": "gpsjax.rollout",
-    "load_model": "gpsjax.sim",
-    "make_environment": "gpsjax.sim",
+    "gps_iteration": "gpsjax.iteration.gps",
+    "init_gps_state": "gpsjax.iteration.gps",
+    "evaluate": "gpsjax.iteration.gps",
+    "init_controllers": "gpsjax.iteration.gps",
+    "policy_network": "gpsjax.iteration.phases",
+    "GPSProblem": "gpsjax.iteration.state",
+    "GPSState": "gpsjax.iteration.state",
+    "GPSConfig": "gpsjax.iteration.config",
+    "Environment": "gpsjax.core.env",
+    "Task": "gpsjax.run.task",
+    "LinearGaussianController": "gpsjax.core.types",
+    "Samples": "gpsjax.core.types",
+    "rollout_controllers": "gpsjax.core.rollout",
+    "rollout_policy": "gpsjax.core.rollout",
+    "load_model": "gpsjax.mjx.model",
+    "make_environment": "gpsjax.mjx.sim",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -1,6 +1,6 @@
 """Writes the MJCF files of this folder: the Allegro right hand V3 and its three scenes.
 
-Run ``python models/generate.py`` after changing a number here; ``tests/test_model.py``
+Run ``python models/generate.py`` after changing a number here; ``tests/allegro/test_model.py``
 checks that the committed XML equals what this script writes.
 
 Why a generator rather than one included hand file: every scene needs explicit contact
@@ -9,7 +9,7 @@ so tip-object 1.2 / link-object 0.75 / link-link 0.25 can only be set per pair) 
 pair lists differ per scene (which hand geoms can reach which object). The hand's
 finger-vs-finger pair list is found once here by sampling joint space with MuJoCo's own
 collision detector (pairs that never come within ``PAIR_MARGIN`` are left out). Every
-scene file is standalone (no includes), so ``gpsjax.sim.load_model`` reads one path.
+scene file is standalone (no includes), so ``gpsjax.mjx.model.load_model`` reads one path.
 
 Numbers: /work/shared/reference/allegro-hand-numbers.md (kinematics, Drake masses) and
 thesis-setup-facts.md (frames, friction, objects). Lengths m, angles rad, masses kg.
@@ -60,7 +60,7 @@ THUMB_CHAIN = (
     ("distal", "distal", (0, 1, 0), (-0.162, 1.719), (0, 0, 0.0423), 0.0388),
 )
 
-TORQUE_LIMIT = 0.7  # hardware limit; gpsjax.sim.load_model overrides it
+TORQUE_LIMIT = 0.7  # hardware limit; gpsjax.mjx.model.load_model overrides it
 DAMPING = 0.015  # Drake's joint damping
 ARMATURE = 0.001  # reflected motor inertia stand-in for the URDF's 0.001 kg m^2 links
 
@@ -350,7 +350,6 @@ def cuboid_statistic(hand_pos) -> str:
 
 def object_pairs_cylinder(hand_pos, n_samples: int = N_SAMPLES):
     """Cylinder vs the hand geoms that can reach it over the thesis placement range."""
-    import mujoco
 
     geoms = ["palm"] + [g for f in FINGERS for g in link_geoms(f)]
     candidates = [(g, "cylinder") for g in geoms]

@@ -46,11 +46,11 @@ def main(argv=None) -> int:
                         help="override a GPSConfig field, as train.py does (e.g. --set eta_candidates=8)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
-    from gpsjax import experiment
+    from gpsjax.run import experiment, run_config
 
     try:
-        args.overrides = experiment.parse_overrides(args.set)
-    except experiment.RunError as error:
+        args.overrides = run_config.parse_overrides(args.set)
+    except run_config.RunError as error:
         parser.fail(str(error))
     if args.phases:
         return phases_main(args)
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import tasks
-    from gpsjax.gps import evaluate, gps_iteration, gps_iteration_evaluating
+    from gpsjax.iteration.gps import evaluate, gps_iteration, gps_iteration_evaluating
 
     device = jax.devices()[0].device_kind
     rows = []
@@ -142,7 +142,8 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
     import jax.numpy as jnp
     import numpy as np
 
-    from gpsjax import algorithms, checkpoint, experiment, gps, phases
+    from gpsjax.iteration import algorithms, gps, phases
+    from gpsjax.run import checkpoint, experiment, report, run_files
 
     problem, config = run.problem, run.config
     tests = jnp.asarray(experiment.evaluation_conditions(run))
@@ -222,7 +223,7 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
     rows.append({"phase": "metrics transfer", "seconds": (time.perf_counter() - began) / repeat,
                  "compile_seconds": 0.0, "sequential": ""})
     run.directory = directory
-    experiment.prepare_directory(run, resume=False)
+    run_files.prepare_directory(run, resume=False)
     num_validation = int(run.validation_conditions.shape[0])
     row = {"iteration": 0, **{k: experiment.to_plain(v) for k, v in row.items() if k != "iteration"},
            **experiment.evaluation_summary(run.task, evaluation, num_validation), "seconds": 0.0}
@@ -235,7 +236,7 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
         checkpoint.save(os.path.join(directory, "bench-checkpoints"), i + 1, state)
         saves.append(time.perf_counter() - began)
         began = time.perf_counter()
-        experiment.plot_learning_curve(directory, run.task)
+        report.plot_learning_curve(directory, run.task)
         plots.append(time.perf_counter() - began)
     for name, values in (("files: metrics line + checkpoint + best/ + plot", times), ("  of which checkpoint", saves),
                          ("  of which plot", plots)):
@@ -249,7 +250,7 @@ def phases_main(args) -> int:
     import jax
 
     import tasks
-    from gpsjax import experiment
+    from gpsjax.run import experiment
 
     device = jax.devices()[0].device_kind
     all_rows = []

@@ -33,8 +33,9 @@ import mujoco.rollout
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from gpsjax import sim  # noqa: E402
-from gpsjax.rollout import rollout  # noqa: E402
+from gpsjax.mjx import model, sim  # noqa: E402
+from gpsjax.allegro import hand  # noqa: E402
+from gpsjax.core.rollout import rollout  # noqa: E402
 from scripts.cli import OneLineParser, positive_int  # noqa: E402
 
 # Starting hand poses (actuator order), near the thesis's initial means; the PD gains of
@@ -50,7 +51,7 @@ POSES = {"finger": (FPOS, FPOS), "cylinder": (CYL_INIT, CYL_TARGET), "cuboid": (
 def conditions(mj_model, scene, n, rng):
     """[n, nq + 3 nmocap]: perturbed initial hand poses (and cylinder positions)."""
     init, _ = POSES[scene]
-    qi = sim.hand_qpos_index(mj_model)
+    qi = hand.hand_qpos_index(mj_model)
     out = []
     for _ in range(n):
         qpos = np.array(mj_model.qpos0)
@@ -81,13 +82,13 @@ def make_env(mj_model, mjx_model, substeps, solver_loop="auto", unroll_substeps=
         mocap = cond[nq:].reshape(nmocap, 3) if nmocap else None
         return sim.set_joint_state(params, cond[:nq], mocap_pos=mocap)
 
-    return sim.make_environment(mj_model, mjx_model, reset=reset, state=sim.hand_state_fn(mj_model),
-                                observe=sim.hand_observe_fn(mj_model), substeps=substeps,
-                                solver_loop=solver_loop, unroll_substeps=unroll_substeps)
+    return sim.make_environment(mj_model, mjx_model, reset=reset, state=hand.hand_state_fn(mj_model),
+                                observe=hand.hand_observe_fn(mj_model), substeps=substeps,
+                                sense=hand.read_taxels, solver_loop=solver_loop, unroll_substeps=unroll_substeps)
 
 
 def mjx_rollout_fn(env):
-    """The rollout GPS samples with (``gpsjax.rollout.rollout``: B conditions x 1 sample)
+    """The rollout GPS samples with (``gpsjax.core.rollout.rollout``: B conditions x 1 sample)
     under the benchmark's law u_t = K_t x_t + k_t + noise_t, one K, k for the batch.
     (params, conds [B, dC], K [T, dU, dX], k [T, dU], noise [B, T, dU]) -> X, U, O, valid."""
 
@@ -143,13 +144,13 @@ def bench_c_rollout(mj_model, conds_b, K, k, noise, substeps, nthread):
     state = np.zeros((B, nstate))
     for b in range(B):
         mujoco.mj_getState(mj_model, _c_initial(mj_model, conds_b[b]), state[b], spec)
-    qi, vi = sim.hand_qpos_index(mj_model), sim.hand_dof_index(mj_model)
+    qi, vi = hand.hand_qpos_index(mj_model), hand.hand_dof_index(mj_model)
     xidx = np.concatenate([1 + qi, 1 + mj_model.nq + vi])  # state = [time, qpos, qvel, ...]
     ctrl_spec = mujoco.mjtState.mjSTATE_CTRL.value
     mocap = conds_b[:, mj_model.nq:]
     if mj_model.nmocap:
         ctrl_spec |= mujoco.mjtState.mjSTATE_MOCAP_POS.value
-    lim = sim.torque_limit(mj_model)
+    lim = model.torque_limit(mj_model)
     datas = [mujoco.MjData(mj_model) for _ in range(nthread)]
     X = np.zeros((B, T, K.shape[2]))
     with mujoco.rollout.Rollout(nthread=nthread) as pool:
@@ -177,8 +178,8 @@ def bench_c_threads(mj_model, conds_b, K, k, noise, substeps, nthread):
     """Closed loop with a ThreadPoolExecutor over chunks of MjData (needs a GIL-free mj_step)."""
     B, T = noise.shape[:2]
     datas = [_c_initial(mj_model, c) for c in conds_b]
-    qi, vi = sim.hand_qpos_index(mj_model), sim.hand_dof_index(mj_model)
-    lim = sim.torque_limit(mj_model)
+    qi, vi = hand.hand_qpos_index(mj_model), hand.hand_dof_index(mj_model)
+    lim = model.torque_limit(mj_model)
     chunks = np.array_split(np.arange(B), nthread)
 
     def run_chunk(idx):
@@ -210,7 +211,7 @@ def main(argv=None) -> int:
     p.add_argument("--max-geom-pairs", type=positive_int, default=None)
     p.add_argument("--solver", choices=["newton", "cg"], default=None)
     p.add_argument("--solver-loop", choices=sim.SOLVER_LOOPS, default="auto",
-                   help="MJX's solver while loop, or unrolled (sim.unrolled_solver); auto: "
+                   help="MJX's solver while loop, or unrolled (solver_patch.unrolled_solver); auto: "
                         "sim.resolve_solver_loop (unrolled on GPU for scenes with an object)")
     p.add_argument("--unroll-substeps", type=positive_int, default=1, help="unroll factor of the substep loop")
     p.add_argument("--c-threads", type=positive_int, default=os.cpu_count())
@@ -240,7 +241,7 @@ def main(argv=None) -> int:
         overrides = dict(iterations=a.iterations, ls_iterations=a.ls_iterations,
                          max_contact_points=a.max_contact_points,
                          max_geom_pairs=a.max_geom_pairs, solver=a.solver)
-        mj_model, mjx_model = sim.load_model(sim.scene_path(scene), **overrides)
+        mj_model, mjx_model = hand.load_hand(hand.scene_path(scene), **overrides)
         for N, M in sizes:
             B = N * M
             rng = np.random.default_rng(0)

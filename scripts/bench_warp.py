@@ -36,8 +36,9 @@ import mujoco
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from gpsjax import sim  # noqa: E402
-from gpsjax._quiet import mjx  # noqa: E402
+from gpsjax.mjx import sim  # noqa: E402
+from gpsjax.allegro import hand
+from gpsjax.mjx._quiet import mjx  # noqa: E402
 from scripts.bench_sim import POSES  # noqa: E402
 from scripts.cli import OneLineParser, positive_int  # noqa: E402
 
@@ -54,7 +55,7 @@ def settled_state(mj_model: mujoco.MjModel, scene: str, steps: int):
     fingertips press on the object when the bench starts; ``hold`` is the PD torque of the
     last step, ``contacts`` C's contact count there."""
     data = mujoco.MjData(mj_model)
-    qi, vi = sim.hand_qpos_index(mj_model), sim.hand_dof_index(mj_model)
+    qi, vi = hand.hand_qpos_index(mj_model), hand.hand_dof_index(mj_model)
     start, target = POSES[scene]
     data.qpos[qi] = start
     mujoco.mj_forward(mj_model, data)

@@ -83,7 +83,7 @@ def unwritable_reason(path: str) -> Optional[str]:
 def add_compile_cache_argument(parser: argparse.ArgumentParser) -> None:
     """--compile-cache, the same for every script that compiles a GPS program: the first
     compile of a finger program takes a minute or more on a CPU, a cached one seconds.
-    Pass its value to gpsjax.experiment.enable_compile_cache."""
+    Pass its value to gpsjax.run.experiment.enable_compile_cache."""
     parser.add_argument("--compile-cache", metavar="DIR",
                         help="persistent XLA compilation cache, so a rerun with the same shapes skips "
                              "compiling (default $GPSJAX_COMPILE_CACHE or ~/.cache/gpsjax/xla; '' disables)")
@@ -121,11 +121,11 @@ def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_ca
     """A saved run (its latest checkpoint, or best/ with ``best``) with the compile cache
     on, or the parser's one-line error for a bad run directory or checkpoint."""
     import tasks
-    from gpsjax import experiment
-    from gpsjax.checkpoint import CheckpointError
+    from gpsjax.run import experiment, run_config
+    from gpsjax.run.checkpoint import CheckpointError
 
     try:
         experiment.enable_compile_cache(compile_cache)
         return experiment.load_run(run_dir, tasks.get, best=best)
-    except (experiment.RunError, CheckpointError) as error:
+    except (run_config.RunError, CheckpointError) as error:
         parser.fail(str(error))

@@ -54,8 +54,8 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from gpsjax import experiment
-    from gpsjax.gps import evaluate
+    from gpsjax.run import experiment, report
+    from gpsjax.iteration.gps import evaluate
 
     run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
     # A stream no training or per-iteration test draw uses: fresh conditions.
@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     header = f"{'':24s} {'conditions':>12s} {'cost':>10s}" + "".join(f" {m:>24s}" for m in metrics) \
         + f" {'diverged':>9s}"
     print(header)
-    for key, label in experiment.CURVES:
+    for key, label in report.CURVES:
         line = f"{label:24s} {sources[key]:>12s} {summary[f'{key}_cost']:10.4g}"
         line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
         print(line + f" {summary[f'{key}_invalid']:9d}")

@@ -19,7 +19,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int, run_directory  # noqa: E402
 
-TIPS = ("thumb", "index")  # the first two tips of sim.TIP_GEOMS, the ones the policy reads
+TIPS = ("thumb", "index")  # the first two tips of hand.TIP_GEOMS, the ones the policy reads
 CONTACT = 1e-3  # N summed over a tip's taxels: "in contact" for the printed summary
 
 
@@ -37,12 +37,12 @@ def touch_trace(run, condition):
     import jax.numpy as jnp
     import numpy as np
 
-    from gpsjax import tactile
-    from gpsjax.gps import evaluate
+    from gpsjax.allegro import tactile
+    from gpsjax.iteration.gps import evaluate
     from tasks import cylinder
 
     mj_model, _ = cylinder._model()
-    from gpsjax.experiment import evaluation_conditions
+    from gpsjax.run.experiment import evaluation_conditions
 
     tests = np.array(evaluation_conditions(run))  # a copy: row 0 becomes the fresh condition
     tests[0] = condition
@@ -109,22 +109,22 @@ def main(argv=None) -> int:
     import numpy as np
 
     import tasks
-    from gpsjax import checkpoint, experiment
+    from gpsjax.run import checkpoint, experiment, run_files, run_config
     from tasks import cylinder
 
     try:
         experiment.enable_compile_cache(args.compile_cache)
-    except experiment.RunError as error:
+    except run_config.RunError as error:
         parser.fail(str(error))
     try:
-        record = checkpoint.read_sidecar(os.path.join(args.run_dir, experiment.RUN_RECORD))
+        record = checkpoint.read_sidecar(os.path.join(args.run_dir, run_files.RUN_RECORD))
         if not isinstance(record, dict):
-            raise experiment.RunError(f"run record in {args.run_dir} is malformed")
+            raise run_config.RunError(f"run record in {args.run_dir} is malformed")
         if record.get("task") != "cylinder":
-            raise experiment.RunError(f"{args.run_dir} is a {record.get('task')!r} run; the touch plot is "
+            raise run_config.RunError(f"{args.run_dir} is a {record.get('task')!r} run; the touch plot is "
                                       f"for cylinder runs")
         run = experiment.load_run(args.run_dir, tasks.get, best=args.best)
-    except (experiment.RunError, checkpoint.CheckpointError, ValueError) as error:
+    except (run_config.RunError, checkpoint.CheckpointError, ValueError) as error:
         parser.fail(str(error))
 
     condition = run.task.fresh_conditions(args.seed, 1)[0]

@@ -89,10 +89,10 @@ def profile(scene: str, N: int, M: int, T: int, substeps: int, out: str) -> None
     import jax
     import numpy as np
 
-    from gpsjax import sim
+    from gpsjax.allegro import hand
     from scripts import bench_sim
 
-    mj_model, mjx_model = sim.load_model(sim.scene_path(scene))
+    mj_model, mjx_model = hand.load_hand(hand.scene_path(scene))
     rng = np.random.default_rng(0)
     conds = np.repeat(bench_sim.conditions(mj_model, scene, N, rng), M, axis=0)
     K, k, noise = bench_sim.controller(scene, T, 32, 0.01, N * M, rng)

@@ -240,13 +240,13 @@ def taxel_markers(mj_model, data, readings):
     """(position [n, 3], radius [n], rgba [n, 4]) of the taxels that read at least
     TAXEL_MIN_N, each a dot on its fingertip's surface in the taxel's direction, from yellow
     and small (weak) to red and large (TAXEL_FULL_N or more). readings: [n_tips * 23] in the
-    order of ``sim.TIP_GEOMS`` present in the model (``sim.read_taxels``); data has had its
+    order of ``hand.TIP_GEOMS`` present in the model (``hand.read_taxels``); data has had its
     kinematics computed."""
     import numpy as np
 
-    from gpsjax import sim, tactile
+    from gpsjax.allegro import hand, tactile
 
-    tips = [mj_model.geom(name).id for name in sim.TIP_GEOMS if _has_geom(mj_model, name)]
+    tips = [mj_model.geom(name).id for name in hand.TIP_GEOMS if _has_geom(mj_model, name)]
     readings = np.asarray(readings, np.float64).reshape(len(tips), tactile.TAXELS_PER_TIP)
     positions, radii, colours = [], [], []
     for tip, forces in zip(tips, readings):
@@ -360,7 +360,7 @@ def write_video(path: str, frames, fps: float, overwrite: bool = False) -> int:
 
 # --------------------------------------------------------------------------- rollout
 def record_policy(env, network, policy, conditions, T: int):
-    """Mean-action rollouts of the global policy on conditions [K, dC] (``gpsjax.rollout``,
+    """Mean-action rollouts of the global policy on conditions [K, dC] (``gpsjax.core.rollout``,
     the loop GPS evaluates with), keeping the simulator state: a dict of arrays with
     leading axes [K, T + 1] (qpos, mocap_pos, mocap_quat, time, taxels: the initial state, then
     after each action), [K, T] (X, U: state and applied action before each step, for the
@@ -368,15 +368,15 @@ def record_policy(env, network, policy, conditions, T: int):
     import jax
     import jax.numpy as jnp
 
-    from gpsjax.rollout import rollout_policy
+    from gpsjax.core.rollout import rollout_policy
 
-    from gpsjax.policy_inputs import inner_state
+    from gpsjax.iteration.policy_inputs import inner_state
 
     def snapshot(sim_state):
         sim_state = inner_state(sim_state)  # the task's own state under any policy inputs
         data = sim_state.data
         return {"qpos": data.qpos, "mocap_pos": data.mocap_pos, "mocap_quat": data.mocap_quat,
-                "time": data.time, "taxels": sim_state.taxels}
+                "time": data.time, "taxels": sim_state.readings}
 
     def recorder(env, policy, conditions):
         noise = jnp.zeros((conditions.shape[0], 1, T, env.dU))
@@ -489,21 +489,22 @@ def main(argv=None) -> int:
             _environment_fail(parser, str(error))
 
     import tasks
-    from gpsjax import checkpoint, experiment  # heavy imports after the cheap checks
+    from gpsjax.run import checkpoint, experiment  # heavy imports after the cheap checks
+    from gpsjax.run import run_files, run_config
 
     try:
         experiment.enable_compile_cache(args.compile_cache)
-    except experiment.RunError as error:
+    except run_config.RunError as error:
         parser.fail(str(error))
 
     # The task first, from the record alone: a task without a scene fails before the
     # (possibly slow) rebuild of its run.
     try:
-        record = checkpoint.read_sidecar(os.path.join(args.run_dir, experiment.RUN_RECORD))
+        record = checkpoint.read_sidecar(os.path.join(args.run_dir, run_files.RUN_RECORD))
         if not isinstance(record, dict):
-            raise experiment.RunError(f"run record in {args.run_dir} is malformed")
+            raise run_config.RunError(f"run record in {args.run_dir} is malformed")
         task = tasks.get(record.get("task"))
-    except (experiment.RunError, checkpoint.CheckpointError) as error:
+    except (run_config.RunError, checkpoint.CheckpointError) as error:
         parser.fail(str(error))
     if task.render_scene is None:
         parser.fail(f"task {task.name!r} has no MuJoCo scene to render (Task.render_scene is None)")
@@ -515,17 +516,17 @@ def main(argv=None) -> int:
 
     import numpy as np
 
-    from gpsjax import sim, tactile
-    from gpsjax.gps import policy_network
+    from gpsjax.allegro import hand, tactile
+    from gpsjax.iteration.phases import policy_network
 
     try:
-        mj_model = lit_model(sim.scene_path(task.render_scene))
+        mj_model = lit_model(task.render_scene)
         camera_id(mj_model, args.camera)
     except ValueError as error:
         parser.fail(str(error))
     try:
         run = experiment.load_run(args.run_dir, task)
-    except (experiment.RunError, checkpoint.CheckpointError, ValueError) as error:
+    except (run_config.RunError, checkpoint.CheckpointError, ValueError) as error:
         parser.fail(str(error))
 
     env, T = run.problem.env, int(run.config.T)
@@ -538,7 +539,7 @@ def main(argv=None) -> int:
     mocap_pos = np.array(recorded["mocap_pos"], np.float64)
     mocap_quat = np.array(recorded["mocap_quat"], np.float64)
     if qpos.shape[-1] != mj_model.nq or mocap_pos.shape[-2] != mj_model.nmocap:
-        parser.fail(f"scene {task.render_scene!r} (nq={mj_model.nq}, nmocap={mj_model.nmocap}) does not match "
+        parser.fail(f"scene {os.path.basename(task.render_scene)} (nq={mj_model.nq}, nmocap={mj_model.nmocap}) does not match "
                     f"the task's simulator (nq={qpos.shape[-1]}, nmocap={mocap_pos.shape[-2]})")
     diverged = _hold_non_finite(qpos, mocap_pos, mocap_quat)
 
@@ -559,10 +560,10 @@ def main(argv=None) -> int:
     if draw_taxels:
         taxels = np.array(recorded["taxels"], np.float64)
         taxels = taxels.reshape(count, taxels.shape[-1])
-        tips = sum(_has_geom(mj_model, name) for name in sim.TIP_GEOMS)
+        tips = sum(_has_geom(mj_model, name) for name in hand.TIP_GEOMS)
         if taxels.shape[-1] != tips * tactile.TAXELS_PER_TIP:
             parser.fail(f"--taxels: the task's simulator reads {taxels.shape[-1]} taxels, the scene "
-                        f"{task.render_scene!r} has {tips} fingertips")
+                        f"{os.path.basename(task.render_scene)} has {tips} fingertips")
         for k, step in enumerate(diverged):  # frames held at the last finite state: its taxels too
             if step is not None:
                 held = k * (T + 1) + max(step - 1, 0)

@@ -54,7 +54,7 @@ def differing_metrics(a: list[dict], b: list[dict]) -> list[str]:
 def _last_checkpoint_leaves(directory: str) -> list[np.ndarray]:
     import jax
     import tasks
-    from gpsjax import experiment
+    from gpsjax.run import experiment
 
     run = experiment.load_run(directory, tasks.get)
     return [np.asarray(leaf) for leaf in jax.tree.leaves(jax.device_get(run.state))]

@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from gpsjax.gps import rollout_rows
+    from gpsjax.iteration.gps import rollout_rows
 
     run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
     training = np.asarray(run.problem.conditions)

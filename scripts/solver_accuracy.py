@@ -23,7 +23,8 @@ import mujoco
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from gpsjax import sim  # noqa: E402
+from gpsjax.allegro import hand  # noqa: E402
+from gpsjax.mjx import model  # noqa: E402
 from scripts import bench_sim  # noqa: E402
 
 REFERENCE = (100, 50)
@@ -32,15 +33,15 @@ REFERENCE = (100, 50)
 def rollout(scene: str, iterations: int, ls_iterations: int, n: int, T: int, substeps: int,
             solver: str = "newton", warmstart: bool = True):
     """Joint positions [n, T, nq] and the deepest penetration (m) of n closed-loop rollouts."""
-    mj_model, _ = sim.load_model(sim.scene_path(scene), iterations=iterations,
+    mj_model, _ = hand.load_hand(hand.scene_path(scene), iterations=iterations,
                                  ls_iterations=ls_iterations, solver=solver, warmstart=warmstart)
     if (iterations, ls_iterations) == REFERENCE:
         mj_model.opt.tolerance = 1e-10
     rng = np.random.default_rng(0)
     conds = bench_sim.conditions(mj_model, scene, n, rng)
     K, k, noise = bench_sim.controller(scene, T, 32, 0.01, n, rng)
-    lim = sim.torque_limit(mj_model)
-    qi, vi = sim.hand_qpos_index(mj_model), sim.hand_dof_index(mj_model)
+    lim = model.torque_limit(mj_model)
+    qi, vi = hand.hand_qpos_index(mj_model), hand.hand_dof_index(mj_model)
     Q = np.zeros((n, T, mj_model.nq))
     deepest = 0.0
     for b in range(n):

@@ -43,20 +43,20 @@ def read_run(directory: str):
     """(task, run record, metrics rows) of a run directory, or None where it has no
     readable record or no metrics row yet."""
     import tasks
-    from gpsjax import experiment
+    from gpsjax.run import run_files, run_config
 
     try:
-        record = json.load(open(os.path.join(directory, experiment.RUN_RECORD)))
+        record = json.load(open(os.path.join(directory, run_files.RUN_RECORD)))
         task = tasks.get(record["task"])
-        rows = experiment.read_metrics(directory)
-    except (OSError, ValueError, KeyError, experiment.RunError):
+        rows = run_files.read_metrics(directory)
+    except (OSError, ValueError, KeyError, run_config.RunError):
         return None
     return (task, record, rows) if rows else None
 
 
 def summarise(directory: str, name: str, returncode: int, seconds: float) -> dict:
     """First and last metrics row of one run, reduced to what a results table shows."""
-    from gpsjax import experiment
+    from gpsjax.run import report, run_files
 
     row = {"run": name, "returncode": returncode, "wall_seconds": None if seconds is None else round(seconds, 1)}
     loaded = read_run(directory)
@@ -68,16 +68,16 @@ def summarise(directory: str, name: str, returncode: int, seconds: float) -> dic
                algorithm=record["config"]["algorithm"], conditions=record["config"]["conditions"],
                iterations=len(rows), headline=headline)
     for label, r in (("first", rows[0]), ("last", rows[-1])):
-        for key, _ in experiment.CURVES:
+        for key, _ in report.CURVES:
             row[f"{label}_{key}"] = r.get(f"{key}_{headline}")
         row[f"{label}_policy_test_cost"] = r.get("policy_test_cost")
-    # The problem counters the progress line shows (experiment.problems), summed over the run.
+    # The problem counters the progress line shows (report.problems), summed over the run.
     failures = {}
     for r in rows:
-        for key, count in experiment.problems(r).items():
+        for key, count in report.problems(r).items():
             failures[key] = failures.get(key, 0) + count
     row["failures"] = failures
-    best = experiment.read_best(directory) if os.path.exists(os.path.join(directory, experiment.BEST_RECORD)) else None
+    best = run_files.read_best(directory) if os.path.exists(os.path.join(directory, run_files.BEST_RECORD)) else None
     if best is not None:
         matching = [r for r in rows if r["iteration"] == best["iteration"]]
         if matching:
@@ -113,11 +113,11 @@ def curves_figure(directories: dict[str, str]):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from gpsjax import experiment
+    from gpsjax.run import report
 
-    figure, axes = plt.subplots(1, len(experiment.CURVES), figsize=(15, 4.2), sharey=True)
+    figure, axes = plt.subplots(1, len(report.CURVES), figsize=(15, 4.2), sharey=True)
     runs = {name: loaded for name, directory in directories.items() if (loaded := read_run(directory)) is not None}
-    for axis, (key, label) in zip(axes, experiment.CURVES):
+    for axis, (key, label) in zip(axes, report.CURVES):
         for name, (task, _, rows) in runs.items():
             axis.plot([r["iteration"] + 1 for r in rows], [r[f"{key}_{task.headline}"] for r in rows], label=name)
         axis.set_title(label)
@@ -151,14 +151,14 @@ def main(argv=None) -> int:
     parser.add_argument("--timeout", type=float, default=None, help="seconds before every run still going is stopped")
     args = parser.parse_args(argv)
     if args.existing:
-        from gpsjax import experiment
+        from gpsjax.run import run_files
 
         if args.run:
             parser.fail("give either --run or --existing, not both")
         directories = {os.path.basename(os.path.normpath(d)): d for d in args.existing}
         if len(directories) != len(args.existing):
             parser.fail("--existing run directories must have distinct names")
-        missing = [d for d in args.existing if not os.path.isfile(os.path.join(d, experiment.METRICS))]
+        missing = [d for d in args.existing if not os.path.isfile(os.path.join(d, run_files.METRICS))]
         if missing:
             parser.fail(f"{missing[0]} is not a run directory (no metrics.jsonl)")
         if os.path.exists(os.path.join(args.output, "summary.md")):

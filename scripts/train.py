@@ -48,7 +48,7 @@ def main(argv=None) -> int:
             kept = "; nothing was kept" if where.get("discarded") else ""
             print(f"interrupted before the first iteration finished{kept}", file=sys.stderr, flush=True)
             return INTERRUPTED
-        from gpsjax import checkpoint
+        from gpsjax.run import checkpoint
 
         done = checkpoint.latest_step(os.path.join(output, "checkpoints")) or 0
         print(f"interrupted after iteration {done}; resume with --resume --output {output}",
@@ -105,12 +105,13 @@ def _main(argv, where: dict) -> int:
     set_deterministic_gpu_ops(args.deterministic)
 
     import tasks
-    from gpsjax import experiment  # heavy imports after argument checks
-    from gpsjax.checkpoint import CheckpointError
+    from gpsjax.run import experiment  # heavy imports after argument checks
+    from gpsjax.run import run_files, run_config
+    from gpsjax.run.checkpoint import CheckpointError
 
     try:
         cache_directory = experiment.enable_compile_cache(args.compile_cache)
-    except experiment.RunError as error:
+    except run_config.RunError as error:
         parser.fail(str(error))
 
     task = args.task or "finger"
@@ -121,10 +122,10 @@ def _main(argv, where: dict) -> int:
                  algorithm=args.algorithm, T=args.horizon, policy_steps=args.policy_steps,
                  kl_step=args.kl_step)
     try:
-        overrides = experiment.merge_overrides(flags, experiment.parse_overrides(args.set), FLAGS)
-        if args.resume and experiment.is_run_directory(output):
+        overrides = run_config.merge_overrides(flags, run_config.parse_overrides(args.set), FLAGS)
+        if args.resume and run_files.is_run_directory(output):
             # The stored settings, so no original flag has to be retyped.
-            settings = experiment.resume_settings(output, tasks.get, args.task, args.seed, overrides,
+            settings = run_files.resume_settings(output, tasks.get, args.task, args.seed, overrides,
                                                   args.test_conditions, args.validation_conditions, flags=FLAGS,
                                                   start=args.start)
         else:
@@ -135,21 +136,21 @@ def _main(argv, where: dict) -> int:
         run = experiment.build_run(output, **settings)
         created = not os.path.exists(output)
         # Held until this process ends: a second writer of the run is refused, naming us.
-        lock = experiment.lock_directory(output)
+        lock = run_files.lock_directory(output)
         try:
-            start = experiment.prepare_directory(run, args.resume)
+            start = run_files.prepare_directory(run, args.resume)
         except BaseException:
-            experiment.remove_if_created_and_empty(output, created)
+            run_files.remove_if_created_and_empty(output, created)
             lock.release()
             raise
-    except (experiment.RunError, CheckpointError, ValueError, MemoryError) as error:
+    except (run_config.RunError, CheckpointError, ValueError, MemoryError) as error:
         parser.fail(str(error) or f"out of memory while building the run ({type(error).__name__})")
     try:
         return _train(args, run, start, cache_directory, parser)
     except BaseException as error:
         # A start that failed or was stopped before its first iteration finished leaves
         # nothing behind that would refuse the corrected command.
-        if start == 0 and experiment.discard_unstarted(output, created):
+        if start == 0 and run_files.discard_unstarted(output, created):
             where["discarded"] = True
         if isinstance(error, Exception) and _out_of_memory(error):
             parser.fail(f"out of memory for this batch ({_first_line(error)}); a run with fewer --conditions, "
@@ -172,7 +173,7 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     import jax
     from tqdm import tqdm
 
-    from gpsjax import experiment
+    from gpsjax.run import experiment, report, run_files
 
     output = run.directory
 
@@ -180,14 +181,16 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
           f"T={run.config.T}, {run.config.algorithm}, device {_device(args.deterministic)}; writing {output}",
           flush=True)
     headline = run.task.headline
-    rows = experiment.read_metrics(output)
+    rows = run_files.read_metrics(output)
     if start < run.iterations:
         print(compile_notice(run.task, jax.devices()[0].platform, cache_directory), flush=True)
     # The bar starts after the first iteration, which holds the compile: its rate and ETA
     # then count training alone, and no "compiling 0%" bar is left above the first line.
     bar = None
     unit = headline_unit(headline)
-    traced = experiment.make_trace_cache(cache_directory) if args.trace_cache else None
+    from gpsjax.mjx.model import MODELS_DIR
+
+    traced = experiment.make_trace_cache(cache_directory, [MODELS_DIR]) if args.trace_cache else None
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
     for row in experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced):
         rows.append(row)
@@ -199,7 +202,7 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
         status = {"cost": f"{row['local_cost']:.3g}", "local": f"{row[f'local_{headline}']:.3g}{unit}",
                   "seen": f"{row[f'policy_train_{headline}']:.3g}{unit}",
                   "unseen": f"{row[f'policy_test_{headline}']:.3g}{unit}", "s": f"{row['seconds']:.1f}"}
-        problems = experiment.problem_status(row)
+        problems = report.problem_status(row)
         if problems:  # only when non-zero: a run that learns nothing must not look fine
             status["PROBLEMS"] = problems
         if args.no_progress:
@@ -217,8 +220,8 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
             bar.update(1)
     if bar is not None:
         bar.close()
-    print(experiment.summary_table(run.task, rows, output))
-    print(f"plot: {os.path.join(output, experiment.PLOT)}")
+    print(report.summary_table(run.task, rows, output))
+    print(f"plot: {os.path.join(output, run_files.PLOT)}")
     return 0
 
 

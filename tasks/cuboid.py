@@ -11,7 +11,7 @@ R = Rz(yaw) Ry(pitch) Rx(roll), as ``models/generate.py``'s target). Reset, as t
 code (facts sheet §3): joints to the initial angles at zero velocity, the box placed and
 held there (the code welded it to the world; here its free joint's position and velocity
 are put back after every physics step), gravity off; ``SETTLE_STEPS`` = 20 control steps
-with every joint servoed (``sim.hold_servo``: 0.05 N m at most) toward the thesis' settle
+with every joint servoed (``hand.hold_servo``: 0.05 N m at most) toward the thesis' settle
 targets (thumb (0.4, 1.7, 0.35, 1.115), fingers (0, 0.75, 0.95, 1.05): past the box
 surface, so the fingers close on it); then the box is released, every motor switched to
 torque 0 and gravity on: x0 is the state at that moment (the joints keep the velocity
@@ -101,10 +101,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax import sim
-from gpsjax.task import Task
+from gpsjax.allegro import hand
+from gpsjax.mjx import sim
+from gpsjax.run.task import Task
 
-TORQUE_LIMIT = sim.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
+TORQUE_LIMIT = hand.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 SUBSTEPS = 10  # 1 ms physics, 10 ms control (thesis)
 SETTLE_STEPS = 20  # control steps of the settle (thesis code)
 # Thesis code (facts sheet §4), actuator order: thumb, index, middle, small (twist,
@@ -138,13 +139,13 @@ METRIC_NAMES = ("final_marker_error_cm", "final_position_error_cm", "final_orien
 
 @functools.lru_cache(maxsize=None)
 def _model():
-    return sim.load_model(sim.scene_path("cuboid"), torque_limit=TORQUE_LIMIT)
+    return hand.load_hand(hand.scene_path("cuboid"), torque_limit=TORQUE_LIMIT)
 
 
 def joint_ranges() -> np.ndarray:
     """[16, 2] hand joint ranges in actuator order."""
     mj_model, _ = _model()
-    return np.array([mj_model.joint(name).range for name in sim.HAND_JOINTS])
+    return np.array([mj_model.joint(name).range for name in hand.HAND_JOINTS])
 
 
 # --------------------------------------------------------------------------- rotations
@@ -198,8 +199,8 @@ def frame_quat(mj_model) -> np.ndarray:
 def _layout(mj_model):
     """Index arrays and frame constants the environment functions close over."""
     free = mj_model.joint("cuboid_free")
-    origin, rotation = sim.object_frame(mj_model)
-    return dict(qidx=sim.hand_qpos_index(mj_model), vidx=sim.hand_dof_index(mj_model),
+    origin, rotation = hand.object_frame(mj_model)
+    return dict(qidx=hand.hand_qpos_index(mj_model), vidx=hand.hand_dof_index(mj_model),
                 box_q=int(free.qposadr[0]), box_v=int(free.dofadr[0]),
                 origin=np.asarray(origin, np.float32), rotation=np.asarray(rotation, np.float32),
                 frame_quat=np.asarray(frame_quat(mj_model), np.float32))
@@ -210,7 +211,7 @@ def reset_fn(mj_model, settle_steps: int = SETTLE_STEPS, solver_loop: str = "aut
     """reset(params, condition [22]) -> SimState at the release (see the module docstring)."""
     lay = _layout(mj_model)
     qpos0 = np.array(mj_model.qpos0, np.float32)
-    settle = sim.hold_servo(mj_model, np.ones(16, bool), SETTLE_TARGET)
+    settle = hand.hold_servo(mj_model, np.ones(16, bool), SETTLE_TARGET)
     bq, bv = lay["box_q"], lay["box_v"]
 
     def reset(params, condition):
@@ -231,8 +232,9 @@ def reset_fn(mj_model, settle_steps: int = SETTLE_STEPS, solver_loop: str = "aut
 
         data = jax.lax.fori_loop(0, settle_steps * SUBSTEPS, physics, start.data)
         # Released: torques 0 (the first action overwrites them), gravity back on (params).
-        # The taxels are the settle's last step's, as the contacts they come from.
-        return sim.SimState(data=data.replace(ctrl=jnp.zeros_like(data.ctrl)), taxels=sim.read_taxels(params, data))
+        # The taxels the environment reads next are the settle's last step's, as the
+        # contacts they come from.
+        return sim.SimState(data=data.replace(ctrl=jnp.zeros_like(data.ctrl)))
 
     return reset
 
@@ -257,7 +259,7 @@ def box_markers(mj_model):
 
 def state_fn(mj_model):
     """x [56] = [q (16), qdot (16), marker positions (4 x 3), marker velocities (4 x 3)]."""
-    joints = sim.hand_state_fn(mj_model)
+    joints = hand.hand_state_fn(mj_model)
     markers = box_markers(mj_model)
 
     def state(params, s):
@@ -270,9 +272,9 @@ def state_fn(mj_model):
 def make_env(settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
     mj_model, mjx_model = _model()
     return sim.make_environment(mj_model, mjx_model, reset=reset_fn(mj_model, settle_steps, solver_loop),
-                                state=state_fn(mj_model), observe=sim.hand_observe_fn(mj_model),
-                                substeps=SUBSTEPS, solver_loop=solver_loop,
-                                obs_groups=sim.taxel_obs_groups(OBS_TAXELS.start, 4))
+                                state=state_fn(mj_model), observe=hand.hand_observe_fn(mj_model),
+                                substeps=SUBSTEPS, sense=hand.read_taxels, solver_loop=solver_loop,
+                                obs_groups=hand.taxel_obs_groups(OBS_TAXELS.start, 4))
 
 
 # --------------------------------------------------------------------------- cost, metrics
@@ -356,7 +358,7 @@ def thesis_conditions(n: int) -> np.ndarray:
 def render_target(mj_model, qpos: np.ndarray):
     """The ghost: the box at the target pose, the hand where it is."""
     free = mj_model.joint("cuboid_free")
-    position, _ = sim.object_to_world(mj_model, TARGET_POSITION)
+    position, _ = hand.object_to_world(mj_model, TARGET_POSITION)
     quat = quat_mul(frame_quat(mj_model), quat_rpy(TARGET_RPY))
     goal = np.array(qpos, np.float64)
     goal[free.qposadr[0]:free.qposadr[0] + 7] = np.concatenate([position, quat])
@@ -379,7 +381,7 @@ TASK = Task(
     defaults=dict(iterations=80, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
                   init_var=1e-3, nu_min=5e-3, obs_scale="group"),
-    render_scene="cuboid",
+    render_scene=hand.scene_path("cuboid"),
     render_target=render_target,
     render_taxels=True,
     # 2-core CPU with other jobs loading it (load ~8): first iteration 252 s (T = 10), later 12 s

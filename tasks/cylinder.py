@@ -6,7 +6,7 @@ weak velocity motor) under a mocap base that a condition places; gravity off.
 
 Controls (6): torques on the proximal, middle and distal joints of thumb and index
 (``CONTROLLED``), clipped to +-0.7 N m. Every other joint (the two twists, middle and
-small finger) is held by the thesis' weak position servo (``sim.hold_servo``: 0.05 N m at
+small finger) is held by the thesis' weak position servo (``hand.hold_servo``: 0.05 N m at
 most, toward the settle targets, which are 0 for all of them); it is part of the
 environment, not of the learned policy.
 
@@ -16,7 +16,7 @@ thesis 4.3): the 12 joint values, the 2 x 23 taxels of the thumb and index tips 
 cylinder's position on the plane (object frame x, y; constant within a rollout), never the
 cylinder angle. So dO != dX: the library feeds the policy ``samples.O`` in the rollout,
 the S-step, the policy linearisation and the evaluation, and the controllers, the
-dynamics and the cost ``samples.X`` (tests/test_cylinder.py checks both).
+dynamics and the cost ``samples.X`` (tests/tasks/test_cylinder.py checks both).
 
 A condition (10) is the initial angles of thumb and index (actuator order, twist first)
 and the cylinder's object-frame (x, y); the other fingers start and stay at 0.
@@ -76,7 +76,7 @@ Differences from the thesis code, and why:
     physics per rollout (30 % on top of T = 100).
   * MJX does not move the children of a mocap body (the hinged cylinder under its base);
     ``sim.with_mocap_pose`` makes it, so that a condition's placement takes effect as in
-    MuJoCo C (tests/test_sim.py, tests/test_cylinder.py compare the two).
+    MuJoCo C (tests/mjx/test_sim.py, tests/tasks/test_cylinder.py compare the two).
 
 GPS settings that differ from the thesis code (the first two are the finger task's,
 carried over; docs/experiments.md has runs with them and with the thesis' values beside):
@@ -118,14 +118,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax import sim, tactile
-from gpsjax.task import Task
+from gpsjax.mjx import sim
+from gpsjax.allegro import hand, tactile
+from gpsjax.run.task import Task
 
-TORQUE_LIMIT = sim.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
+TORQUE_LIMIT = hand.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 SUBSTEPS = 10  # 1 ms physics, 10 ms control (thesis)
 SETTLE_STEPS = 30  # control steps of the settle (thesis 15; see the module docstring)
 CONTROLLED = ("thumb_proximal", "thumb_middle", "thumb_distal", "index_proximal", "index_middle", "index_distal")
-CONTROLLED_INDEX = np.array([sim.HAND_JOINTS.index(name) for name in CONTROLLED])  # actuator order
+CONTROLLED_INDEX = np.array([hand.HAND_JOINTS.index(name) for name in CONTROLLED])  # actuator order
 USED_FINGERS = 8  # thumb and index, (twist, proximal, middle, distal) each: the condition's angles
 # Thesis code (facts sheet §4), actuator order: thumb, index (twist, proximal, middle, distal).
 INITIAL_MEAN = np.array([0.0, 1.3, -0.3, 0.9, 0.0, 0.3, 0.7, 0.6])
@@ -148,27 +149,27 @@ OBS_POSITION = slice(58, 60)  # o: cylinder (x, y) in the object frame
 
 @functools.lru_cache(maxsize=None)
 def _model():
-    return sim.load_model(sim.scene_path("cylinder"), torque_limit=TORQUE_LIMIT)
+    return hand.load_hand(hand.scene_path("cylinder"), torque_limit=TORQUE_LIMIT)
 
 
 def joint_ranges() -> np.ndarray:
     """[16, 2] hand joint ranges in actuator order."""
     mj_model, _ = _model()
-    return np.array([mj_model.joint(name).range for name in sim.HAND_JOINTS])
+    return np.array([mj_model.joint(name).range for name in hand.HAND_JOINTS])
 
 
 def cylinder_height() -> float:
     """Object-frame z of the cylinder's centre (the mocap base's default position)."""
     mj_model, _ = _model()
-    origin, rotation = sim.object_frame(mj_model)
+    origin, rotation = hand.object_frame(mj_model)
     return float((rotation.T @ (mj_model.body("cylinder_base").pos - origin))[2])
 
 
 def _layout(mj_model):
     """Index arrays the environment functions close over."""
-    qidx, vidx = sim.hand_qpos_index(mj_model), sim.hand_dof_index(mj_model)
+    qidx, vidx = hand.hand_qpos_index(mj_model), hand.hand_dof_index(mj_model)
     hinge = mj_model.joint("cylinder_hinge")
-    origin, rotation = sim.object_frame(mj_model)
+    origin, rotation = hand.object_frame(mj_model)
     return dict(qidx=qidx, vidx=vidx, q_used=qidx[:USED_FINGERS], q_ctrl=qidx[CONTROLLED_INDEX],
                 v_ctrl=vidx[CONTROLLED_INDEX], hinge_q=int(hinge.qposadr[0]), hinge_v=int(hinge.dofadr[0]),
                 origin=np.asarray(origin, np.float32), rotation=np.asarray(rotation, np.float32))
@@ -180,7 +181,7 @@ def _settle_parts(mj_model, solver_loop: str):
     lay = _layout(mj_model)
     qpos0 = np.array(mj_model.qpos0, np.float32)
     z = cylinder_height()
-    settle = sim.hold_servo(mj_model, np.ones(16, bool), SETTLE_TARGET)
+    settle = hand.hold_servo(mj_model, np.ones(16, bool), SETTLE_TARGET)
 
     def start(params, condition):
         qpos = jnp.asarray(qpos0, condition.dtype).at[lay["q_used"]].set(condition[:USED_FINGERS])
@@ -203,7 +204,7 @@ def settle_taxels_fn(mj_model, settle_steps: int = SETTLE_STEPS, solver_loop: st
     def settle_taxels(params, condition):
         def control_step(data, _):
             data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: physics(params, d), data)
-            return data, sim.read_taxels(params, data)
+            return data, hand.read_taxels(params, data)
 
         return jax.lax.scan(control_step, start(params, condition).data, length=settle_steps)[1]
 
@@ -218,12 +219,11 @@ def reset_fn(mj_model, settle_steps: int = SETTLE_STEPS, solver_loop: str = "aut
     def reset(params, condition):
         data = jax.lax.fori_loop(0, settle_steps * SUBSTEPS, lambda _, d: physics(params, d),
                                  start(params, condition).data)
-        # Torque control from rest, the cylinder at angle 0. The taxels (and the contacts
-        # they come from) are the settle's last step's: zeroing velocities and turning the
-        # axisymmetric cylinder move no geometry.
-        taxels = sim.read_taxels(params, data)
+        # Torque control from rest, the cylinder at angle 0. The taxels the environment
+        # reads next (and the contacts they come from) are the settle's last step's:
+        # zeroing velocities and turning the axisymmetric cylinder move no geometry.
         data = data.replace(qpos=data.qpos.at[lay["hinge_q"]].set(0.0), qvel=jnp.zeros_like(data.qvel))
-        return sim.SimState(data=data, taxels=taxels)
+        return sim.SimState(data=data)
 
     return reset
 
@@ -248,14 +248,14 @@ def observe_fn(mj_model):
     def observe(params, s):
         d = s.data
         position = jnp.asarray(lay["rotation"]).T @ (d.mocap_pos[0] - jnp.asarray(lay["origin"]))
-        return jnp.concatenate([d.qpos[lay["q_ctrl"]], d.qvel[lay["v_ctrl"]], s.taxels[:n], position[:2]])
+        return jnp.concatenate([d.qpos[lay["q_ctrl"]], d.qvel[lay["v_ctrl"]], s.readings[:n], position[:2]])
 
     return observe
 
 
 def action_to_ctrl(params, s, u):
     """The 6 torques into their actuators; the held ones are overwritten by the servo."""
-    return jnp.zeros((len(sim.HAND_JOINTS),), u.dtype).at[CONTROLLED_INDEX].set(u)
+    return jnp.zeros((len(hand.HAND_JOINTS),), u.dtype).at[CONTROLLED_INDEX].set(u)
 
 
 def make_env(settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
@@ -265,8 +265,8 @@ def make_env(settle_steps: int = SETTLE_STEPS, solver_loop: str = "auto"):
     return sim.make_environment(mj_model, mjx_model, reset=reset_fn(mj_model, settle_steps, solver_loop),
                                 state=state_fn(mj_model), observe=observe_fn(mj_model), substeps=SUBSTEPS,
                                 action_to_ctrl=action_to_ctrl, dU=len(CONTROLLED),
-                                pre_substep=sim.hold_servo(mj_model, held, SETTLE_TARGET), solver_loop=solver_loop,
-                                obs_groups=sim.taxel_obs_groups(OBS_TAXELS.start, 2))
+                                pre_substep=hand.hold_servo(mj_model, held, SETTLE_TARGET), sense=hand.read_taxels,
+                                solver_loop=solver_loop, obs_groups=hand.taxel_obs_groups(OBS_TAXELS.start, 2))
 
 
 def angle_cost(theta):
@@ -334,7 +334,7 @@ def metrics(X: np.ndarray, U: np.ndarray) -> dict:
 
 def press_controllers(config, env, conditions):
     """u = KP (q_settle - q) - KD qdot on the 6 controlled joints, zero on the cylinder."""
-    from gpsjax.gps import init_controllers
+    from gpsjax.iteration.gps import init_controllers
 
     K = np.zeros((len(CONTROLLED), env.dX))
     K[:, :6] = -KP * np.eye(6)
@@ -392,7 +392,7 @@ TASK = CylinderTask(
                   init_var=1e-3, nu_min=5e-3, obs_scale="group",
                   policy_time_input=True, policy_history=3, memory_states=4),
     starts={"press": press_controllers},
-    render_scene="cylinder",
+    render_scene=hand.scene_path("cylinder"),
     render_target=render_target,
     render_taxels=True,
     # 2-core CPU with other jobs loading it (load ~7): first iteration 212 s (T = 20), later 13 s

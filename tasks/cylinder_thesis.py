@@ -5,14 +5,14 @@ thesis code's settings where ours depart from them:
   * policy input 58: joints and the two tips' taxels, without the cylinder's position
     (the thesis text says 60 with it; its code dropped it: facts sheet §3);
   * training on the thesis code's own four placements (``condition_sampling="thesis"``);
-  * its physics: torques clipped at 0.1 N m (``sim.THESIS_TORQUE_LIMIT``; the code
+  * its physics: torques clipped at 0.1 N m (``hand.THESIS_TORQUE_LIMIT``; the code
     clipped the positive side only and left the negative unbounded, we clip both as
     everywhere, docs/model.md) and the joint armature of its URDF inertias
-    (``sim.THESIS_ARMATURE``);
+    (``hand.THESIS_ARMATURE``);
   * its GPS values: init_var 1e-4, no floor on nu, the per-entry input z-score and
     10,000 Adam steps per S-step.
 ``python scripts/train.py --task cylinder-thesis`` runs it; every policy-input option of
-gpsjax.policy_inputs applies to it as to the cylinder.
+gpsjax.iteration.policy_inputs applies to it as to the cylinder.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-from gpsjax import sim
+from gpsjax.allegro import hand
+from gpsjax.mjx import sim
 from tasks import cylinder
 
 OBSERVATIONS = cylinder.OBS_POSITION.start  # 58: the position entries dropped
@@ -28,8 +29,8 @@ OBSERVATIONS = cylinder.OBS_POSITION.start  # 58: the position entries dropped
 
 @functools.lru_cache(maxsize=None)
 def _model():
-    return sim.load_model(sim.scene_path("cylinder"), torque_limit=sim.THESIS_TORQUE_LIMIT,
-                          armature=sim.THESIS_ARMATURE)
+    return hand.load_hand(hand.scene_path("cylinder"), torque_limit=hand.THESIS_TORQUE_LIMIT,
+                          armature=hand.THESIS_ARMATURE)
 
 
 def make_env(settle_steps: int = cylinder.SETTLE_STEPS, solver_loop: str = "auto"):
@@ -43,8 +44,9 @@ def make_env(settle_steps: int = cylinder.SETTLE_STEPS, solver_loop: str = "auto
         mj_model, mjx_model, reset=cylinder.reset_fn(mj_model, settle_steps, solver_loop),
         state=cylinder.state_fn(mj_model), observe=lambda params, s: observe(params, s)[:OBSERVATIONS],
         substeps=cylinder.SUBSTEPS, action_to_ctrl=cylinder.action_to_ctrl, dU=len(cylinder.CONTROLLED),
-        pre_substep=sim.hold_servo(mj_model, held, cylinder.SETTLE_TARGET), solver_loop=solver_loop,
-        obs_groups=sim.taxel_obs_groups(cylinder.OBS_TAXELS.start, 2))
+        pre_substep=hand.hold_servo(mj_model, held, cylinder.SETTLE_TARGET), sense=hand.read_taxels,
+        solver_loop=solver_loop,
+        obs_groups=hand.taxel_obs_groups(cylinder.OBS_TAXELS.start, 2))
 
 
 TASK = dataclasses.replace(

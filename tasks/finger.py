@@ -22,7 +22,7 @@ the current ones):
     policy, which then loses its unseen conditions.
   * entropy_bonus = 5e-3 (thesis: none), for BADMM and MDGPS: without it the C-step ->
     S-step loop shrinks the controllers' covariance without bound (precision + R / (eta +
-    nu) per iteration; docs/algorithm.md derives it, tests/test_cstep.py checks it), so
+    nu) per iteration; docs/algorithm.md derives it, tests/core/test_cstep.py checks it), so
     the samples cover ever less around the training trajectories. MDGPS diverged without
     it (NaN policy KLs).
   * policy_steps = 1000 (thesis code 10 000): more Adam steps per S-step over one
@@ -51,10 +51,11 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax import sim
-from gpsjax.task import Task
+from gpsjax.allegro import hand
+from gpsjax.mjx import sim
+from gpsjax.run.task import Task
 
-TORQUE_LIMIT = sim.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
+TORQUE_LIMIT = hand.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 INITIAL_VARIANCE = 0.05
 # The named PD start (--start pd; u = KP (q* - q) - KD qdot): keeps the first samples near
 # the target instead of letting gravity throw every finger into its joint limits, so GPS
@@ -67,13 +68,13 @@ LIMIT_MARGIN = 0.01
 
 @functools.lru_cache(maxsize=None)
 def _model():
-    return sim.load_model(sim.scene_path("finger"), torque_limit=TORQUE_LIMIT)
+    return hand.load_hand(hand.scene_path("finger"), torque_limit=TORQUE_LIMIT)
 
 
 def joint_ranges() -> np.ndarray:
     """[16, 2] hand joint ranges in actuator order."""
     mj_model, _ = _model()
-    return np.array([mj_model.joint(name).range for name in sim.HAND_JOINTS])
+    return np.array([mj_model.joint(name).range for name in hand.HAND_JOINTS])
 
 
 def target() -> np.ndarray:
@@ -84,14 +85,14 @@ def target() -> np.ndarray:
 
 def make_env():
     mj_model, mjx_model = _model()
-    state = sim.hand_state_fn(mj_model)
-    return sim.make_environment(mj_model, mjx_model, reset=sim.hand_reset_fn(mj_model), state=state,
-                                observe=state, substeps=10)
+    state = hand.hand_state_fn(mj_model)
+    return sim.make_environment(mj_model, mjx_model, reset=hand.hand_reset_fn(mj_model), state=state,
+                                observe=state, substeps=10, sense=hand.read_taxels)
 
 
 def pd_controllers(config, env, conditions):
     """PD local controllers toward the target for every condition (K: [N, T, 16, 32])."""
-    from gpsjax.gps import init_controllers
+    from gpsjax.iteration.gps import init_controllers
 
     K = np.concatenate([-KP * np.eye(16), -KD * np.eye(16)], axis=1)
     k = KP * target()
@@ -119,7 +120,7 @@ def metrics(X: np.ndarray, U: np.ndarray) -> dict:
 def render_target(mj_model, qpos: np.ndarray):
     """The goal for scripts/render.py's ghost: the frame's qpos with the hand at q*."""
     goal = np.array(qpos, np.float64)
-    goal[sim.hand_qpos_index(mj_model)] = target()
+    goal[hand.hand_qpos_index(mj_model)] = target()
     return goal, None
 
 
@@ -143,7 +144,7 @@ TASK = Task(
     start_defaults={"pd": dict(init_var=1e-3)},
     initial_controllers=None,  # the thesis' zero-gain start
     starts={"pd": pd_controllers},
-    render_scene="finger",
+    render_scene=hand.scene_path("finger"),
     render_target=render_target,
     cpu_compile_seconds=70.0,  # 2-core CPU: first iteration 99 s, later ones 28 s (README)
 )

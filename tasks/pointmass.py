@@ -6,8 +6,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax.env import Environment
-from gpsjax.task import Task
+from gpsjax.core.env import Environment
+from gpsjax.run.task import Task
 
 DT = 0.05
 DRAG = 0.5

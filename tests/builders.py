@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+from gpsjax.core.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 
 def f32(a):

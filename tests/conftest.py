@@ -13,7 +13,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # this run's own (empty) directory, the cache is off.
 os.environ["GPSJAX_COMPILE_CACHE"] = ""
 # train.py's cache of traced programs off: it would compile a second form of each program
-# the other tests compile in-process (tests/test_trace_cache.py turns it on where it tests it).
+# the other tests compile in-process (tests/run/test_trace_cache.py turns it on where it tests it).
 os.environ["GPSJAX_TRACE_CACHE"] = "0"
 # XLA's LLVM backend optimisations off for every program the suite compiles, here and in
 # the processes its tests start (they inherit XLA_FLAGS): compiling is most of the suite's
@@ -35,7 +35,7 @@ def _release_compiled_programs():
     """Every program XLA compiles for the CPU keeps a few memory mappings for its code
     while a jit cache holds it, and one pytest worker runs many test files: on 2026-12-19
     a CI worker reached Linux's default limit of 65530 mappings (vm.max_map_count) in
-    tests/test_finger.py, and XLA's next compile died with a segfault (reproduced by
+    tests/tasks/test_finger.py, and XLA's next compile died with a segfault (reproduced by
     taking all but 1500 mappings before that test alone: XLA aborts in its compile). So
     once a worker holds half the limit, the programs compiled so far are dropped with the
     jit caches when a test file is done. Not after every file: files share programs (the
@@ -108,7 +108,7 @@ class _CacheCounter:
     """This worker's ``experiment.CompileCacheCounter``, written to the run's directory."""
 
     def __init__(self, directory, name):
-        from gpsjax.experiment import CompileCacheCounter
+        from gpsjax.run.experiment import CompileCacheCounter
 
         self.path = os.path.join(directory, f"counts-{name}.json")
         self.counter = CompileCacheCounter().start()

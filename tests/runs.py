@@ -4,12 +4,12 @@ import os
 import subprocess
 import sys
 
-from gpsjax import experiment
+from gpsjax.run import run_files
 
 
 def metric_rows(directory):
     """A run's metrics rows without the wall-clock field (which differs between runs)."""
-    rows = experiment.read_metrics(directory)
+    rows = run_files.read_metrics(directory)
     for row in rows:
         row.pop("seconds")
     return rows

@@ -17,7 +17,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from gpsjax import sim, tactile
+from gpsjax.mjx import sim
+from gpsjax.allegro import hand, tactile
 
 FAST_COMPILE = dict(xla_backend_optimization_level=0, xla_llvm_disable_expensive_passes=True)
 SUBSTEPS = 10
@@ -32,12 +33,12 @@ INDEX_PRESS = np.array([0.3, 0.3, 0.0, 0.0, 0.0, 0.5061, 1.1441, 1.4] + [0.0] * 
 @functools.lru_cache(maxsize=None)
 def scene(name: str):
     """(mj_model, mjx_model) of a scene with the default parameters."""
-    return sim.load_model(sim.scene_path(name))
+    return hand.load_hand(hand.scene_path(name))
 
 
 def full_qpos(mj_model, hand_q) -> np.ndarray:
     qpos = np.array(mj_model.qpos0)
-    qpos[sim.hand_qpos_index(mj_model)] = hand_q
+    qpos[hand.hand_qpos_index(mj_model)] = hand_q
     return qpos
 
 
@@ -55,8 +56,9 @@ def _reset(mj_model):
 @functools.lru_cache(maxsize=None)
 def environment(name: str, solver_loop: str = "auto"):
     mj_model, mjx_model = scene(name)
-    return sim.make_environment(mj_model, mjx_model, reset=_reset(mj_model), state=sim.hand_state_fn(mj_model),
-                                observe=sim.hand_observe_fn(mj_model), substeps=SUBSTEPS, solver_loop=solver_loop)
+    return sim.make_environment(mj_model, mjx_model, reset=_reset(mj_model), state=hand.hand_state_fn(mj_model),
+                                observe=hand.hand_observe_fn(mj_model), substeps=SUBSTEPS, sense=hand.read_taxels,
+                                solver_loop=solver_loop)
 
 
 @functools.lru_cache(maxsize=None)
@@ -71,12 +73,12 @@ def compiled_rollout(name: str, solver_loop: str = "auto"):
         def body(s, u):
             u = env.clip_action(u)
             s = env.step(params, s, u)
-            out = dict(qpos=s.data.qpos, qvel=s.data.qvel, taxels=s.taxels, u=u,
+            out = dict(qpos=s.data.qpos, qvel=s.data.qvel, taxels=s.readings, u=u,
                        x=env.state(params, s), o=env.observe(params, s))
             return s, out
 
         _, traj = jax.lax.scan(body, s0, us)
-        return dict(taxels0=s0.taxels, **traj)
+        return dict(taxels0=s0.readings, **traj)
 
     fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
     dc = mj_model.nq + 3 * mj_model.nmocap
@@ -104,7 +106,7 @@ def open_loop_records(env, mjx_model, conds, us) -> dict:
         s0 = env.reset(params, cond)
 
         def record(s):
-            return dict(qpos=s.data.qpos, qvel=s.data.qvel, ctrl=s.data.ctrl, taxels=s.taxels,
+            return dict(qpos=s.data.qpos, qvel=s.data.qvel, ctrl=s.data.ctrl, taxels=s.readings,
                         x=env.state(params, s), o=env.observe(params, s))
 
         def body(s, u):
@@ -130,7 +132,7 @@ def c_rollout(mj_model, cond, us, substeps: int = SUBSTEPS):
     if mj_model.nmocap:
         d.mocap_pos[:] = np.reshape(cond[nq:], (mj_model.nmocap, 3))
     mujoco.mj_forward(mj_model, d)
-    tips = tactile.tip_geom_ids(mj_model, sim.TIP_GEOMS)
+    tips = tactile.tip_geom_ids(mj_model, hand.TIP_GEOMS)
     out = dict(taxels0=tactile.taxel_readings_numpy(mj_model, d, tips), qpos=[], qvel=[], taxels=[])
     lo, hi = mj_model.actuator_ctrlrange.T
     for u in us:

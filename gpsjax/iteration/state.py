@@ -1,0 +1,67 @@
+"""What GPS works on and carries: the problem (system, cost, conditions) and the state
+between iterations. Pytrees only; the functions over them are ``gpsjax.iteration.phases`` and
+``gpsjax.iteration.gps``."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import jax
+from flax import struct
+
+from gpsjax.core import policy as policy_lib, prior as prior_lib
+from gpsjax.iteration.config import GPSConfig
+from gpsjax.core.cost import CostFn
+from gpsjax.core.env import Environment
+from gpsjax.core.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+# GPSConfig options that move entries of the problem by a unit the problem gives, in its
+# field ``<option>_scale`` (GPSProblem, and Task for a run built from a task).
+SCALED_OPTIONS = ("condition_jitter", "policy_input_noise")
+
+
+@struct.dataclass
+class GPSProblem:
+    """What GPS is asked to solve: a system, a cost and the training conditions.
+
+    env: the system; cost_fn: l(x [dX], u [dU]) -> [] (static);
+    conditions: [N, dC] training condition parameters for ``env.reset``;
+    condition_jitter_scale: [dC] or None, the unit of ``GPSConfig.condition_jitter`` per
+    condition value (0 where a value is never jittered; None: no value is);
+    policy_input_noise_scale: [dO] or None, the unit of ``GPSConfig.policy_input_noise`` per
+    observation entry (0 where an entry is never noised; None: no entry is).
+    """
+
+    env: Environment
+    conditions: jax.Array
+    cost_fn: CostFn = struct.field(pytree_node=False)
+    condition_jitter_scale: Optional[jax.Array] = None
+    policy_input_noise_scale: Optional[jax.Array] = None
+
+
+@struct.dataclass
+class PreviousIteration:
+    """What the step-size rule needs from the last iteration (leading axis N)."""
+
+    anchor: LinearGaussianController  # what the last C-step's KL bound was measured from
+    dynamics: LinearGaussianDynamics
+    cost: QuadraticCost
+    available: jax.Array  # [] bool, False before the first iteration
+
+
+@struct.dataclass
+class GPSState:
+    """Everything GPS carries between iterations (a pytree; checkpointed whole)."""
+
+    config: GPSConfig
+    iteration: jax.Array  # []
+    controllers: LinearGaussianController  # [N, ...]: draws the next samples
+    eta: jax.Array  # [N] KL multipliers, warm-starting the dual search
+    step_mult: jax.Array  # [N] step-size multipliers: target KL = kl_step * step_mult * T
+    nu: jax.Array  # [N, T] BADMM policy weights nu_t
+    lagrange: jax.Array  # [N, T, dU] BADMM multipliers lambda_t
+    policy: policy_lib.PolicyState
+    dynamics_prior: prior_lib.MixturePrior  # [N] one GMM prior per condition
+    policy_prior: prior_lib.MixturePrior  # [N]
+    previous: PreviousIteration
+

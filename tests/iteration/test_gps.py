@@ -1,0 +1,443 @@
+"""End to end: gps_iteration on a point mass with a nonlinear observation.
+
+Truth: the point mass is linear with a quadratic cost, so the optimal cost from each
+initial state comes from a numpy Riccati recursion (tests/systems.py), independent of
+gpsjax. Both algorithms must get within a few percent of it in 10 iterations, and the
+global policy must do nearly as well on initial states it never trained on.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpsjax.iteration import phases
+from gpsjax.iteration.config import GPSConfig
+from gpsjax.iteration.state import GPSProblem
+from gpsjax.iteration.gps import evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state, place_state
+from systems import lqr_optimum, point_mass, point_mass_cost
+from tasks import pointmass
+
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
+ITERATIONS = 10
+# MDGPS runs with an entropy bonus: without one its covariances collapse (tested below).
+MDGPS_BONUS = 1e-3
+
+
+def _config(algorithm, **changes):
+    values = dict(pointmass.TASK.defaults)
+    values.pop("iterations")
+    if algorithm == "mdgps":
+        values["entropy_bonus"] = MDGPS_BONUS
+    return GPSConfig(**values, algorithm=algorithm).replace(**changes)
+
+
+def _optimum(conditions, T):
+    return np.array([lqr_optimum(np.concatenate([np.asarray(c), np.zeros(2)]), T)[0] for c in conditions])
+
+
+def _train(algorithm, conditions=None, iterations=ITERATIONS, on_iteration=None, **changes):
+    config = _config(algorithm, **changes)
+    if conditions is None:
+        conditions = pointmass.TASK.training_conditions(0, config.conditions)
+    problem = GPSProblem(env=point_mass(), conditions=jnp.asarray(conditions), cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    history = []
+    for i in range(iterations):
+        if on_iteration is not None:
+            state = on_iteration(i, state)
+        state, metrics = gps_iteration(problem, state, jax.random.PRNGKey(i))
+        history.append(jax.device_get(metrics))
+    return problem, state, history
+
+
+@pytest.fixture(scope="module")
+def badmm_run():
+    # Changing a traced hyperparameter mid-run must not recompile (checked below).
+    def change_kl_step(i, state):
+        return state.replace(config=state.config.replace(kl_step=jnp.float32(0.8 if i % 2 else 1.0)))
+
+    before = gps_iteration._cache_size()
+    run = _train("badmm", on_iteration=change_kl_step)
+    return run, gps_iteration._cache_size() - before
+
+
+def _policy_variance(state):
+    return float(jnp.mean(jnp.diagonal(state.policy.cov, axis1=-2, axis2=-1)))
+
+
+@pytest.fixture(scope="module")
+def mdgps_run():
+    variances = []
+
+    def record(i, state):
+        variances.append(_policy_variance(state))
+        return state
+
+    problem, state, history = _train("mdgps", on_iteration=record)
+    return problem, state, history, variances + [_policy_variance(state)]
+
+
+@pytest.fixture(scope="module")
+def parallel_eta_run():
+    """BADMM whose dual search evaluates 8 values of eta per round (issue 16's lever)."""
+    return _train("badmm", eta_candidates=8)
+
+
+@pytest.mark.parametrize("algorithm", ["badmm", "mdgps", "badmm, 8 eta per round"])
+def test_reaches_the_optimal_cost_and_generalises(algorithm, request):
+    if algorithm == "badmm":
+        (problem, state, history), _ = request.getfixturevalue("badmm_run")
+    elif algorithm == "mdgps":
+        problem, state, history, _ = request.getfixturevalue("mdgps_run")
+    else:
+        problem, state, history = request.getfixturevalue("parallel_eta_run")
+        # Fewer sequential search rounds than the thesis' one-eta-per-pass search needed.
+        (_, _, sequential), _ = request.getfixturevalue("badmm_run")
+        rounds = lambda h: np.mean([np.mean(m["eta_iterations"]) for m in h])
+        assert rounds(history) < 0.6 * rounds(sequential), (rounds(history), rounds(sequential))
+    T = state.config.T
+    optimum = _optimum(problem.conditions, T)
+    unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 16))
+    result = evaluate(problem, state, unseen)
+    local = np.asarray(result["local_cost"])
+    # Within a few percent of the Riccati optimum on every training condition.
+    np.testing.assert_array_less(local, optimum * 1.07)
+    # The global policy reproduces the local controllers where it was trained ...
+    np.testing.assert_array_less(np.asarray(result["policy_train_cost"]), optimum * 1.10)
+    # ... and generalises: on unseen initial states it is close to optimal there too, far
+    # better than doing nothing (zero action).
+    unseen_optimum = _optimum(unseen, T)
+    policy_unseen = np.asarray(result["policy_test_cost"])
+    passive = np.array([float(point_mass_cost(jnp.zeros(4).at[:2].set(c), jnp.zeros(2))) * T for c in unseen])
+    assert policy_unseen.mean() < 1.2 * unseen_optimum.mean()
+    assert policy_unseen.mean() < 0.5 * passive.mean()
+    # Cost fell; nothing diverged or needed a fallback.
+    assert history[-1]["sample_cost"].mean() < 0.5 * history[0]["sample_cost"].mean()
+    assert all(h["invalid_samples"] == 0 and h["trajopt_fallbacks"] == 0 for h in history)
+
+
+def test_one_rollout_for_samples_and_evaluation_matches_the_two_programs(badmm_run):
+    """gps_iteration_evaluating simulates the iteration's samples and the evaluation of the
+    state it starts from as one batch: its evaluation equals ``evaluate`` of that state,
+    its samples those of ``gps_iteration`` with the same key (their costs), and the state
+    it returns performs as gps_iteration's does (batching changes float rounding only)."""
+    (problem, state, _), _ = badmm_run
+    unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 16))
+    key = jax.random.PRNGKey(99)
+    fused_state, fused_metrics, fused_evaluation = gps_iteration_evaluating(problem, state, key, unseen)
+    new_state, metrics = gps_iteration(problem, state, key)
+    evaluation = evaluate(problem, state, unseen)
+    for name in ("local", "policy_train", "policy_test"):
+        np.testing.assert_allclose(fused_evaluation[f"{name}_cost"], evaluation[f"{name}_cost"], rtol=1e-5)
+        np.testing.assert_allclose(fused_evaluation[name].X, evaluation[name].X, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(fused_metrics["sample_cost"], metrics["sample_cost"], rtol=1e-5)
+    assert int(fused_metrics["invalid_samples"]) == int(metrics["invalid_samples"]) == 0
+    after_fused, after = evaluate(problem, fused_state, unseen), evaluate(problem, new_state, unseen)
+    for name in ("local_cost", "policy_train_cost", "policy_test_cost"):
+        np.testing.assert_allclose(after_fused[name], after[name], rtol=1e-2)
+    # A second call, on the state it returned, compiles nothing new.
+    compiled = gps_iteration_evaluating._cache_size()
+    jax.block_until_ready(gps_iteration_evaluating(problem, fused_state, jax.random.PRNGKey(100), unseen))
+    assert gps_iteration_evaluating._cache_size() == compiled
+
+
+def test_condition_jitter_moves_each_sampling_start_within_its_bound_and_keeps_the_noise():
+    """GPSConfig.condition_jitter: each of a condition's M samples starts from its own
+    uniform draw within +-jitter * scale of the condition (only where the scale is > 0);
+    the exploration noise is the one without jitter (zero gains: the same actions); the
+    one-rollout program samples the same starts."""
+
+    jitter = 0.05
+    config = _config("badmm", condition_jitter=jitter)
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, config.conditions))
+    plain = GPSProblem(env=point_mass(), conditions=conditions, cost_fn=point_mass_cost)
+    problem = plain.replace(condition_jitter_scale=jnp.array([1.0, 0.0]))
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(3)
+    samples = phases.sample(problem, config, state.controllers, key)
+    unjittered = phases.sample(plain, config, state.controllers, key)  # no scale: no jitter
+    offsets = np.asarray(samples.X[:, :, 0, :2] - conditions[:, None])
+    assert np.all(np.abs(offsets[..., 0]) <= jitter) and np.all(offsets[..., 1] == 0)
+    assert offsets[..., 0].std() > 0.4 * jitter  # uniform on +-a: std a / sqrt(3)
+    np.testing.assert_array_equal(np.asarray(unjittered.X[:, :, 0, :2]),
+                                  np.broadcast_to(conditions[:, None], unjittered.X[:, :, 0, :2].shape))
+    np.testing.assert_allclose(np.asarray(samples.U), np.asarray(unjittered.U), rtol=1e-6, atol=1e-7)
+    together, _, _ = phases.sample_and_evaluate(problem, state, key, conditions[:2])
+    np.testing.assert_allclose(np.asarray(together.X), np.asarray(samples.X), rtol=1e-5, atol=1e-6)
+
+
+def test_policy_samples_act_with_the_policy_and_its_own_noise():
+    """GPSConfig.policy_samples: Mp more rows per condition act with the global policy, u =
+    mu(o) + chol eps (eps ~ N(0, I)), so u - mu(o) has the policy's (correlated) covariance;
+    they start as the sampling rows (jittered alike, by draws of their own), and the
+    controllers' samples and the evaluation rows after them are unchanged."""
+    from gpsjax.core import policy as policy_lib
+
+    jitter, Mp = 0.05, 20
+    config = _config("badmm", condition_jitter=jitter, policy_samples=Mp)
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, config.conditions))
+    problem = GPSProblem(env=point_mass(), conditions=conditions, cost_fn=point_mass_cost,
+                         condition_jitter_scale=jnp.array([1.0, 0.0]))
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    policy_cov = jnp.array([[0.04, 0.012], [0.012, 0.01]])
+    state = state.replace(policy=policy_lib.set_covariance(state.policy, policy_cov))
+    key = jax.random.PRNGKey(3)
+    samples, policy_samples, evaluation = phases.sample_and_evaluate(problem, state, key)
+    assert evaluation is None and policy_samples.X.shape[:2] == (config.conditions, Mp)
+    assert bool(jnp.all(policy_samples.valid))
+    mean = phases.policy_network(config, problem.env).mean(state.policy, policy_samples.O)
+    residual = np.asarray(policy_samples.U - mean).reshape(-1, 2)  # 4 x 20 x 40 draws
+    np.testing.assert_allclose(residual.mean(0), 0.0, atol=0.01)
+    np.testing.assert_allclose(np.cov(residual.T), np.asarray(policy_cov), rtol=0.1, atol=2e-3)
+    offsets = np.asarray(policy_samples.X[:, :, 0, :2] - conditions[:, None])
+    assert np.all(np.abs(offsets[..., 0]) <= jitter) and np.all(offsets[..., 1] == 0)
+    assert offsets[..., 0].std() > 0.4 * jitter
+    both = min(Mp, config.samples)
+    sample_offsets = np.asarray(samples.X[:, :both, 0, 0] - conditions[:, None, 0])
+    assert not np.allclose(offsets[:, :both, 0], sample_offsets)  # not the controllers' draws
+    without = phases.sample(problem, config.replace(policy_samples=0), state.controllers, key)
+    np.testing.assert_allclose(np.asarray(samples.X), np.asarray(without.X), rtol=1e-5, atol=1e-6)
+    # With evaluation rows after them (the one-rollout program): the same samples, and the
+    # evaluation of ``evaluate``.
+    tests = conditions[:2] * 0.5
+    samples_too, policy_too, evaluation = phases.sample_and_evaluate(problem, state, key, tests)
+    np.testing.assert_allclose(np.asarray(policy_too.X), np.asarray(policy_samples.X), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(samples_too.X), np.asarray(samples.X), rtol=1e-5, atol=1e-6)
+    alone = evaluate(problem, state, tests)
+    for name in ("local", "policy_train", "policy_test"):
+        np.testing.assert_allclose(np.asarray(evaluation[name].X), np.asarray(alone[name].X), rtol=1e-5, atol=1e-5)
+
+
+def test_policy_samples_teach_the_policy_where_it_goes_and_are_counted_when_they_diverge():
+    """With policy_samples the S-step fits the controllers' actions at the states the
+    policy itself visits (DAgger-style): after one iteration from a random policy, on a
+    fresh draw of the old policy's rollouts its error against K x + k there is a fraction
+    of the error of a policy trained on the controllers' samples alone. Diverged policy
+    samples are counted and kept out of the state."""
+
+    Mp = 10
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, 4))
+    problem = GPSProblem(env=point_mass(), conditions=conditions, cost_fn=point_mass_cost)
+    config = _config("badmm", policy_samples=Mp)
+    start = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    # Controllers that act (a PD law) so that their labels differ from the random policy.
+    K = jnp.broadcast_to(jnp.array([[-4.0, 0.0, -2.0, 0.0], [0.0, -4.0, 0.0, -2.0]]), start.controllers.K.shape)
+    start = start.replace(controllers=start.controllers.replace(K=K))
+    _, fresh, _ = phases.sample_and_evaluate(problem, start, jax.random.PRNGKey(7))
+    errors = {}
+    for count in (0, Mp):
+        state = start.replace(config=start.config.replace(policy_samples=count))
+        new_state, metrics = gps_iteration(problem, state, jax.random.PRNGKey(1))
+        if count:
+            assert int(metrics["invalid_policy_samples"]) == 0
+            assert np.all(np.isfinite(np.asarray(metrics["policy_sample_cost"])))
+        labels = jnp.einsum("ntux,nmtx->nmtu", new_state.controllers.K, fresh.X) + new_state.controllers.k[:, None]
+        fitted = phases.policy_network(config, problem.env).mean(new_state.policy, fresh.O)
+        errors[count] = float(jnp.mean(jnp.sum((fitted - labels) ** 2, -1)))
+    assert errors[Mp] < 0.5 * errors[0], errors  # 0.0123 against 0.313 when written
+    # A policy whose noise factor is NaN diverges on its own rows only: counted, weighted 0,
+    # and the S-step sets a finite covariance afresh.
+    broken = start.replace(policy=start.policy.replace(chol=jnp.full_like(start.policy.chol, jnp.nan)))
+    new_state, metrics = gps_iteration(problem, broken, jax.random.PRNGKey(2))
+    assert int(metrics["invalid_policy_samples"]) == 4 * Mp and int(metrics["invalid_samples"]) == 0
+    for leaf in jax.tree.leaves(new_state):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf))), "a NaN policy sample leaked into the GPS state"
+
+
+def test_compiles_once_across_iterations_and_hyperparameters(badmm_run):
+    _, new_compilations = badmm_run
+    assert new_compilations == 1
+
+
+def test_diverged_condition_is_counted_not_propagated(badmm_run):
+    (problem, state, _), _ = badmm_run
+    conditions = np.array(problem.conditions)
+    conditions[1] = np.nan
+    broken = problem.replace(conditions=jnp.asarray(conditions))  # placed like the original
+    new_state, metrics = gps_iteration(broken, state, jax.random.PRNGKey(99))
+    assert int(metrics["invalid_samples"]) == state.config.samples
+    for leaf in jax.tree.leaves(new_state):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf))), "a NaN sample leaked into the GPS state"
+
+
+def test_dual_update_keeps_duals_where_the_policy_kl_or_gap_is_nan():
+    from gpsjax.iteration.phases import dual_update as _dual_update
+
+    config = _config("badmm").replace(lagrange_rate=0.5)
+    nu = jnp.full((2, 3), 0.01)
+    lagrange = jnp.zeros((2, 3, 1))
+    policy_kl = jnp.array([[1.0, jnp.nan, 0.0], [jnp.inf, 1.0, 0.0]])
+    gap = jnp.ones((2, 3, 1)).at[1, 2, 0].set(jnp.nan)
+    new_nu, new_lagrange = _dual_update(config, policy_kl, gap, nu, lagrange)
+    # nu_t: x1.05 at or above the 0.2 target (inf included), x0.75 below, unchanged where
+    # the KL is NaN. lambda_t += alpha nu_t gap_t, unchanged where the gap is NaN.
+    np.testing.assert_allclose(np.asarray(new_nu), [[0.0105, 0.01, 0.0075], [0.0105, 0.0105, 0.0075]],
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(new_lagrange)[..., 0], [[0.005, 0.005, 0.005], [0.005, 0.005, 0.0]],
+                               rtol=1e-6)
+    assert np.all(np.isfinite(np.asarray(new_nu))) and np.all(np.isfinite(np.asarray(new_lagrange)))
+
+
+def test_policy_lr_takes_effect_without_recompiling(badmm_run):
+    """policy_lr is a traced field: 0 freezes the policy's weights, the default moves them,
+    and neither change compiles the iteration again."""
+    (problem, state, history), _ = badmm_run
+    params = lambda s: jax.tree.leaves(s.policy.params)
+    # place_state commits every leaf (jit keys its cache on that too, so the first call
+    # may compile for this all-committed state; the second, with another lr, must not).
+    with_lr = lambda lr: place_state(state.replace(config=state.config.replace(policy_lr=jnp.float32(lr))))
+    frozen, _ = gps_iteration(problem, with_lr(0.0), jax.random.PRNGKey(7))
+    before = gps_iteration._cache_size()
+    moved, _ = gps_iteration(problem, with_lr(1e-3), jax.random.PRNGKey(7))
+    assert all(np.array_equal(a, b) for a, b in zip(params(frozen), params(state)))
+    assert any(not np.allclose(a, b) for a, b in zip(params(moved), params(state)))
+    assert gps_iteration._cache_size() == before
+    # The policy prior's EM and the policy linearisation report their failures too.
+    assert all(int(h["policy_prior_failures"]) == 0 and int(h["policy_fit_failures"]) == 0 for h in history)
+
+
+def test_inner_iterations_warm_start_each_dual_search_from_the_last(monkeypatch):
+    """With inner_iterations > 1 the second C-step's eta search starts where the first
+    ended, not from the iteration's starting eta (traced only: nothing compiles)."""
+    from gpsjax.iteration import gps, phases
+
+    calls = []
+    real_c_step = phases.c_step
+
+    def spy(config, cost, dynamics, anchor, step_mult, eta_init, **kwargs):
+        out = real_c_step(config, cost, dynamics, anchor, step_mult, eta_init, **kwargs)
+        calls.append((eta_init, out.warm_start))
+        return out
+
+    monkeypatch.setattr(phases, "c_step", spy)
+    config = _config("badmm").replace(inner_iterations=2, T=5, samples=3, policy_steps=2)
+    problem = GPSProblem(env=point_mass(), conditions=jnp.zeros((config.conditions, 2)), cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    jax.eval_shape(gps._gps_iteration, problem, state, jax.random.PRNGKey(1))
+    assert len(calls) == 2
+    assert calls[1][0] is calls[0][1]
+
+
+def test_a_search_that_fell_back_restarts_from_the_configured_eta():
+    """A condition whose dual search fell back (anchor kept, eta = eta_max) starts its next
+    search from config.eta_init, not from eta_max: there a pass is non-PD in round-off, and
+    on an H200 (cylinder seed 0, 2026-12-20) each later search stopped after that one round
+    and fell back again, 40 iterations in a row. The other conditions keep their eta."""
+    from test_cstep import _jax_problem, _system
+
+    cost, dynamics, anchor, _ = jax.tree.map(lambda *a: jnp.stack(a), *(_jax_problem(_system(s)) for s in (0, 1)))
+    cost = cost.replace(cv=cost.cv.at[1].set(jnp.nan))  # no usable pass for condition 1
+    config = GPSConfig(T=3, conditions=2, eta_init=0.25)
+    c_step = jax.jit(phases.c_step, static_argnums=0)(config, cost, dynamics, anchor, jnp.ones(2), jnp.array([2.0, 2.0]))
+    assert not bool(c_step.search.fallback[0]) and bool(c_step.search.fallback[1])
+    assert float(c_step.eta[1]) == pytest.approx(config.eta_max, rel=1e-6)  # reported as before
+    assert float(c_step.warm_start[1]) == pytest.approx(0.25)
+    assert float(c_step.warm_start[0]) == float(c_step.eta[0]) and float(c_step.eta[0]) != 2.0
+
+
+def test_every_matrix_product_is_full_float32():
+    """The iteration and the evaluation ask for full float32 products (HIGHEST), so a GPU
+    does not compute the LQR, dynamics fit and priors in TF32 (JAX's default there). Read
+    from the lowered programs: tracing only, nothing compiles."""
+    config = _config("badmm").replace(T=5, samples=3, policy_steps=2)
+    problem = GPSProblem(env=point_mass(), conditions=jnp.zeros((config.conditions, 2)), cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    tests = jnp.zeros((2, 2))
+    # (gps_iteration_evaluating traces the same _iterate.)
+    for lowered in (gps_iteration.lower(problem, state, jax.random.PRNGKey(1)), evaluate.lower(problem, state, tests)):
+        dots = [line for line in lowered.as_text().splitlines() if "stablehlo.dot_general" in line]
+        assert dots and all("precision = [HIGHEST, HIGHEST]" in line for line in dots), \
+            [line for line in dots if "HIGHEST" not in line][:3]
+
+
+@pytest.mark.parametrize("obs_scale, expected", [("dim", ()), ("group", ((0, 2), (2, 6)))])
+def test_the_s_step_scales_the_environments_groups_only_with_obs_scale_group(monkeypatch, obs_scale, expected):
+    """The policy's z-score pools the env's obs_groups only when the config asks for it (the
+    thesis' per-entry scale otherwise); traced only, nothing compiles."""
+    from gpsjax.iteration import gps
+
+    seen = []
+    real_train = phases.policy_lib.train
+
+    def spy(network, *args, **kwargs):
+        seen.append(network.obs_groups)
+        return real_train(network, *args, **kwargs)
+
+    monkeypatch.setattr(phases.policy_lib, "train", spy)
+    config = _config("badmm").replace(T=5, samples=3, policy_steps=2, obs_scale=obs_scale)
+    env = point_mass().replace(obs_groups=((0, 2), (2, 6)))
+    problem = GPSProblem(env=env, conditions=jnp.zeros((config.conditions, 2)), cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    jax.eval_shape(gps._gps_iteration, problem, state, jax.random.PRNGKey(1))
+    assert seen == [expected]
+
+
+def test_mdgps_without_an_entropy_bonus_collapses_the_policy_covariance(mdgps_run):
+    """The MDGPS failure seen on finger, on a system whose optimum is known: once the step
+    rule lets the KL bound grow, eta falls towards 0 and the C-step's covariance to
+    eta C_uu^-1; the policy's covariance (the harmonic mean of the controllers') follows
+    within a few iterations. The entropy bonus (entropy_bonus, traced: same program)
+    keeps it, and the run still reaches the optimum (test above)."""
+    *_, with_bonus = mdgps_run
+    without = []
+
+    def record(i, state):
+        without.append(_policy_variance(state))
+        return state
+
+    _train("mdgps", iterations=5, on_iteration=record, entropy_bonus=0.0)
+    initial = with_bonus[0]
+    assert min(without) < 1e-3 * initial
+    assert min(with_bonus) > 0.1 * initial
+
+
+def test_mdgps_step_size_follows_the_anchor_not_the_local_controllers(mdgps_run):
+    """MDGPS' step rule measures the actual improvement of the C-step's anchor (the
+    linearised global policy): if the policy improved as the C-step predicted the step
+    grows 5x; if it did not improve on the last anchor at all, the step halves, however
+    well the local controllers did."""
+    from gpsjax.iteration.phases import adapt_step_size as _adapt_step_size
+
+    problem, state, history, _ = mdgps_run
+    previous = state.previous
+    mult = np.asarray(state.step_mult)
+    config = state.config
+    adapt = lambda measured: _adapt_step_size(config, previous, state.controllers, measured, previous.dynamics,
+                                              previous.cost, state.step_mult)
+    as_predicted, not_better = adapt(state.controllers), adapt(previous.anchor)
+    clip = lambda m: np.clip(m, float(config.min_step_mult), float(config.max_step_mult))
+    np.testing.assert_allclose(np.asarray(as_predicted), clip(5 * mult), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(not_better), clip(0.5 * mult), rtol=1e-5)
+
+
+@pytest.mark.parametrize("bonus", [0.0, 0.05])
+def test_step_rule_judges_the_objective_the_c_step_minimises(bonus):
+    """A C-step that only moves the action covariance from 1e-3 I towards b R^-1 (what an
+    entropy bonus b makes it do; the mean unchanged) raises the expected cost by
+    tr(R dSigma) / 2 per step and lowers E[cost] - b H, which is convex in Sigma with its
+    minimum at b R^-1. With the dynamics and cost unchanged, prediction and outcome agree:
+    judged on the bonused objective the step grows (x5, cbfinn's rule for pred = act > 0);
+    without a bonus, the same covariance move is a predicted worsening and shrinks it (x0.1)."""
+    from gpsjax.iteration import gps as gps_lib
+    from gpsjax.core.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+    T, dX, dU = 4, 2, 2
+    R = jnp.eye(dU)
+    Cm = jnp.zeros((T, dX + dU, dX + dU)).at[:, dX:, dX:].set(R).at[:, :dX, :dX].set(jnp.eye(dX))
+    cost = QuadraticCost(Cm=Cm[None], cv=jnp.zeros((1, T, dX + dU)), cc=jnp.zeros((1, T)))
+    Fm = jnp.broadcast_to(jnp.concatenate([0.9 * jnp.eye(dX), 0.1 * jnp.eye(dX)], 1), (1, T, dX, dX + dU))
+    dynamics = LinearGaussianDynamics(Fm=Fm, fv=jnp.zeros((1, T, dX)), cov=jnp.full((1, T, dX, dX), 0.0) +
+                                      1e-4 * jnp.eye(dX), x0_mean=jnp.ones((1, dX)), x0_cov=1e-4 * jnp.eye(dX)[None])
+    gains = lambda var: LinearGaussianController.from_cov(jnp.zeros((1, T, dU, dX)), jnp.zeros((1, T, dU)),
+                                                          jnp.broadcast_to(var * jnp.eye(dU), (1, T, dU, dU)))
+    before, after = gains(1e-3), gains(0.05)  # b R^-1 for b = 0.05
+    previous = gps_lib.PreviousIteration(anchor=before, dynamics=dynamics, cost=cost, available=jnp.ones((), bool))
+    config = GPSConfig(T=T, conditions=1, entropy_bonus=bonus)
+    # BADMM: the anchor measured now is the last C-step's result (the sampling controllers).
+    new = phases.adapt_step_size(config, previous, after, after, dynamics, cost, jnp.ones((1,)))
+    assert float(new[0]) == pytest.approx(5.0 if bonus else 0.1)

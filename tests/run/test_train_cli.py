@@ -1,0 +1,417 @@
+"""The training workflow users touch: files, resume, and refusals of bad input.
+
+Runs scripts/train.py in-process on the point-mass task (so compiled programs are
+shared with the other tests); the finger task end to end lives in test_finger.py.
+"""
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+import tasks
+from gpsjax.run import checkpoint
+from runs import fresh_process_outputs, metric_rows
+from scripts import evaluate as evaluate_script
+from scripts import train
+
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
+
+def _train(*args):
+    return train.main(["--task", "pointmass", "--test-conditions", "8", "--no-progress", *args])
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    straight, resumed = str(root / "straight"), str(root / "resumed")
+    assert _train("--iterations", "4", "--output", straight) == 0
+    assert _train("--iterations", "2", "--output", resumed) == 0
+    assert _train("--iterations", "4", "--output", resumed, "--resume") == 0
+    return straight, resumed
+
+
+def test_run_directory_holds_metrics_plot_config_and_checkpoints(runs):
+    straight, _ = runs
+    assert sorted(os.listdir(straight)) == ["best", "best.json", "checkpoints", "learning_curve.png",
+                                            "metrics.jsonl", "run.json"]
+    record = json.load(open(os.path.join(straight, "run.json")))
+    assert record["task"] == "pointmass" and record["iterations"] == 4 and record["config"]["T"] == 40
+    rows = metric_rows(straight)
+    assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
+    assert rows[-1]["local_cost"] < rows[0]["local_cost"]  # cost falls
+    assert checkpoint.latest_step(os.path.join(straight, "checkpoints")) == 4
+    with open(os.path.join(straight, "learning_curve.png"), "rb") as handle:
+        assert handle.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_reproduces_an_uninterrupted_run(runs):
+    straight, resumed = runs
+    a, b = metric_rows(straight), metric_rows(resumed)
+    assert len(a) == len(b) == 4
+    for row_a, row_b in zip(a, b):
+        for key in row_a:
+            np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
+
+
+@pytest.fixture(scope="module")
+def one_rollout_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("one-rollout")
+    straight, resumed = str(root / "straight"), str(root / "resumed")
+    assert _train("--iterations", "3", "--output", straight, "--one-rollout") == 0
+    assert _train("--iterations", "2", "--output", resumed, "--one-rollout") == 0
+    assert _train("--iterations", "3", "--output", resumed, "--resume", "--one-rollout") == 0
+    return straight, resumed
+
+
+def test_one_rollout_rows_evaluate_their_own_checkpoint_and_resume_equally(one_rollout_runs, runs):
+    """With --one-rollout a state's evaluation comes from the next iteration's program, so
+    each metrics row must still describe its own checkpoint: row k's numbers equal
+    ``evaluate`` of checkpoint k + 1; a resumed run equals an uninterrupted one; and it
+    learns as the two-program loop does (same rows, same falling cost)."""
+    from gpsjax.run import experiment
+    from gpsjax.iteration.gps import evaluate, place_state
+
+    straight, resumed = one_rollout_runs
+    a, b = metric_rows(straight), metric_rows(resumed)
+    assert [r["iteration"] for r in a] == [r["iteration"] for r in b] == [0, 1, 2]
+    for row_a, row_b in zip(a, b):
+        for key in row_a:
+            np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
+    run = experiment.load_run(straight, tasks.get)
+    tests = np.concatenate([run.test_conditions, run.validation_conditions])
+    for step in (1, 3):
+        _, state = checkpoint.restore(os.path.join(straight, "checkpoints"), run.state, step)
+        evaluation = evaluate(run.problem, place_state(state), tests)
+        summary = experiment.evaluation_summary(run.task, evaluation, int(run.validation_conditions.shape[0]))
+        for key, value in summary.items():
+            np.testing.assert_allclose(a[step - 1][key], value, rtol=1e-4, atol=1e-6, err_msg=f"{key} at {step}")
+    two_programs = metric_rows(runs[0])[:3]
+    assert set(a[0]) == set(two_programs[0])
+    assert a[-1]["local_cost"] < a[0]["local_cost"]
+    np.testing.assert_allclose(a[0]["sample_cost"], two_programs[0]["sample_cost"], rtol=1e-5)
+
+
+def test_one_rollout_overlapping_as_on_a_gpu_writes_the_same_rows(one_rollout_runs, tmp_path):
+    """On an accelerator the one-rollout loop dispatches iteration k + 2 before writing row
+    k; forced here on the CPU (one program in flight at a time, so no pool starvation), it
+    must write what the sequential order writes."""
+    from gpsjax.run import experiment, run_files
+
+    straight, _ = one_rollout_runs
+    stored = experiment.load_run(straight, tasks.get)
+    run = experiment.build_run(str(tmp_path / "overlap"), stored.task, stored.seed,
+                               dict(stored.config.to_dict(), iterations=3), 8, 20)
+    assert run_files.prepare_directory(run, resume=False) == 0
+    # Not by faking jax.default_backend: code that asks it would then build GPU programs on
+    # the CPU for every later test in the process.
+    rows = list(experiment.iterate(run, 0, one_rollout=True, overlap=True))
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    for row, expected in zip(metric_rows(str(tmp_path / "overlap")), metric_rows(straight)):
+        for key in expected:
+            np.testing.assert_allclose(row[key], expected[key], rtol=1e-6, atol=1e-8, err_msg=key)
+
+
+def test_best_holds_the_lowest_validation_iteration(runs, capsys):
+    straight, resumed = runs
+    for directory in (straight, resumed):
+        rows = metric_rows(directory)
+        validation = [r["policy_validation_final_distance"] for r in rows]
+        assert json.load(open(os.path.join(directory, "run.json")))["validation_conditions"] == 20
+        best_step = int(np.argmin(validation)) + 1
+        assert os.listdir(os.path.join(directory, "best")) == [str(best_step)]
+    # evaluate --best loads the state of that iteration, not the last one.
+    assert evaluate_script.main([straight, "--best", "--conditions", "5"]) == 0
+    assert f"after {best_step} iterations" in capsys.readouterr().out
+
+
+def test_best_is_chosen_by_valid_validation_rollouts_and_survives_resume(tmp_path, monkeypatch, capsys):
+    from gpsjax.run import experiment
+
+    # Scripted validation (score, diverged rollouts) per iteration: iteration 1 has the lowest
+    # score but a diverged rollout, iterations 2-3 (after the resume) are worse than 0.
+    scripted = [(1.0, 0), (0.5, 1), (2.0, 0), (3.0, 0)]
+    real = experiment.evaluation_summary
+    calls = []
+
+    def summary(task, evaluation, num_validation=0):
+        out = real(task, evaluation, num_validation)
+        if not num_validation:  # evaluate.py's call: no validation rows
+            return out
+        score, invalid = scripted[len(calls)]
+        calls.append(score)
+        out.update(policy_validation_final_distance=score, policy_validation_invalid=invalid)
+        return out
+
+    monkeypatch.setattr(experiment, "evaluation_summary", summary)
+    straight, resumed = str(tmp_path / "straight"), str(tmp_path / "resumed")
+    assert _train("--iterations", "4", "--output", straight) == 0
+    calls.clear()
+    assert _train("--iterations", "2", "--output", resumed) == 0
+    assert _train("--iterations", "4", "--output", resumed, "--resume") == 0
+    for directory in (straight, resumed):
+        assert os.listdir(os.path.join(directory, "best")) == ["1"]
+        assert json.load(open(os.path.join(directory, "best.json")))["iteration"] == 0
+    assert "best validation iteration 1 " in capsys.readouterr().out
+    assert evaluate_script.main([resumed, "--best", "--conditions", "5"]) == 0
+    assert "after 1 iterations" in capsys.readouterr().out
+
+
+def test_evaluate_script_prints_table(runs, capsys):
+    straight, _ = runs
+    assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "unseen" in out and "final_distance" in out
+    # Which conditions each row used: --conditions and --seed apply to the unseen row only.
+    assert "the run's 4 training conditions (its seed 0;" in out and "5 fresh unseen conditions (--seed 3)" in out
+    rows = {line[:24].strip(): line[24:].split()[:2] for line in out.splitlines()}
+    assert rows["local controllers"] == rows["global policy, seen"] == ["4", "seen"]
+    assert rows["global policy, unseen"] == ["5", "unseen"]
+
+
+def test_evaluate_per_condition_rows_are_the_table_rollouts_and_average_to_the_table(runs, capsys, tmp_path):
+    straight, _ = runs
+    path = str(tmp_path / "rollouts.csv")
+    assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3", "--per-condition", path]) == 0
+    out = capsys.readouterr().out
+    rows = list(csv.DictReader(open(path)))
+    task = tasks.get("pointmass")
+    # The run's training conditions (seed 0, 4 of them) for the two seen rows, fresh ones for the unseen.
+    expected = {"local": task.training_conditions(0, 4), "policy_seen": task.training_conditions(0, 4),
+                "policy_unseen": task.fresh_conditions(3, 5)}
+    assert [r["rollouts"] for r in rows] == ["local"] * 4 + ["policy_seen"] * 4 + ["policy_unseen"] * 5
+    labels = {"local": "local controllers", "policy_seen": "global policy, seen",
+              "policy_unseen": "global policy, unseen"}
+    for name, conditions in expected.items():
+        group = [r for r in rows if r["rollouts"] == name]
+        assert [int(r["condition"]) for r in group] == list(range(len(conditions)))
+        np.testing.assert_allclose([[float(r[f"c{j}"]) for j in range(conditions.shape[1])] for r in group],
+                                   conditions, rtol=1e-6)
+        line = next(line for line in out.splitlines() if line.startswith(labels[name]))
+        # Columns: label, conditions (2 words), cost, final_distance, diverged.
+        cost, distance, diverged = line[24:].split()[2:5]
+        assert np.mean([float(r["cost"]) for r in group]) == pytest.approx(float(cost), rel=1e-3)
+        assert np.mean([float(r["final_distance"]) for r in group]) == pytest.approx(float(distance), rel=1e-3)
+        assert sum(int(r["diverged"]) for r in group) == int(diverged)
+    # The local and policy rows of one training condition are different rollouts, not copies.
+    assert [r["cost"] for r in rows[:4]] != [r["cost"] for r in rows[4:8]]
+    # Never overwritten: a second call with the same file is refused before evaluating.
+    before = open(path).read()
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([straight, "--per-condition", path])
+    assert exit_info.value.code == 2
+    assert f"{path} exists" in capsys.readouterr().err
+    assert open(path).read() == before
+
+
+def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsys, tmp_path):
+    """scripts/sensitivity.py: at offset 0 each training condition's local and policy
+    rollouts are evaluate.py's; a shifted row starts from the shifted condition value and
+    ends elsewhere; a column the task does not have is refused in one line."""
+    from scripts import sensitivity
+
+    straight, _ = runs
+    evaluated = str(tmp_path / "evaluated.csv")
+    assert evaluate_script.main([straight, "--conditions", "1", "--per-condition", evaluated]) == 0
+    reference = {(r["rollouts"], int(r["condition"])): r for r in csv.DictReader(open(evaluated))}
+    shifted = str(tmp_path / "shifted.csv")
+    assert sensitivity.main([straight, "--column", "0", "--offsets=-0.3,0,0.3", "--csv", shifted]) == 0
+    rows = list(csv.DictReader(open(shifted)))
+    assert len(rows) == 2 * 4 * 3
+    for row in rows:
+        source = reference[("local" if row["actor"] == "local" else "policy_seen", int(row["condition"]))]
+        assert float(row["value"]) == pytest.approx(float(source["c0"]) + float(row["offset"]), abs=1e-6)
+        if float(row["offset"]) == 0:
+            assert float(row["final_distance"]) == pytest.approx(float(source["final_distance"]), rel=1e-4, abs=1e-6)
+        else:
+            assert float(row["final_distance"]) != pytest.approx(float(source["final_distance"]), rel=1e-3)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        sensitivity.main([straight, "--column", "99", "--offsets=0"])
+    assert exit_info.value.code == 2
+    assert "out of range" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--task", "juggling"], "unknown task"),
+    (["--iterations", "0"], "positive"),
+    (["--samples", "-3"], "positive"),
+    (["--conditions", "two"], "not an integer"),
+    (["--kl-step", "nan"], "positive"),
+    (["--set", "condition_sampling=thesis"], "not defined for task 'finger'"),
+    (["--set", "condition_jitter=0.01"], "condition_jitter is not defined for task 'finger'"),
+    (["--set", "condition_jitter=-1"], "condition_jitter must be"),
+    (["--set", "policy_input_noise=0.002"], "policy_input_noise is not defined for task 'finger'"),
+    (["--set", "policy_input_noise=-1"], "policy_input_noise must be"),
+    (["--seed", "99999999999999999999"], "at most 4294967295"),
+    (["--set", "policy_hidden=0"], "policy_hidden must be"),
+    (["--set", "policy_hidden=-4"], "policy_hidden must be"),
+    (["--set", "policy_hidden=,"], "policy_hidden must be"),
+    (["--set", "policy_history=-1"], "policy_history must be"),
+    (["--set", "memory_states=2.5"], "not a valid int"),
+    (["--set", "policy_state_input=true"], "privileged_state"),
+    # Batches no machine holds: refused before anything is sampled or compiled.
+    (["--samples", "1000000000"], "this batch needs more than"),
+    (["--test-conditions", "10000000000"], "this batch needs more than"),
+    (["--conditions", "1000000000"], "this batch needs more than"),
+])
+def test_bad_arguments_get_one_line_and_exit_2(args, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        train.main([*args, "--output", str(tmp_path / "x")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_refuses_to_overwrite_or_mismatched_resume(runs, capsys):
+    straight, _ = runs
+    before = open(os.path.join(straight, "metrics.jsonl")).read()
+    with pytest.raises(SystemExit) as exit_info:
+        _train("--iterations", "4", "--output", straight)
+    assert exit_info.value.code == 2 and "already holds a run" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _train("--iterations", "5", "--output", straight, "--resume", "--seed", "7")
+    assert "different seed" in capsys.readouterr().err
+    assert open(os.path.join(straight, "metrics.jsonl")).read() == before
+
+
+def test_corrupt_or_missing_checkpoint_is_a_one_line_error(runs, tmp_path, capsys):
+    straight, _ = runs
+    broken = tmp_path / "broken"
+    os.makedirs(broken)
+    for name in ("run.json", "metrics.jsonl"):
+        (broken / name).write_text(open(os.path.join(straight, name)).read())
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([str(broken)])
+    assert exit_info.value.code == 2 and "checkpoint" in capsys.readouterr().err
+    (broken / "run.json").write_text("{not json")
+    with pytest.raises(SystemExit):
+        evaluate_script.main([str(broken)])
+    assert "unreadable" in capsys.readouterr().err
+
+
+def test_deterministic_gpu_ops_reach_xla_flags(monkeypatch, capsys, tmp_path):
+    from scripts.cli import set_deterministic_gpu_ops
+
+    # Appended to the flags already given, never clobbering them; a repeat replaces itself.
+    env = {"XLA_FLAGS": "--xla_dump_to=/tmp/x --xla_gpu_deterministic_ops=false"}
+    assert set_deterministic_gpu_ops(True, env) == "--xla_dump_to=/tmp/x --xla_gpu_deterministic_ops=true"
+    assert set_deterministic_gpu_ops(True, env) == env["XLA_FLAGS"] and env["XLA_FLAGS"].count("determin") == 1
+    assert set_deterministic_gpu_ops(False, {}) == "--xla_gpu_deterministic_ops=false"
+    # train.py sets it from its flag (default off until its GPU cost is measured) before
+    # importing jax, i.e. before any later failure: a bad task still gets here.
+    for flags, expected in (([], "false"), (["--no-deterministic"], "false"), (["--deterministic"], "true")):
+        monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+        with pytest.raises(SystemExit):
+            train.main(["--task", "juggling", "--output", str(tmp_path / "x"), *flags])
+        assert os.environ["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=1 "
+                                           f"--xla_gpu_deterministic_ops={expected}")
+    assert train.DETERMINISTIC_DEFAULT is False
+    capsys.readouterr()
+
+
+def test_problem_counters_are_listed_generically():
+    from gpsjax.run import report
+
+    healthy = {"iteration": 0, "trajopt_fallbacks": 0, "policy_loss": 0.3, "dynamics_fit_failures": 0,
+               "policy_kl_nonfinite": 0, "policy_dropped_samples": 0, "invalid_samples": 0}
+    assert report.problems(healthy) == {} and report.problem_status(healthy) == ""
+    sick = {"iteration": 1, "trajopt_fallbacks": [1, 2], "policy_loss": float("nan"),
+            "policy_dropped_samples": 40, "policy_prior_failures": 3, "cylinder_fit_failures": 1}
+    assert report.problems(sick) == {"trajopt_fallbacks": 3, "policy_dropped_samples": 40,
+                                         "policy_loss": 1, "policy_prior_failures": 3,
+                                         "cylinder_fit_failures": 1}
+    assert report.problem_status(sick) == ("fallbacks=3 pol_prior_fail=3 dropped=40 loss_nan=1 "
+                                               "cylinder_fit_failures=1")
+    lines = report.problem_summary([healthy, sick, {**sick, "iteration": 2}])
+    assert lines[0].startswith("WARNING: problems in 2 of 3 iterations")
+    assert "  6 dual-search fallbacks (controller kept): in 2 iteration(s), last in iteration 3" in lines
+    assert "  non-finite policy loss: in 2 iteration(s), last in iteration 3" in lines
+    assert report.problem_summary([healthy])[0].startswith("problem counters: all zero")
+
+
+def test_problems_compile_phase_and_integer_ticks_on_the_progress_line(tmp_path, monkeypatch, capsys):
+    from gpsjax.run import experiment, report, run_files
+
+    # Two diverged unseen rollouts in every iteration, as the evaluation would count them.
+    real = experiment.evaluation_summary
+    monkeypatch.setattr(experiment, "evaluation_summary",
+                        lambda *a, **k: {**real(*a, **k), "policy_test_invalid": 2})
+    directory = str(tmp_path / "sick")
+    assert train.main(["--task", "pointmass", "--test-conditions", "8", "--iterations", "2",
+                       "--output", directory]) == 0
+    captured = capsys.readouterr()
+    assert "compiling the first iteration" in captured.out
+    # The CPU estimate only where the compile cache cannot hold the programs yet.
+    assert train.compile_notice(tasks.get("pointmass"), "cpu").startswith(
+        "compiling the first iteration (about 30 s on a 2-core CPU")
+    (tmp_path / "warm").mkdir()
+    (tmp_path / "warm" / "entry").write_text("a stored program")
+    assert "reading it from the compile cache" in train.compile_notice(tasks.get("pointmass"), "cpu",
+                                                                       str(tmp_path / "warm"))
+    assert train.compile_notice(tasks.get("finger"), "gpu") == "compiling the first iteration..."
+    assert train.headline_unit("final_angle_error_deg") == "deg" and train.headline_unit("final_distance") == ""
+    assert "iteration 1: " in captured.err and "s, compile included" in captured.err  # the bar's line
+    assert "PROBLEMS=eval_unseen_invalid=2" in captured.err
+    assert "WARNING: problems in 2 of 2 iterations" in captured.out
+    assert "  4 diverged policy rollouts, unseen conditions: in 2 iteration(s)" in captured.out
+    assert _train("--iterations", "3", "--output", directory, "--resume") == 0
+    assert "iteration 3: " in (out := capsys.readouterr().out) and "PROBLEMS=eval_unseen_invalid=2" in out
+    # The learning curve's iteration axis has whole numbers only.
+    figure = report.learning_curve_figure(tasks.get("pointmass"), run_files.read_metrics(directory))
+    for axis in figure.axes:
+        ticks = axis.get_xticks()
+        assert len(ticks) and all(float(t).is_integer() for t in ticks), ticks
+
+
+def test_compile_cache_counter_tells_a_compile_from_a_cache_read(tmp_path):
+    """A fresh process compiles a program and stores it; a second one reads it back: the
+    counter train.py reports after the first iteration sees a miss, then a hit."""
+    code = (
+        "import jax, jax.numpy as jnp\n"
+        "from gpsjax.run import experiment\n"
+        f"directory = experiment.enable_compile_cache({str(tmp_path)!r})\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
+        "with experiment.CompileCacheCounter() as counter:\n"
+        "    jax.jit(lambda x: jnp.sin(x) * 3 + 1)(jnp.arange(7.0)).block_until_ready()\n"
+        "print(counter.hits, counter.misses, '|', counter.describe(directory))\n")
+    outputs = [out.strip().splitlines()[-1] for out in fresh_process_outputs(code)]
+    (hits, misses), (hits_again, misses_again) = (map(int, o.split("|")[0].split()) for o in outputs)
+    assert hits == 0 and misses >= 1 and f"{misses} program" in outputs[0] and "compiled and stored" in outputs[0]
+    assert (hits_again, misses_again) == (misses, 0) and "read from the compile cache" in outputs[1], outputs
+
+
+def test_the_plot_is_redrawn_first_last_and_at_most_every_interval():
+    from gpsjax.run import experiment
+
+    directory = "/nonexistent/plot-due"
+    interval = experiment.PLOT_INTERVAL_S
+    times = [0.0, 1.0, interval - 0.5, interval + 0.5, interval + 1.0, interval + 2.0]
+    due = [experiment.plot_due(directory, i, len(times), now) for i, now in enumerate(times)]
+    # first, then nothing until the interval has passed since it, then the last one
+    assert due == [True, False, False, True, False, True]
+
+
+def test_the_memory_check_is_a_lower_bound_on_the_trajectories():
+    """batch_bytes counts the float32 trajectories of an iteration's larger rollout batch
+    (N x M samples, or the local and policy rollouts of the N conditions and the evaluated
+    ones), T steps of dX + dU + dO each; check_memory refuses only above the memory it is
+    given."""
+    from types import SimpleNamespace
+
+    from gpsjax.run import experiment, run_config
+
+    config = SimpleNamespace(conditions=4, samples=30, T=100)
+    env = SimpleNamespace(dX=14, dU=6, dO=60)
+    expected = 4 * (14 + 6 + 60) * 100 * (2 * 4 + 120)  # the evaluation: 128 rollouts against 120 samples
+    assert experiment.batch_bytes(config, env, 120) == expected
+    assert experiment.batch_bytes(config, env, 10) == 4 * (14 + 6 + 60) * 100 * (4 * 30)
+    experiment.check_memory(config, env, 120, available=expected)  # fits exactly: no error
+    with pytest.raises(run_config.RunError, match="4 conditions x 30 samples"):
+        experiment.check_memory(config, env, 120, available=expected - 1)
+

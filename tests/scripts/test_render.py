@@ -1,0 +1,199 @@
+"""scripts/render.py: refusals of bad input, and (where offscreen OpenGL works) real frames.
+
+The pointmass run is trained for one iteration (it has no scene, so rendering it must be
+refused); the finger run is an untrained one (initial GPS state saved as checkpoint 1),
+which is enough to exercise loading, the recorded MJX rollout and the renderer on CPU.
+"""
+
+import os
+
+import numpy as np
+import pytest
+
+import tasks
+from gpsjax.run import checkpoint, experiment, run_files
+from gpsjax.allegro import hand
+from scripts import render, train
+
+# MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
+pytestmark = pytest.mark.slow
+
+
+def _gl_backend():
+    """The backend render.py would use, or None (without touching this process's GL)."""
+    requested = os.environ.get("MUJOCO_GL", "").strip().lower()
+    for backend in (requested,) if requested else render.GL_CANDIDATES:
+        if render._probe(backend) is None:
+            return backend
+    return None
+
+
+GL = _gl_backend()
+needs_gl = pytest.mark.skipif(GL is None, reason="no offscreen OpenGL backend works here: install libegl1 "
+                                                 "(EGL) or libosmesa6 (OSMesa)")
+
+
+def _one_line_exit(capsys, argv, code=2):
+    with pytest.raises(SystemExit) as exit_info:
+        render.main(argv)
+    assert exit_info.value.code == code
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def pointmass_run(tmp_path_factory):
+    directory = str(tmp_path_factory.mktemp("render") / "pointmass")
+    assert train.main(["--task", "pointmass", "--iterations", "1", "--test-conditions", "2", "--no-progress",
+                       "--output", directory]) == 0
+    return directory
+
+
+@pytest.fixture(scope="module")
+def finger_run(tmp_path_factory):
+    directory = str(tmp_path_factory.mktemp("render") / "finger")
+    run = experiment.build_run(directory, tasks.get("finger"), 0, dict(iterations=1, T=4, conditions=1, samples=1,
+                                                            policy_hidden=(8,)), 1)
+    run_files.prepare_directory(run, resume=False)
+    checkpoint.save(os.path.join(directory, run_files.CHECKPOINTS), 1, run.state)
+    return directory
+
+
+def test_missing_or_corrupt_run_directory(tmp_path, capsys):
+    assert "not a run directory" in _one_line_exit(capsys, [str(tmp_path / "nowhere")])
+    assert "no run record" in _one_line_exit(capsys, [str(tmp_path)])
+    (tmp_path / "run.json").write_text("{not json")
+    assert "unreadable" in _one_line_exit(capsys, [str(tmp_path)])
+    (tmp_path / "run.json").write_text('{"task": "juggling"}')
+    assert "unknown task" in _one_line_exit(capsys, [str(tmp_path)])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--conditions", "0"], "positive"),
+    (["--fps", "nan"], "positive"),
+    (["--width", "two"], "not an integer"),
+    (["--output", "video.avi"], ".mp4 or .gif"),
+])
+def test_bad_arguments(args, message, tmp_path, capsys):
+    assert message in _one_line_exit(capsys, [str(tmp_path), *args])
+
+
+def test_task_without_scene_is_refused(pointmass_run, capsys):
+    err = _one_line_exit(capsys, [pointmass_run, "--no-progress"])
+    assert "pointmass" in err and "no MuJoCo scene" in err
+    assert not any(name.startswith("policy.") for name in os.listdir(pointmass_run))
+
+
+def test_existing_output_is_not_overwritten(pointmass_run, tmp_path, capsys):
+    existing = tmp_path / "clip.gif"
+    existing.write_bytes(b"keep me")
+    err = _one_line_exit(capsys, [pointmass_run, "--output", str(existing)])
+    assert "already exists" in err and "--overwrite" in err
+    assert existing.read_bytes() == b"keep me"
+
+
+@pytest.mark.skipif(render.mp4_available(), reason="imageio-ffmpeg is installed")
+def test_mp4_without_ffmpeg_is_an_environment_error(pointmass_run, tmp_path, capsys):
+    err = _one_line_exit(capsys, [pointmass_run, "--output", str(tmp_path / "clip.mp4")], code=1)
+    assert "imageio-ffmpeg" in err
+
+
+@needs_gl
+def test_host_render_writes_every_frame_of_a_finger_trajectory(tmp_path):
+    import imageio.v3 as iio
+
+    render.select_gl_backend()
+    mj_model, _ = hand.load_hand(hand.scene_path("finger"))
+    frames = 7
+    qpos = np.tile(mj_model.qpos0, (frames, 1))
+    # Close every hand joint from 0 to 1 rad: each frame differs from the one before.
+    qpos[:, hand.hand_qpos_index(mj_model)] = np.linspace(0.0, 1.0, frames)[:, None]
+    path = str(tmp_path / "finger.gif")
+    count = render.write_video(path, render.render_frames(mj_model, qpos, width=96, height=72, progress=False),
+                               fps=25)
+    assert count == frames and os.path.exists(path)
+    assert not [name for name in os.listdir(tmp_path) if "partial" in name]
+    video = iio.imread(path, index=None)
+    assert video.shape == (frames, 72, 96, 3)
+    assert all(frame.std() > 5 for frame in video), "blank frame"  # a hand on the background
+    assert all(np.abs(video[i + 1].astype(int) - video[i]).mean() > 0.1 for i in range(frames - 1))
+
+
+@needs_gl
+def test_render_script_on_a_finger_run(finger_run, capsys):
+    import imageio.v3 as iio
+
+    assert render.main([finger_run, "--conditions", "2", "--seed", "5", "--width", "96", "--height", "72",
+                        "--output", os.path.join(finger_run, "policy.gif"), "--no-progress", "--taxels"]) == 0
+    out = capsys.readouterr().out
+    assert "wrote" in out and "clip 2: final_joint_error_deg=" in out and "green ghost" in out
+    assert "taxels reading >= 0.001 N are dots on the fingertips" in out  # on request also for finger
+    video = iio.imread(os.path.join(finger_run, "policy.gif"), index=None)
+    # 2 clips x (T + 1) frames; pillow merges identical consecutive frames, and the
+    # untrained policy moves the hand, so none are.
+    assert video.shape == (2 * 5, 72, 96, 3) and video.std() > 5
+    # --final-frame: each clip's final state, the same rollout as the video's (same seed and
+    # program): each PNG is nearest to its own clip's last frame of all ten (GIF colours are
+    # quantised, so near, not equal).
+    still = os.path.join(finger_run, "final.png")
+    assert render.main([finger_run, "--conditions", "2", "--seed", "5", "--width", "96", "--height", "72",
+                        "--final-frame", still, "--no-progress", "--taxels"]) == 0
+    assert "the final state of 2 clip(s)" in capsys.readouterr().out
+    for clip in (1, 2):
+        picture = iio.imread(os.path.join(finger_run, f"final-{clip}.png"))
+        assert picture.shape == (72, 96, 3)
+        distance = np.abs(video.astype(float) - picture).mean(axis=(1, 2, 3))
+        assert distance.argmin() == 5 * clip - 1, distance
+    assert "already exists" in _one_line_exit(capsys, [finger_run, "--conditions", "2", "--final-frame", still])
+    assert "must end in .png" in _one_line_exit(capsys, [finger_run, "--final-frame", still + ".gif"])
+    assert "already exists" in _one_line_exit(capsys, [finger_run, "--output",
+                                                       os.path.join(finger_run, "policy.gif")])
+
+
+@needs_gl
+def test_lit_scene_shows_the_finger_target_as_a_ghost():
+    from tasks import finger
+
+    render.select_gl_backend()
+    mj_model = render.lit_model(hand.scene_path("finger"))
+    assert mj_model.nq == hand.load_hand(hand.scene_path("finger"))[0].nq  # same qpos layout
+    qpos = np.tile(mj_model.qpos0, (2, 1))
+    qpos[1, hand.hand_qpos_index(mj_model)] = 0.8  # far from the target: ghost and hand apart
+    plain, lit = (list(render.render_frames(mj_model, qpos, width=96, height=72, progress=False, target=target))
+                  for target in (None, finger.TASK.render_target))
+    for frame in plain + lit:
+        assert frame[0].mean() > 100 and frame[-1].mean() > 60  # the sky, not black
+    rgb = np.asarray(lit[1], int)
+    green = (rgb[..., 1] > rgb[..., 0] + 40) & (rgb[..., 1] > rgb[..., 2] + 40)
+    assert green.sum() > 50, "no ghost"
+    rgb = np.asarray(plain[1], int)
+    assert not ((rgb[..., 1] > rgb[..., 0] + 40) & (rgb[..., 1] > rgb[..., 2] + 40)).any()
+
+
+def test_render_and_evaluate_take_the_compile_cache(monkeypatch, capsys, tmp_path):
+    from scripts import evaluate as evaluate_script
+
+    calls = []
+    monkeypatch.setattr(experiment, "enable_compile_cache", calls.append)
+    # Both turn the cache on before loading the run (here: an empty directory, refused).
+    assert "no run record" in _one_line_exit(capsys, [str(tmp_path), "--compile-cache", str(tmp_path / "xla")])
+    with pytest.raises(SystemExit):
+        evaluate_script.main([str(tmp_path), "--compile-cache", ""])
+    assert calls == [str(tmp_path / "xla"), ""]
+
+
+@needs_gl
+def test_run_without_checkpoint_is_a_one_line_error(finger_run, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    os.makedirs(broken)
+    (broken / "run.json").write_text(open(os.path.join(finger_run, "run.json")).read())
+    assert "checkpoint" in _one_line_exit(capsys, [str(broken), "--output", str(tmp_path / "x.gif")])
+    assert not (tmp_path / "x.gif").exists()
+
+
+def test_unknown_camera_is_refused():
+    mj_model, _ = hand.load_hand(hand.scene_path("finger"))
+    assert render.camera_id(mj_model, None) == -1
+    with pytest.raises(ValueError, match="no camera named 'side'"):
+        render.camera_id(mj_model, "side")
