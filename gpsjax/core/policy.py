@@ -16,12 +16,10 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-
-from gpsjax.core import linalg
 import optax
 from flax import struct
 
-from gpsjax.core.types import symmetrize
+from gpsjax.core.types import gaussian_factors, symmetrize
 
 # Floor on the per-dimension observation std: a dimension that did not move in the first
 # batch of samples would otherwise be scaled by 1/0 (thesis code and cbfinn/gps use 1e-3).
@@ -123,10 +121,7 @@ class PolicyNetwork:
 
 def set_covariance(state: PolicyState, cov: jax.Array) -> PolicyState:
     """Stores Sigma^pi [dU, dU] (must be PD) together with its Cholesky factor and inverse."""
-    cov = symmetrize(cov)
-    chol = linalg.cholesky(cov)
-    eye = jnp.eye(cov.shape[-1], dtype=cov.dtype)
-    inv_cov = symmetrize(linalg.cho_solve(chol, eye))
+    cov, chol, inv_cov = gaussian_factors(cov)
     return state.replace(cov=cov, chol=chol, inv_cov=inv_cov)
 
 
@@ -318,9 +313,12 @@ def train(
             jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
         )
         updates, new_opt_state = tx.update(grads, opt_state, params)
-        # Decoupled from Adam's normalisation, so the pull toward zero does not depend on
-        # the loss scale; it bounds the random walk that Adam's normalised steps make in
-        # directions the data no longer constrain once the fit has converged.
+        # Decoupled from Adam's normalisation (AdamW), so the pull toward zero does not
+        # depend on the loss scale; it bounds the random walk that Adam's normalised steps
+        # make in directions the data no longer constrain once the fit has converged.
+        # Written out rather than as optax.add_decayed_weights(-shrink): XLA fuses that
+        # form differently, which moved every finger run's numbers in the last float bits,
+        # and optax.adamw would also change the optimizer state the checkpoints hold.
         shrink = opt_state.hyperparams["learning_rate"] * weight_decay
         updates = jax.tree.map(lambda u, p: u - shrink * p, updates, params)
         new_params = optax.apply_updates(params, updates)
@@ -441,9 +439,7 @@ def badmm_targets(
       the precision, pass ``train`` weights that do not contain nu again (validity only).
     """
     if inv_cov is None:
-        chol = linalg.cholesky(symmetrize(cov))
-        eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
-        inv_cov = symmetrize(linalg.cho_solve(chol, eye))
+        inv_cov = gaussian_factors(cov)[2]
     inv_nu = jnp.where(nu > 0, 1.0 / jnp.where(nu > 0, nu, 1.0), 0.0)
     offset = inv_nu[:, None] * jnp.einsum("tuv,tv->tu", cov, lagrange)
     targets = jnp.einsum("tux,mtx->mtu", K, X) + (k - offset)

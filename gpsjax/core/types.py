@@ -20,6 +20,17 @@ def symmetrize(matrix: jax.Array) -> jax.Array:
     return 0.5 * (matrix + jnp.swapaxes(matrix, -1, -2))
 
 
+def gaussian_factors(cov: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The factors every Gaussian here carries, from one covariance [..., d, d]: the
+    symmetrised covariance, its lower Cholesky factor and its inverse (each [..., d, d]).
+    The inverse is symmetrised too: two triangular solves leave it asymmetric by rounding,
+    and the KL and the S-step's precision-weighted loss expect a symmetric precision."""
+    cov = symmetrize(cov)
+    chol = linalg.cholesky(cov)
+    eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
+    return cov, chol, symmetrize(linalg.cho_solve(chol, eye))
+
+
 @struct.dataclass
 class LinearGaussianController:
     """Time-varying linear-Gaussian controller u_t ~ N(K_t x_t + k_t, cov_t).
@@ -37,10 +48,7 @@ class LinearGaussianController:
     @classmethod
     def from_cov(cls, K: jax.Array, k: jax.Array, cov: jax.Array) -> "LinearGaussianController":
         """Builds the controller and its derived factors from a covariance [..., dU, dU]."""
-        cov = symmetrize(cov)
-        chol = linalg.cholesky(cov)
-        eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
-        inv_cov = symmetrize(linalg.cho_solve(chol, eye))
+        cov, chol, inv_cov = gaussian_factors(cov)
         return cls(K=K, k=k, cov=cov, chol=chol, inv_cov=inv_cov)
 
 
