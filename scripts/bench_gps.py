@@ -48,8 +48,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from gpsjax.run import experiment, run_config
 
+    import tasks
+
     try:
         args.overrides = run_config.parse_overrides(args.set)
+        run_config.resolve_task(args.task, tasks.get)  # an unknown name fails here, in one line
     except run_config.RunError as error:
         parser.fail(str(error))
     if args.phases:

@@ -47,7 +47,7 @@ def read_run(directory: str):
 
     try:
         record = json.load(open(os.path.join(directory, run_files.RUN_RECORD)))
-        task = tasks.get(record["task"])
+        task = run_config.resolve_task(record["task"], tasks.get)
         rows = run_files.read_metrics(directory)
     except (OSError, ValueError, KeyError, run_config.RunError):
         return None

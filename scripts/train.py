@@ -58,7 +58,10 @@ def main(argv=None) -> int:
 
 def _main(argv, where: dict) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", help="finger (default) | cylinder | cylinder-thesis (the thesis code's cylinder setting) | cuboid | pointmass")
+    import tasks  # light: a task's module (and MJX) is imported only when it is asked for
+
+    parser.add_argument("--task", help=f"{' | '.join(tasks.names())} (default finger; cylinder-thesis is the "
+                                       f"thesis code's cylinder setting; a module of tasks/ is a task)")
     parser.add_argument("--iterations", type=positive_int, help="GPS iterations (task default: thesis)")
     parser.add_argument("--seed", type=seed_int, help="default 0 (0 to 2^32 - 1)")
     parser.add_argument("--conditions", type=positive_int, help="training initial conditions N")
@@ -104,7 +107,6 @@ def _main(argv, where: dict) -> int:
     # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
     set_deterministic_gpu_ops(args.deterministic)
 
-    import tasks
     from gpsjax.run import experiment  # heavy imports after argument checks
     from gpsjax.run import run_files, run_config
     from gpsjax.run.checkpoint import CheckpointError
@@ -129,7 +131,7 @@ def _main(argv, where: dict) -> int:
                                                   args.test_conditions, args.validation_conditions, flags=FLAGS,
                                                   start=args.start)
         else:
-            settings = dict(task=tasks.get(task), seed=seed, overrides=overrides,
+            settings = dict(task=run_config.resolve_task(task, tasks.get), seed=seed, overrides=overrides,
                             test_conditions=100 if args.test_conditions is None else args.test_conditions,
                             validation_conditions=20 if args.validation_conditions is None
                             else args.validation_conditions, start=args.start or "task")

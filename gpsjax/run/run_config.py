@@ -41,14 +41,22 @@ def check_task(task, where: str) -> Task:
 
 def resolve_task(name: str, tasks: TaskSource) -> Task:
     """The Task of a run whose record names ``name``: ``tasks`` itself when it is a Task
-    (RunError if its name differs), else ``tasks(name)``."""
+    (RunError if its name differs), else ``tasks(name)`` (a LookupError from it becomes a
+    RunError: scripts pass ``tasks.get``)."""
     if isinstance(tasks, Task):
         if tasks.name != name:
             raise RunError(f"the run is of task {name!r}, not {tasks.name!r}")
         return tasks
     if not callable(tasks):
         raise RunError(f"expected a Task or a resolver name -> Task, got {tasks!r}"[:300])
-    return check_task(tasks(name), f"the task resolver for {name!r}")
+    try:
+        task = tasks(name)
+    except LookupError as error:
+        # A resolver says "no such task" with a LookupError (tasks.get's UnknownTask, or a
+        # dict's KeyError); here that is a request that cannot be honoured.
+        raise RunError(f"unknown task {name!r}" if isinstance(error, KeyError) or not str(error)
+                       else str(error)) from None
+    return check_task(task, f"the task resolver for {name!r}")
 
 
 def parse_overrides(assignments: list[str]) -> dict:

@@ -47,15 +47,6 @@ def test_gpsjax_sources_import_neither_tasks_nor_scripts():
     assert not found, found
 
 
-def test_task_registry_errors_are_one_line():
-    import tasks
-    from gpsjax.run.run_config import RunError
-
-    assert set(tasks.REGISTRY) >= {"finger", "cylinder", "cuboid", "pointmass"}
-    with pytest.raises(RunError, match=r"^unknown task 'juggling'; choose one of finger, cylinder, cylinder-thesis, cuboid, pointmass$"):
-        tasks.get("juggling")
-
-
 def test_runs_take_a_task_object(tmp_path):
     """build_run takes a Task (a name is refused with a hint); load_run takes it back as
     the Task itself or as a resolver, and refuses a Task of another name."""
