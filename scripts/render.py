@@ -6,7 +6,7 @@ conditions, records the MJX state at every control step, and renders it offscree
 MuJoCo on the task's scene: one clip per condition, concatenated, T + 1 frames each (the
 initial state, then the state after every action). The scene is lit for pictures (a sky
 gradient, key lights, lighter links: ``lit_model``) and the task's goal, where it defines
-one (Task.render_target; finger: the target joint angles; cylinder: its red stripe turned by
+one (Task.render.target; finger: the target joint angles; cylinder: its red stripe turned by
 180 deg), is a translucent green ghost. Writes RUN_DIR/policy.mp4 when
 imageio-ffmpeg is installed, else RUN_DIR/policy.gif (imageio + pillow); an existing file
 is never replaced unless --overwrite. ``--final-frame PNG`` writes each clip's final
@@ -288,7 +288,7 @@ def render_frames(mj_model, qpos, mocap_pos=None, mocap_quat=None, *, width: int
     [F, nmocap, 3] and mocap_quat [F, nmocap, 4] for models with mocap bodies): sets MjData,
     runs mj_forward and renders. The offscreen GL backend must be chosen (select_gl_backend).
 
-    ``target``: a task's render_target, (mj_model, qpos) -> (goal qpos, body names or None),
+    ``target``: a task's RenderView.target, (mj_model, qpos) -> (goal qpos, body names or None),
     drawn as a translucent ghost in every frame. ``taxels``: [F, n_tips * 23] readings drawn
     on the fingertips (``taxel_markers``). Without --camera the free camera looks from
     FREE_VIEW (MuJoCo's default view shows the hand edge on)."""
@@ -441,7 +441,7 @@ def main(argv=None) -> int:
     parser.add_argument("--camera", help="a named camera of the scene (default: MuJoCo's free camera)")
     parser.add_argument("--taxels", action=argparse.BooleanOptionalAction, default=None,
                         help="draw the taxel readings on the fingertips (default: for tasks whose policy "
-                             "feels them, Task.render_taxels)")
+                             "feels them, Task.render.taxels)")
     parser.add_argument("--final-frame", metavar="PNG",
                         help="instead of a video, each clip's final state as a PNG (thesis Fig. 19): PNG for one "
                              "clip, PNG's name with -1, -2, ... before .png for several")
@@ -506,8 +506,8 @@ def main(argv=None) -> int:
         task = run_config.resolve_task(record.get("task"), tasks.get)
     except (run_config.RunError, checkpoint.CheckpointError) as error:
         parser.fail(str(error))
-    if task.render_scene is None:
-        parser.fail(f"task {task.name!r} has no MuJoCo scene to render (Task.render_scene is None)")
+    if task.render is None:
+        parser.fail(f"task {task.name!r} has no MuJoCo scene to render (Task.render is None)")
 
     try:
         backend = select_gl_backend()
@@ -520,7 +520,7 @@ def main(argv=None) -> int:
     from gpsjax.iteration.phases import policy_network
 
     try:
-        mj_model = lit_model(task.render_scene)
+        mj_model = lit_model(task.render.scene)
         camera_id(mj_model, args.camera)
     except ValueError as error:
         parser.fail(str(error))
@@ -539,7 +539,7 @@ def main(argv=None) -> int:
     mocap_pos = np.array(recorded["mocap_pos"], np.float64)
     mocap_quat = np.array(recorded["mocap_quat"], np.float64)
     if qpos.shape[-1] != mj_model.nq or mocap_pos.shape[-2] != mj_model.nmocap:
-        parser.fail(f"scene {os.path.basename(task.render_scene)} (nq={mj_model.nq}, nmocap={mj_model.nmocap}) does not match "
+        parser.fail(f"scene {os.path.basename(task.render.scene)} (nq={mj_model.nq}, nmocap={mj_model.nmocap}) does not match "
                     f"the task's simulator (nq={qpos.shape[-1]}, nmocap={mocap_pos.shape[-2]})")
     diverged = _hold_non_finite(qpos, mocap_pos, mocap_quat)
 
@@ -555,7 +555,7 @@ def main(argv=None) -> int:
         print(f"clip {k + 1}: {numbers}{note}", flush=True)
 
     count = qpos.shape[0] * qpos.shape[1]
-    draw_taxels = task.render_taxels if args.taxels is None else args.taxels
+    draw_taxels = task.render.taxels if args.taxels is None else args.taxels
     taxels = None
     if draw_taxels:
         taxels = np.array(recorded["taxels"], np.float64)
@@ -563,7 +563,7 @@ def main(argv=None) -> int:
         tips = sum(_has_geom(mj_model, name) for name in hand.TIP_GEOMS)
         if taxels.shape[-1] != tips * tactile.TAXELS_PER_TIP:
             parser.fail(f"--taxels: the task's simulator reads {taxels.shape[-1]} taxels, the scene "
-                        f"{os.path.basename(task.render_scene)} has {tips} fingertips")
+                        f"{os.path.basename(task.render.scene)} has {tips} fingertips")
         for k, step in enumerate(diverged):  # frames held at the last finite state: its taxels too
             if step is not None:
                 held = k * (T + 1) + max(step - 1, 0)
@@ -576,8 +576,8 @@ def main(argv=None) -> int:
         taxels = None if taxels is None else taxels[last]
     frames = render_frames(mj_model, qpos, mocap_pos, mocap_quat,
                            width=args.width, height=args.height, camera=args.camera,
-                           progress=not args.no_progress, target=task.render_target, taxels=taxels)
-    ghost = "; the target is the green ghost" if task.render_target is not None else ""
+                           progress=not args.no_progress, target=task.render.target, taxels=taxels)
+    ghost = "; the target is the green ghost" if task.render.target is not None else ""
     if args.final_frame is not None:
         import imageio.v3 as iio
 

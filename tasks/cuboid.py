@@ -103,7 +103,7 @@ import numpy as np
 
 from gpsjax.allegro import hand
 from gpsjax.mjx import sim
-from gpsjax.run.task import Task
+from gpsjax.run.task import RenderView, Task
 
 TORQUE_LIMIT = hand.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 SUBSTEPS = 10  # 1 ms physics, 10 ms control (thesis)
@@ -381,9 +381,7 @@ TASK = Task(
     defaults=dict(iterations=80, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
                   init_var=1e-3, nu_min=5e-3, obs_scale="group"),
-    render_scene=hand.scene_path("cuboid"),
-    render_target=render_target,
-    render_taxels=True,
+    render=RenderView(hand.scene_path("cuboid"), target=render_target, taxels=True),
     # 2-core CPU with other jobs loading it (load ~8): first iteration 252 s (T = 10), later 12 s
     cpu_compile_seconds=240.0,
 )

@@ -120,7 +120,7 @@ import numpy as np
 
 from gpsjax.mjx import sim
 from gpsjax.allegro import hand, tactile
-from gpsjax.run.task import Task
+from gpsjax.run.task import RenderView, Task
 
 TORQUE_LIMIT = hand.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 SUBSTEPS = 10  # 1 ms physics, 10 ms control (thesis)
@@ -392,9 +392,7 @@ TASK = CylinderTask(
                   init_var=1e-3, nu_min=5e-3, obs_scale="group",
                   policy_time_input=True, policy_history=3, memory_states=4),
     starts={"press": press_controllers},
-    render_scene=hand.scene_path("cylinder"),
-    render_target=render_target,
-    render_taxels=True,
+    render=RenderView(hand.scene_path("cylinder"), target=render_target, taxels=True),
     # 2-core CPU with other jobs loading it (load ~7): first iteration 212 s (T = 20), later 13 s
     cpu_compile_seconds=210.0,
 )

@@ -53,7 +53,7 @@ import numpy as np
 
 from gpsjax.allegro import hand
 from gpsjax.mjx import sim
-from gpsjax.run.task import Task
+from gpsjax.run.task import RenderView, Task
 
 TORQUE_LIMIT = hand.HARDWARE_TORQUE_LIMIT  # symmetric; see docs/model.md
 INITIAL_VARIANCE = 0.05
@@ -144,7 +144,6 @@ TASK = Task(
     start_defaults={"pd": dict(init_var=1e-3)},
     initial_controllers=None,  # the thesis' zero-gain start
     starts={"pd": pd_controllers},
-    render_scene=hand.scene_path("finger"),
-    render_target=render_target,
+    render=RenderView(hand.scene_path("finger"), target=render_target),
     cpu_compile_seconds=70.0,  # 2-core CPU: first iteration 99 s, later ones 28 s (README)
 )

@@ -22,6 +22,23 @@ from gpsjax.core.env import Environment
 
 
 @dataclasses.dataclass(frozen=True)
+class RenderView:
+    """How scripts/render.py draws a task's rollouts: a view beside the task, which
+    training never reads.
+
+    scene: the MJCF file drawn (its qpos the task's); target(mj_model, qpos [nq]) ->
+    (ghost qpos [nq], body names or None): the goal, drawn as a transparent ghost over each
+    frame (qpos is the frame's, so an object task can keep the hand where it is and move
+    only the object to its target; the names pick the bodies whose geoms make the ghost,
+    None: every body); taxels: whether the taxel readings are drawn on the fingertips by
+    default (tasks whose policy feels them; render.py's --taxels)."""
+
+    scene: Union[str, os.PathLike]
+    target: Optional[Callable] = None
+    taxels: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
 class Task:
     """name: registry key; make_env(T) -> Environment (built once per process);
     cost: l(x [dX], u [dU]) -> []; sample_conditions(rng, n) -> [n, dC] condition
@@ -36,12 +53,8 @@ class Task:
     that suits it;
     initial_controllers(config, env, conditions) -> controllers [N, ...] or None for the
     zero-gain start; starts: further named initial controllers of that signature, chosen
-    with ``build_run(start=name)`` / ``train.py --start NAME``; render_scene: the MJCF file scripts/render.py draws, if any;
-    render_target(mj_model, qpos [nq]) -> (ghost qpos [nq], body names or None): the goal,
-    which render.py draws as a transparent ghost over each frame (qpos is the frame's, so an
-    object task can keep the hand where it is and move only the object to its target; the
-    names pick the bodies whose geoms make the ghost, None: every body); render_taxels: whether
-render.py draws the taxel readings by default (tasks whose policy feels them); cpu_compile_seconds:
+    with ``build_run(start=name)`` / ``train.py --start NAME``; render: how scripts/render.py
+    draws the task's rollouts (a ``RenderView``; None: it has no scene); cpu_compile_seconds:
     the measured compile of one GPS iteration on a 2-core CPU, for train.py's notice;
     plot_metrics: further metric names the learning-curve plot draws one panel each for;
     thesis_conditions(n) -> [n, dC]: the thesis code's own training conditions (its fixed
@@ -70,10 +83,7 @@ render.py draws the taxel readings by default (tasks whose policy feels them); c
     start_defaults: Mapping[str, dict] = dataclasses.field(default_factory=dict)
     initial_controllers: Optional[Callable] = None
     starts: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
-    render_scene: Optional[Union[str, os.PathLike]] = None  # the MJCF file render.py draws, if any
-    render_target: Optional[Callable] = None
-    # render.py draws the taxel readings on the fingertips (its --taxels default).
-    render_taxels: bool = False
+    render: Optional[RenderView] = None
     cpu_compile_seconds: Optional[float] = None
     # Metrics drawn in panels of their own after the headline's (learning_curve.png).
     plot_metrics: tuple = ()

@@ -161,7 +161,7 @@ def test_lit_scene_shows_the_finger_target_as_a_ghost():
     qpos = np.tile(mj_model.qpos0, (2, 1))
     qpos[1, hand.hand_qpos_index(mj_model)] = 0.8  # far from the target: ghost and hand apart
     plain, lit = (list(render.render_frames(mj_model, qpos, width=96, height=72, progress=False, target=target))
-                  for target in (None, finger.TASK.render_target))
+                  for target in (None, finger.TASK.render.target))
     for frame in plain + lit:
         assert frame[0].mean() > 100 and frame[-1].mean() > 60  # the sky, not black
     rgb = np.asarray(lit[1], int)

@@ -330,7 +330,7 @@ def test_render_shows_the_box_and_its_target_ghost():
         return [np.asarray(f, int) for f in render.render_frames(mj_model, qpos, width=160, height=120,
                                                                   progress=False, target=target)]
 
-    plain, ghost = frames(None), frames(cuboid.TASK.render_target)
+    plain, ghost = frames(None), frames(cuboid.TASK.render.target)
     orange = [(f[..., 0] > f[..., 2] + 60) & (f[..., 0] > f[..., 1] + 20) for f in plain]
     greener = [(g - f)[..., 1] - np.maximum((g - f)[..., 0], (g - f)[..., 2]) > 15 for f, g in zip(plain, ghost)]
     on_box = [int((g & o).sum()) for g, o in zip(greener, orange)]

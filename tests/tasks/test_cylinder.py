@@ -256,7 +256,7 @@ def test_render_shows_the_stripe_and_its_target_ghost():
         return [np.asarray(f, int) for f in render.render_frames(mj_model, qpos, mocap, quat, width=160, height=120,
                                                                   progress=False, target=target)]
 
-    plain, ghost = frames(None), frames(cylinder.TASK.render_target)
+    plain, ghost = frames(None), frames(cylinder.TASK.render.target)
     red = [(f[..., 0] > f[..., 1] + 80) & (f[..., 0] > f[..., 2] + 80) for f in plain]
     greener = [(g - f)[..., 1] - np.maximum((g - f)[..., 0], (g - f)[..., 2]) > 20 for f, g in zip(plain, ghost)]
     assert red[0].sum() > 20 and (red[0] != red[1]).sum() > 20  # the stripe turns with the cylinder
