@@ -43,21 +43,13 @@ error to the nearer target, in degrees (thesis Fig. 13); theta is unwrapped as i
 cost, so a cylinder spun more than a whole turn past reads above 180 deg.
 
 Differences from the thesis code, and why:
-  * Settle length ``SETTLE_STEPS`` = 30 control steps (thesis 15). Our joints carry
-    Drake's damping 0.015 N m s/rad, which caps a finger under the 0.05 N m servo at about
-    3 rad/s: after 15 steps neither tip has reached the cylinder even on the thesis' own
-    c0 (thumb 1.9 mm, index 2 cm away; MuJoCo C), after about 23 both press on it, and
-    from 30 on the share of training draws with both tips in contact no longer grows (60
-    draws: 0 % after 15 steps, 32 % after 30 and after 40).
-  * Both tips touch after the settle only where the cylinder sits between them: at the
-    settle targets the thumb tip is at object y 0.017 and the index tip at -0.035, so
-    with the code's 8 cm placement range in y (the thesis text says 6 x 1 cm) a cylinder
-    with y below about -0.02 is touched by the index alone and one with y above about 0 by
-    the thumb alone. After the 30-step settle (MuJoCo C, 100 draws each) both tips touch
-    in 32 % of training draws (thumb only 27 %, index only 41 %) and 36 % of policy-range
-    draws (index only 62 %); of the thesis code's four training placements, at the mean
-    angles, only c0 has both, c1-c3 the index alone. That is the thesis code's kinematics
-    and range, kept; the tests check contact of both tips on c0.
+  * Settle length ``SETTLE_STEPS`` = 30 control steps (thesis 15): our joints carry
+    Drake's damping, which slows a finger under the 0.05 N m servo so much that after 15
+    steps neither tip has reached the cylinder (docs/model.md, "The cylinder's settle").
+  * Both tips touch after the settle only where the cylinder sits between them; with the
+    thesis code's 8 cm placement range in y most placements are touched by one tip alone
+    (docs/model.md has the shares). That is the thesis code's kinematics and range, kept;
+    the tests check contact of both tips on its first training placement.
   * Velocities (and the cylinder angle) are zeroed after the settle ("torque control from
     rest"); the thesis code switched the motors without touching the state.
   * Torques are clipped to +-0.7 N m, the hardware limit (thesis code: min(u, 0.1), the
@@ -85,8 +77,8 @@ carried over; docs/experiments.md has runs with them and with the thesis' values
     controllers to the policy (finger lost its generality without it).
   * obs_scale = "group" (thesis code: a z-score per input entry): each fingertip's 23
     taxels share one input scale, set at the first S-step, so a taxel that never fired
-    in the first rollouts is not divided by the 1e-3 std floor (with the per-entry
-    scale such taxels reached |z| = 85,355 on unseen placements).
+    in the first rollouts is not divided by the 1e-3 std floor and blown up on unseen
+    placements (docs/experiments.md has the measurement).
   * What the policy sees besides o (the thesis: o alone): the time step
     (``policy_time_input``), the last 3 observations of joints and taxels
     (``policy_history = 3``, entries ``history_entries``) and 4 memory states that it
