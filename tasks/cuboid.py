@@ -47,16 +47,12 @@ test. The mean over rollouts is the dropped fraction).
 
 Choices where the thesis text and its code disagree (facts sheet §7), and why:
   * Box placement x 0.1 +- 0.005 m (code), not Table 1's 0.1 +- 0.05 m: beyond x = 0.12
-    the fingers cannot reach the box at all. 60 draws over Table 1's range (MuJoCo C,
-    20-step settle): with x in [0.12, 0.15] none ends the settle with 3 tips on the box,
-    in [0.08, 0.12] 90 %, in [0.05, 0.08] 79 % (55 % over the whole range). The thesis'
-    own four training conditions (x 0.0969-0.1004) and its "drawn ... to ensure that they
-    are feasible" fit the code's range.
+    the fingers cannot reach the box at all (docs/model.md, "The cuboid's settle"). The
+    thesis' own four training conditions (x 0.0969-0.1004) and its "drawn ... to ensure
+    that they are feasible" fit the code's range.
   * Yaw -pi/16 +- 0.03 rad and the target yaw -pi/16 (code), not Table 1's +11.3 deg:
     start and target yaw are equal in both sources (the task is the 45 deg roll), and the
-    hand, frames and target (already in the scene) are the code's. Measured anyway (60
-    draws, MuJoCo C): with +pi/16 98 % of the draws end the settle with >= 3 tips on the
-    box, with the code's -pi/16 85 %.
+    hand, frames and target (already in the scene) are the code's.
   * The 56-D state of the thesis, not the code's 60 (which appended the four tip-box
     distances): no cost term uses them (the code's tip-distance cost was unused), and
     they are a non-smooth function of the state the dynamics fit already has.
@@ -70,17 +66,11 @@ Differences from the thesis code, and why:
     code's (the servo pushes the thumb's proximal joint against its limit, as pybullet's
     enforced limit did).
   * The settle is the thesis' 20 steps, unlike cylinder's 30: here the fingers reach the
-    box in time. After the 20-step settle (MuJoCo C, 60 draws from the training
-    distribution) >= 3 tips touch the box in 85 % of the draws, all 4 in 62 % (30 steps:
-    88 % / 72 %); on the thesis code's four training poses at the mean angles all four
-    tips touch (facts sheet: 4 tips on c0 in pybullet too).
-  * At zero torque the box falls out of the hand (centre below DROP_Z after 1 s) in 62 %
-    of those draws and lies on the floor in 53 %; in the rest it wedges between the
-    fingers after slipping 6-9 cm. The thesis: "the object will drop if no action is
-    taken" (facts sheet: c0 falls within 1 s in pybullet); why ours wedges more often is
-    not established (MuJoCo's soft contacts against Bullet's are the obvious suspect).
-    Of the thesis' four poses (at the mean angles) c1 and c3 fall 0.42-0.45 m in 0.5 s
-    (MJX and C agree within 1.3 cm) and lie on the floor by 1 s; c0 and c2 wedge 6-9 cm down.
+    box in time (docs/model.md has how often each number of tips touches).
+  * At zero torque the box falls out of the hand in most draws, as the thesis says it
+    must ("the object will drop if no action is taken"), but in some it wedges between
+    the fingers (docs/model.md); why more often than in pybullet is not established
+    (MuJoCo's soft contacts against Bullet's are the obvious suspect).
   * Tactile: our 23 taxels per tip (tactile.py), as the thesis (the committed code has 20),
     read from the settle's last physics step for x0.
   * Contact model, friction and solver are the scene's (docs/model.md): MuJoCo soft
