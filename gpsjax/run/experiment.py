@@ -339,31 +339,48 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
     best = record["score"] if record is not None else np.inf
 
     iteration_program, evaluate_program, evaluating_program = _programs(trace_cache)
+    # Each call does iteration i from its state: (state after it, its metrics, an evaluation).
+    # The key depends only on (seed, iteration), so a resumed run draws what an
+    # uninterrupted one would have drawn.
     if one_rollout:
-        yield from _iterate_one_rollout(run, start, base_key, tests, num_validation, best, overlap,
-                                        evaluating_program)
-        return
+        def call(state, i):
+            # The evaluation it brings is of the state it starts from.
+            return evaluating_program(run.problem, state, jax.random.fold_in(base_key, i), tests)
+        lead = 1  # row i's evaluation, of the state after iteration i, comes with call i + 1
+    else:
+        def call(state, i):
+            state, metrics = iteration_program(run.problem, state, jax.random.fold_in(base_key, i))
+            return state, metrics, evaluate_program(run.problem, state, tests)
+        lead = 0  # row i's evaluation comes with call i
 
-    def dispatch(state, iteration):
-        # The key depends only on (seed, iteration), so a resumed run draws what an
-        # uninterrupted one would have drawn.
-        state, metrics = iteration_program(run.problem, state, jax.random.fold_in(base_key, iteration))
-        return state, metrics, evaluate_program(run.problem, state, tests)
+    calls = {}
+
+    def dispatch(i, state):
+        # One-rollout runs end with one call more than there are iterations, computed only
+        # for the evaluation of the last state.
+        if i not in calls and i < run.iterations + lead:
+            calls[i] = call(state, i)
 
     began = time.perf_counter()
-    pending = dispatch(run.state, start) if start < run.iterations else None
+    if start < run.iterations:
+        dispatch(start, run.state)
     for iteration in range(start, run.iterations):
-        state, metrics, evaluation = pending
+        state, metrics, evaluation = calls.pop(iteration)
+        if lead:
+            # Its own evaluation was of the state before it: this row's comes with the next call.
+            dispatch(iteration + 1, state)
+            evaluation = calls[iteration + 1][2]
         row = _metrics_row(run, iteration, metrics, evaluation, num_validation)
-        if overlap and iteration + 1 < run.iterations:
-            pending = dispatch(state, iteration + 1)
+        if overlap:
+            # Dispatched ahead of this row's file work, which then overlaps the device's.
+            dispatch(iteration + 1 + lead, calls[iteration + 1][0] if lead else state)
         now = time.perf_counter()
         row["seconds"] = now - began
         began = now
         with interrupts_deferred():
             best = record_iteration(run, iteration, state, row, best)
-        if not overlap and iteration + 1 < run.iterations:
-            pending = dispatch(state, iteration + 1)
+        if not overlap:
+            dispatch(iteration + 1, state)
         yield row
 
 
@@ -375,36 +392,6 @@ def evaluation_conditions(run: Run) -> np.ndarray:
     if run.validation_conditions.shape[0] == 0:
         return np.asarray(run.test_conditions)
     return np.concatenate([run.test_conditions, run.validation_conditions])
-
-
-def _iterate_one_rollout(run: Run, start: int, base_key, tests, num_validation: int, best: float,
-                         overlap: bool, program=gps_iteration_evaluating) -> Iterable[dict]:
-    """``iterate`` with one program per iteration (see its docstring). ``following`` is
-    the call for the next iteration, which brings the evaluation of ``state``."""
-
-    def call(state, iteration):
-        return program(run.problem, state, jax.random.fold_in(base_key, iteration), tests)
-
-    # Without overlap the next call is dispatched only after the file work. (The first two
-    # calls are queued together, but the second consumes the first's state, as the default
-    # loop's evaluate consumes its iteration's: they cannot run side by side.)
-    began = time.perf_counter()
-    # Its evaluation is of the state the run starts from, already recorded (or never needed).
-    current = call(run.state, start) if start < run.iterations else None
-    following = None
-    for iteration in range(start, run.iterations):
-        state, metrics, _ = current
-        if following is None:
-            following = call(state, iteration + 1)
-        row = _metrics_row(run, iteration, metrics, following[2], num_validation)
-        ahead = call(following[0], iteration + 2) if overlap and iteration + 1 < run.iterations else None
-        now = time.perf_counter()
-        row["seconds"] = now - began
-        began = now
-        with interrupts_deferred():
-            best = record_iteration(run, iteration, state, row, best)
-        current, following = following, ahead
-        yield row
 
 
 def _metrics_row(run: Run, iteration: int, metrics: dict, evaluation: dict, num_validation: int) -> dict:

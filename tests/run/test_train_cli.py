@@ -96,22 +96,25 @@ def test_one_rollout_rows_evaluate_their_own_checkpoint_and_resume_equally(one_r
     np.testing.assert_allclose(a[0]["sample_cost"], two_programs[0]["sample_cost"], rtol=1e-5)
 
 
-def test_one_rollout_overlapping_as_on_a_gpu_writes_the_same_rows(one_rollout_runs, tmp_path):
-    """On an accelerator the one-rollout loop dispatches iteration k + 2 before writing row
-    k; forced here on the CPU (one program in flight at a time, so no pool starvation), it
-    must write what the sequential order writes."""
+@pytest.mark.parametrize("one_rollout", [True, False], ids=["one-rollout", "two-programs"])
+def test_overlapping_as_on_a_gpu_writes_the_same_rows(one_rollout, request, tmp_path):
+    """On an accelerator the loop dispatches the next call (the one-rollout loop: iteration
+    k + 2) before writing row k; forced here on the CPU (one program in flight at a time,
+    so no pool starvation), it must write what the sequential order writes."""
     from gpsjax.run import experiment, run_files
 
-    straight, _ = one_rollout_runs
+    straight = request.getfixturevalue("one_rollout_runs" if one_rollout else "runs")[0]
     stored = experiment.load_run(straight, tasks.get)
     run = experiment.build_run(str(tmp_path / "overlap"), stored.task, stored.seed,
                                dict(stored.config.to_dict(), iterations=3), 8, 20)
     assert run_files.prepare_directory(run, resume=False) == 0
     # Not by faking jax.default_backend: code that asks it would then build GPU programs on
     # the CPU for every later test in the process.
-    rows = list(experiment.iterate(run, 0, one_rollout=True, overlap=True))
+    rows = list(experiment.iterate(run, 0, one_rollout=one_rollout, overlap=True))
     assert [r["iteration"] for r in rows] == [0, 1, 2]
-    for row, expected in zip(metric_rows(str(tmp_path / "overlap")), metric_rows(straight)):
+    written, expected_rows = metric_rows(str(tmp_path / "overlap")), metric_rows(straight)[:3]
+    assert len(written) == len(expected_rows) == 3
+    for row, expected in zip(written, expected_rows):
         for key in expected:
             np.testing.assert_allclose(row[key], expected[key], rtol=1e-6, atol=1e-8, err_msg=key)
 
