@@ -129,3 +129,41 @@ def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_ca
         return experiment.load_run(run_dir, tasks.get, best=best)
     except (run_config.RunError, CheckpointError) as error:
         parser.fail(str(error))
+
+
+class Heartbeat:
+    """While the block runs, says on ``stream`` how long it has been at ``what``: in place
+    every ``tty_every`` s on a terminal, as a line every ``log_every`` s elsewhere (a log),
+    so that a compile of minutes cannot be taken for a hang. Silent if the block ends
+    before the first beat."""
+
+    def __init__(self, what: str, stream=None, tty_every: float = 2.0, log_every: float = 30.0):
+        import threading
+
+        self.what, self.stream = what, stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.every = tty_every if self.tty else log_every
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        self.beats = 0
+
+    def _beat(self) -> None:
+        import time
+
+        began = time.perf_counter()
+        while not self._stop.wait(self.every):
+            self.beats += 1
+            text = f"  {self.what}: {time.perf_counter() - began:.0f} s so far"
+            print(f"\r{text}" if self.tty else text, end="" if self.tty else "\n", file=self.stream, flush=True)
+
+    def __enter__(self) -> "Heartbeat":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._stop.is_set():
+            return  # already stopped
+        self._stop.set()
+        self._thread.join()
+        if self.tty and self.beats:
+            print(file=self.stream, flush=True)  # end the line the beats overwrote

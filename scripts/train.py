@@ -14,7 +14,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int, seed_int,  # noqa: E402
+from scripts.cli import (Heartbeat, OneLineParser, add_compile_cache_argument, non_negative_int, seed_int,  # noqa: E402
                          positive_float, positive_int, set_deterministic_gpu_ops)
 
 # --deterministic's default. XLA's deterministic GPU ops make two runs with one seed on one
@@ -194,7 +194,10 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
 
     traced = experiment.make_trace_cache(cache_directory, [MODELS_DIR]) if args.trace_cache else None
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
-    for row in experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced):
+    # The first row holds the compile (minutes for a contact task): say how long it has been.
+    heartbeat = Heartbeat("first iteration, compile included").__enter__()
+    for row in _stopping(experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced),
+                         heartbeat):
         rows.append(row)
         cached = ""
         if cache is not None:
@@ -225,6 +228,17 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     print(report.summary_table(run.task, rows, output))
     print(f"plot: {os.path.join(output, run_files.PLOT)}")
     return 0
+
+
+def _stopping(rows, heartbeat):
+    """``rows``, with ``heartbeat`` stopped before the first one is handed on (or when the
+    loop ends or fails without one)."""
+    try:
+        for row in rows:
+            heartbeat.__exit__(None, None, None)
+            yield row
+    finally:
+        heartbeat.__exit__(None, None, None)
 
 
 # The units a headline metric's name may end with; the progress line writes it after each value.
