@@ -58,6 +58,23 @@ def _release_compiled_programs():
 _CACHE_KEY = "gpsjax_xla_cache"
 
 
+# The files that take minutes on the 2-core CI machine (an MJX training run or a float64
+# rerun in a fixture or subprocess), longest first. With --dist loadfile each worker takes
+# the next file when it is free: sent out first, they run side by side while the short files
+# fill in the gaps at the end, instead of one worker finishing a 6-minute file alone while the
+# other idles (the collected order put tests/tasks/, the heaviest folder, last).
+LONGEST_FIRST = ("tasks/test_cylinder.py", "tasks/test_cuboid.py", "tasks/test_finger.py", "iteration/test_gps.py",
+                 "run/test_reliability.py", "core/test_x64.py", "run/test_train_cli.py", "mjx/test_sim.py",
+                 "iteration/test_policy_inputs.py", "run/test_api.py", "iteration/test_sharding.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    tests = os.path.dirname(os.path.abspath(__file__))
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    # Stable: within a file, and among the files not named, the collected order stays.
+    items.sort(key=lambda item: rank.get(os.path.relpath(str(item.path), tests).replace(os.sep, "/"), len(rank)))
+
+
 def pytest_configure(config):
     workerinput = getattr(config, "workerinput", None)
     if workerinput is None:  # the controller, or a run without pytest-xdist
