@@ -40,7 +40,8 @@ class RenderView:
 
 @dataclasses.dataclass(frozen=True)
 class Task:
-    """name: registry key; make_env(T) -> Environment (built once per process);
+    """name: what run.json records and ``--task`` names (a module of tasks/ is found by it:
+    its file name with ``_`` read as ``-``); make_env() -> Environment (built once per process);
     cost: l(x [dX], u [dU]) -> []; sample_conditions(rng, n) -> [n, dC] condition
     parameters (training and unseen test conditions come from the same distribution with
     different seeds); metrics(X [B, T, dX], U [B, T, dU]) -> {name: [B]} per-rollout
