@@ -41,19 +41,23 @@ DEFAULT_DAMPING = 0.015  # N m s / rad (Drake)
 # diagonal without the coupling terms. For reproducing the thesis's sluggish dynamics.
 THESIS_ARMATURE = np.array([0.004, 0.005, 0.003, 0.002] + [0.005, 0.004, 0.003, 0.002] * 3)
 
-SCENES = {
-    "hand": "allegro_right.xml",
-    "finger": "finger.xml",
-    "cylinder": "cylinder.xml",
-    "cuboid": "cuboid.xml",
-}
+# The hand alone; every other scene is models/<name>.xml under the name a task calls it by,
+# so a new scene needs no entry here.
+HAND_SCENE = "allegro_right.xml"
+
+
+def scene_names() -> tuple[str, ...]:
+    """'hand' and the name of every other MJCF file of the models folder (its stem)."""
+    stems = sorted(path.stem for path in model.MODELS_DIR.glob("*.xml") if path.name != HAND_SCENE)
+    return ("hand", *stems)
 
 
 def scene_path(name: str) -> pathlib.Path:
-    """Path of a hand scene by short name: 'hand', 'finger', 'cylinder' or 'cuboid'."""
-    if name not in SCENES:
-        raise ValueError(f"unknown scene {name!r}; choose from {sorted(SCENES)}")
-    return model.MODELS_DIR / SCENES[name]
+    """Path of a scene by name: 'hand' (the hand alone), or 'finger', 'cylinder', 'cuboid'
+    and any other models/<name>.xml."""
+    if name not in scene_names():
+        raise ValueError(f"unknown scene {name!r}; choose from {', '.join(scene_names())}")
+    return model.MODELS_DIR / (HAND_SCENE if name == "hand" else f"{name}.xml")
 
 
 def load_hand(

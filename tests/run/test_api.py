@@ -108,7 +108,7 @@ def test_wheel_ships_the_models_and_trains_finger(tmp_path):
             f"site = pathlib.Path({str(site)!r})\n"
             "assert pathlib.Path(gpsjax.__file__).is_relative_to(site), gpsjax.__file__\n"
             "assert model.MODELS_DIR.is_relative_to(site), model.MODELS_DIR\n"
-            "for name in hand.SCENES:\n"
+            "for name in hand.scene_names():\n"
             "    mj_model, _ = hand.load_hand(hand.scene_path(name))\n"
             "    print(name, mj_model.nq)\n"
             "import jax, numpy as np, tasks\n"
@@ -137,7 +137,7 @@ def test_wheel_ships_the_models_and_trains_finger(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=900,
                          env=env)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert [line.split()[0] for line in out.stdout.split("\n") if line] == [*hand.SCENES, "trained", *["command"] * 3]
+    assert [line.split()[0] for line in out.stdout.split("\n") if line] == [*hand.scene_names(), "trained", *["command"] * 3]
 
 
 def test_public_api():
