@@ -131,11 +131,12 @@ def _main(argv, where: dict) -> int:
                                                   args.test_conditions, args.validation_conditions, flags=FLAGS,
                                                   start=args.start)
         else:
-            settings = dict(task=run_config.resolve_task(task, tasks.get), seed=seed, overrides=overrides,
-                            test_conditions=100 if args.test_conditions is None else args.test_conditions,
-                            validation_conditions=20 if args.validation_conditions is None
-                            else args.validation_conditions, start=args.start or "task")
-        run = experiment.build_run(output, **settings)
+            settings = run_config.RunSettings(
+                task=run_config.resolve_task(task, tasks.get), seed=seed, overrides=overrides,
+                test_conditions=100 if args.test_conditions is None else args.test_conditions,
+                validation_conditions=20 if args.validation_conditions is None else args.validation_conditions,
+                start=args.start or "task")
+        run = experiment.build_run(output, **settings._asdict())
         created = not os.path.exists(output)
         # Held until this process ends: a second writer of the run is refused, naming us.
         lock = run_files.lock_directory(output)

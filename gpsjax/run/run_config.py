@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Callable, Optional, Union
+from typing import Callable, NamedTuple, Optional, Union
 
 import numpy as np
 
@@ -57,6 +57,21 @@ def resolve_task(name: str, tasks: TaskSource) -> Task:
         raise RunError(f"unknown task {name!r}" if isinstance(error, KeyError) or not str(error)
                        else str(error)) from None
     return check_task(task, f"the task resolver for {name!r}")
+
+
+class RunSettings(NamedTuple):
+    """What a run is built from besides its directory (``experiment.build_run(directory,
+    **settings._asdict())``), and what its run.json records: the settings arrive from the
+    command line or, on resume, from that record (``run_files.resume_settings``), and take
+    the same path from there. ``overrides``: GPSConfig fields and ``iterations`` over the
+    task's defaults (``make_config`` merges them)."""
+
+    task: Task
+    seed: int
+    overrides: dict
+    test_conditions: int
+    validation_conditions: int = 0
+    start: str = "task"
 
 
 def parse_overrides(assignments: list[str]) -> dict:

@@ -41,7 +41,7 @@ import numpy as np
 from gpsjax.run import checkpoint
 from gpsjax.iteration.config import GPSConfig, to_plain
 from gpsjax.iteration.gps import place_state
-from gpsjax.run.run_config import Run, RunError, TaskSource, resolve_task
+from gpsjax.run.run_config import Run, RunError, RunSettings, TaskSource, resolve_task
 
 
 RUN_RECORD = "run.json"
@@ -186,7 +186,7 @@ def _plain(value):
 def resume_settings(directory: str, tasks: TaskSource, task: Optional[str] = None, seed: Optional[int] = None,
                     overrides: Optional[dict] = None, test_conditions: Optional[int] = None,
                     validation_conditions: Optional[int] = None, flags: Optional[dict] = None,
-                    start: Optional[str] = None) -> dict:
+                    start: Optional[str] = None) -> RunSettings:
     """The settings to resume ``directory``'s run with, from its run.json, so that no
     original flag has to be retyped. A value given (not None) must agree with the stored
     one, else RunError naming the field and the flag that set it (``flags``: field ->
@@ -196,8 +196,7 @@ def resume_settings(directory: str, tasks: TaskSource, task: Optional[str] = Non
     ``tasks``: the stored task's Task, or a resolver name -> Task (``tasks.get``); ``task``:
     the task name given on the command line, if any, checked like the other values.
 
-    Returns build_run's keyword arguments: task (the Task), seed, overrides,
-    test_conditions, validation_conditions, start."""
+    Returns the stored settings, the task resolved to its Task."""
     record = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
     flags = flags or {}
     try:
@@ -225,9 +224,9 @@ def resume_settings(directory: str, tasks: TaskSource, task: Optional[str] = Non
                            f"or choose another --output")
     iterations = (overrides or {}).get("iterations")
     values["iterations"] = int(record.get("iterations", 1)) if iterations is None else iterations
-    return {"task": resolve_task(stored["task"], tasks), "seed": stored["seed"], "overrides": values,
-            "test_conditions": stored["test_conditions"],
-            "validation_conditions": stored["validation_conditions"], "start": stored["start"]}
+    return RunSettings(task=resolve_task(stored["task"], tasks), seed=stored["seed"], overrides=values,
+                       test_conditions=stored["test_conditions"],
+                       validation_conditions=stored["validation_conditions"], start=stored["start"])
 
 
 def prepare_directory(run: Run, resume: bool) -> int:
