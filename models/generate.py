@@ -11,8 +11,8 @@ finger-vs-finger pair list is found once here by sampling joint space with MuJoC
 collision detector (pairs that never come within ``PAIR_MARGIN`` are left out). Every
 scene file is standalone (no includes), so ``gpsjax.mjx.model.load_model`` reads one path.
 
-Numbers: /work/shared/reference/allegro-hand-numbers.md (kinematics, Drake masses) and
-thesis-setup-facts.md (frames, friction, objects). Lengths m, angles rad, masses kg.
+Numbers: the Allegro hand's published kinematics and Drake's masses, and the thesis'
+setup (frames, friction, objects; "the facts sheet" below). Lengths m, angles rad, masses kg.
 """
 
 from __future__ import annotations

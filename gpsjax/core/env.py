@@ -1,7 +1,7 @@
 """The controlled system, as pure JAX functions the rollout can scan and vmap.
 
 GPS only ever touches a system through this interface, so the same ``gps_iteration``
-runs on an MJX hand (``gpsjax.mjx.sim.MJXEnvironment``) or on a few lines of JAX dynamics
+runs on an MJX system (``gpsjax.mjx.sim.make_environment`` builds one) or on a few lines of JAX dynamics
 written by a user (see ``tests/systems.py`` for a point mass).
 """
 

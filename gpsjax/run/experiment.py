@@ -1,8 +1,7 @@
 """The impure shell around ``gps_iteration``: building and loading runs, and the loop
 that trains them, writing each iteration's files.
 
-Its jobs are split over modules, all re-exported here so that ``gpsjax.run.experiment.X``
-keeps working for every name the scripts and tests use:
+Its jobs are split over modules, each name imported from where it is defined:
   gpsjax.run.run_config  the task, config and start of a run (override parsing, task
                      resolution), Run (a run in memory) and RunError
   gpsjax.run.run_files   the run directory and its files (run.json, metrics.jsonl,
@@ -16,7 +15,8 @@ The scripts in scripts/ are thin command lines over these functions.
 Tasks are handed in (``build_run(directory, task, ...)`` takes a ``gpsjax.run.task.Task``):
 this module never looks one up by name. run.json keeps the task's name, so ``load_run``
 and ``resume_settings`` take the task back from their caller, as a ``Task`` or as a
-resolver name -> Task (the scripts pass ``tasks.get``, the registry of ``tasks/``).
+resolver name -> Task (the scripts pass ``tasks.get``, which finds a task by its module's
+file name).
 """
 
 from __future__ import annotations
