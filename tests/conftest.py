@@ -58,16 +58,17 @@ def _release_compiled_programs():
 _CACHE_KEY = "gpsjax_xla_cache"
 
 
-# The files that take a minute or more on the 2-core CI machine (an MJX training run or a
-# float64 rerun in a fixture or subprocess), longest first as `--durations=0` measured them.
-# With --dist loadfile each worker takes the next file when it is free: sent out first, they
-# run side by side while the short files fill in the gaps at the end, instead of one worker
-# finishing a 6-minute file alone while the other idles (the collected order put
-# tests/tasks/, the heaviest folder, last).
-LONGEST_FIRST = ("tasks/test_cylinder.py", "tasks/test_cuboid.py", "iteration/test_gps.py",
-                 "iteration/test_policy_inputs.py", "run/test_reliability.py", "tasks/test_finger.py",
-                 "run/test_trace_cache.py", "mjx/test_sim.py", "run/test_train_cli.py", "core/test_x64.py",
-                 "mjx/test_solver_loop.py", "run/test_api.py")
+# The files that take minutes on the 2-core CI machine (an MJX training run or a float64
+# rerun in a fixture or subprocess), the MJX training fixtures first. With --dist loadfile
+# each worker takes the next file when it is free: sent out first, they run side by side
+# while the short files fill in the gaps at the end, instead of one worker finishing a
+# 6-minute file alone while the other idles (the collected order put tests/tasks/, the
+# heaviest folder, last). The order also decides which programs one file finds in the
+# compile cache that another compiled, so it is the order measured best, not the files
+# sorted by their own times (docs/performance.md, "The test suite").
+LONGEST_FIRST = ("tasks/test_cylinder.py", "tasks/test_cuboid.py", "tasks/test_finger.py", "iteration/test_gps.py",
+                 "run/test_reliability.py", "core/test_x64.py", "run/test_train_cli.py", "mjx/test_sim.py",
+                 "iteration/test_policy_inputs.py", "run/test_api.py", "iteration/test_sharding.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
