@@ -156,14 +156,21 @@ class Heartbeat:
             text = f"  {self.what}: {time.perf_counter() - began:.0f} s so far"
             print(f"\r{text}" if self.tty else text, end="" if self.tty else "\n", file=self.stream, flush=True)
 
-    def __enter__(self) -> "Heartbeat":
+    def start(self) -> "Heartbeat":
         self._thread.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def stop(self) -> None:
+        """Ends the beats; a second call does nothing."""
         if self._stop.is_set():
-            return  # already stopped
+            return
         self._stop.set()
         self._thread.join()
         if self.tty and self.beats:
             print(file=self.stream, flush=True)  # end the line the beats overwrote
+
+    def __enter__(self) -> "Heartbeat":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

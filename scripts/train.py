@@ -196,7 +196,7 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     traced = experiment.make_trace_cache(cache_directory, [MODELS_DIR]) if args.trace_cache else None
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
     # The first row holds the compile (minutes for a contact task): say how long it has been.
-    heartbeat = Heartbeat("first iteration, compile included").__enter__()
+    heartbeat = Heartbeat("first iteration, compile included").start()
     for row in _stopping(experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced),
                          heartbeat):
         rows.append(row)
@@ -236,10 +236,10 @@ def _stopping(rows, heartbeat):
     loop ends or fails without one)."""
     try:
         for row in rows:
-            heartbeat.__exit__(None, None, None)
+            heartbeat.stop()
             yield row
     finally:
-        heartbeat.__exit__(None, None, None)
+        heartbeat.stop()
 
 
 # The units a headline metric's name may end with; the progress line writes it after each value.

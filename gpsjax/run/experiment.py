@@ -38,14 +38,12 @@ from gpsjax.iteration import gps
 from gpsjax.iteration.config import GPSConfig, to_plain
 from gpsjax.iteration.state import GPSProblem, GPSState, SCALED_OPTIONS
 from gpsjax.iteration.gps import evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state, place_state
+from gpsjax.run.report import plot_learning_curve
+from gpsjax.run.run_config import (Run, RunError, TaskSource, check_task, make_config, resolve_start,
+                                   resolve_task, start_choices)
+from gpsjax.run.run_files import (BEST, BEST_RECORD, CHECKPOINTS, METRICS, RUN_RECORD, read_best, save_best,
+                                  validation_score, warn)
 from gpsjax.run.task import Task
-
-from gpsjax.run.run_config import (Run, RunError, TaskSource, check_task,
-                               make_config, resolve_task,
-                               resolve_start, start_choices)
-from gpsjax.run.run_files import (BEST, BEST_RECORD, CHECKPOINTS, METRICS, RUN_RECORD,
-                              read_best, save_best, validation_score, warn)
-from gpsjax.run.report import (plot_learning_curve)
 
 
 DEFAULT_COMPILE_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "gpsjax", "xla")

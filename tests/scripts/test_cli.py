@@ -36,7 +36,7 @@ def test_a_terminal_line_is_rewritten_in_place_and_ended_once():
     beat = Heartbeat("first iteration", stream=terminal, tty_every=0.05)
     with beat:
         _until_beats(beat, 3)
-    beat.__exit__(None, None, None)  # a second stop (train.py's loop may stop it twice) adds nothing
+    beat.stop()  # a second stop (train.py's loop may stop it twice) adds nothing
     text = terminal.getvalue()
     assert text.count("\r") == beat.beats >= 3 and text.endswith("\n") and text.count("\n") == 1, repr(text)
     # No beat after the stop: the thread has ended.
