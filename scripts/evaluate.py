@@ -39,6 +39,9 @@ def main(argv=None) -> int:
                         help="seed of the fresh unseen conditions (not of the training rows)")
     parser.add_argument("--best", action="store_true",
                         help="the best validation iteration's policy (best/) instead of the last")
+    parser.add_argument("--last-fit", action="store_true",
+                        help="the S-step's last fit instead of the deployed policy, where the run keeps a "
+                             "moving average of its fits (policy_average_decay > 0)")
     parser.add_argument("--per-condition", metavar="CSV",
                         help="also write one row per rollout of the table (local and policy on each training "
                              "condition, policy on each unseen one: its values, cost, diverged, each metric) "
@@ -60,11 +63,20 @@ def main(argv=None) -> int:
     run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
     # A stream no training or per-iteration test draw uses: fresh conditions.
     conditions = run.task.fresh_conditions(args.seed, args.conditions)
-    result = evaluate(run.problem, run.state, jnp.asarray(conditions))
+    state = run.state
+    if args.last_fit:
+        if state.policy_average is None:
+            parser.fail(f"{args.run_dir} keeps no moving average of its policy (policy_average_decay is 0): "
+                        "its policy is the last fit already")
+        state = state.replace(policy_average=None)
+    result = evaluate(run.problem, state, jnp.asarray(conditions))
     summary = experiment.evaluation_summary(run.task, result)
     iteration = int(run.state.iteration)
     trained = int(run.config.conditions)
-    print(f"{run.task.name} run {args.run_dir} after {iteration} iterations")
+    which = ("the S-step's last fit" if args.last_fit else
+             f"the moving average of its fits (decay {run.config.policy_average_decay:g})"
+             if state.policy_average is not None else "the S-step's last fit")
+    print(f"{run.task.name} run {args.run_dir} after {iteration} iterations; global policy: {which}")
     print(f"  seen: the run's {trained} training conditions (its seed {run.seed}; fixed by the run, "
           f"--conditions and --seed do not change them)")
     print(f"  unseen: {args.conditions} fresh unseen conditions (--seed {args.seed}), never trained on")

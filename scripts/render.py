@@ -517,7 +517,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from gpsjax.allegro import hand, tactile
-    from gpsjax.iteration.phases import policy_network
+    from gpsjax.iteration.phases import deployed_policy, policy_network
 
     try:
         mj_model = lit_model(task.render.scene)
@@ -534,7 +534,7 @@ def main(argv=None) -> int:
     iteration = int(run.state.iteration)
     print(f"{task.name} run {args.run_dir} after {iteration} iterations: rolling out the global policy "
           f"(mean action) on {args.conditions} fresh unseen conditions (seed {args.seed}), T={T}", flush=True)
-    recorded = record_policy(env, policy_network(run.state.config, env), run.state.policy, conditions, T)
+    recorded = record_policy(env, policy_network(run.state.config, env), deployed_policy(run.state), conditions, T)
     qpos = np.array(recorded["qpos"], np.float64)
     mocap_pos = np.array(recorded["mocap_pos"], np.float64)
     mocap_quat = np.array(recorded["mocap_quat"], np.float64)

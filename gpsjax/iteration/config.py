@@ -69,6 +69,14 @@ class GPSConfig:
     # fitted policy (Polyak-Ruppert; ``policy.train``). The thesis keeps the last step's: 0.
     # Static so that at 0 the Adam loop is built without the running mean (a change recompiles).
     policy_averaging: float = static(0.0)
+    # Decay d of the policy the run deploys: the exponential moving average over iterations
+    # of the S-steps' fitted parameters, a_k = d a_(k-1) + (1 - d) theta_k (a_1 = theta_1),
+    # in ``GPSState.policy_average``. Evaluation, best/, evaluate.py and render.py roll out
+    # the average; training never sees it (the C-step's KL term, the S-step's warm start
+    # and the policy's linearisation use the last fit), so a run with it differs from one
+    # without only in what is evaluated. The thesis deploys the last fit: 0. Static: at 0
+    # the state carries no average (the checkpoint's tree is the thesis').
+    policy_average_decay: float = static(0.0)
     # Half-width of a uniform jitter of every sampling rollout's start, in the units of
     # ``GPSProblem.condition_jitter_scale`` (the task's; e.g. metres of the cylinder's
     # placement): each of the M samples of a condition starts from its own draw around the
@@ -181,6 +189,14 @@ class GPSConfig:
             a, b = getattr(self, low), getattr(self, high)
             if _is_concrete_number(a) and _is_concrete_number(b) and np.isfinite(a) and np.isfinite(b) and a > b:
                 problems.append(f"{low} ({a!r}) must not exceed {high} ({b!r})")
+        decay = self.policy_average_decay
+        if _is_concrete_number(decay) and not (np.isfinite(decay) and 0 <= decay < 1):
+            problems.append(f"policy_average_decay must be a number in [0, 1), got {decay!r}")
+        if (_is_concrete_number(decay) and decay > 0 and isinstance(self.policy_samples, int)
+                and self.policy_samples > 0):
+            # The policy's own samples and the evaluation share one batch and one policy.
+            problems.append("policy_average_decay and policy_samples cannot both be on: the policy's samples "
+                            "would roll out the average, not the policy the S-step fits")
         if problems:
             raise ValueError("; ".join(problems))
 

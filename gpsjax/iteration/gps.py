@@ -131,6 +131,8 @@ def _init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
         policy_prior=policy_prior,
         previous=PreviousIteration(anchor=controllers, dynamics=zero_dynamics, cost=zero_cost,
                                    available=jnp.zeros((), bool)),
+        # A placeholder of the right tree until the first S-step's fit replaces it.
+        policy_average=policy_state.params if config.policy_average_decay else None,
     )
 
 
@@ -238,6 +240,9 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
         policy_prior=linearization.prior,
         previous=PreviousIteration(anchor=anchor, dynamics=dynamics, cost=cost,
                                    available=jnp.ones((), bool)),
+        # 9. The policy the run deploys (beyond the thesis; training does not read it).
+        policy_average=phases.average_policy(config, state.policy_average, update.s_step.policy.params,
+                                             first=state.iteration == 0),
     )
     return new_state, metrics, evaluation
 

@@ -2,6 +2,7 @@
 
     sample -> expand_cost -> fit_dynamics -> linearize_policy -> adapt_step_size
     -> c_step -> s_step -> policy_divergence -> dual_update -> iteration_metrics
+    (-> average_policy, beyond the thesis)
 
 Each phase takes the config and the arrays it works on (never more of the state than it
 needs) and returns arrays or a small named struct; leading axis N (conditions)
@@ -323,16 +324,36 @@ def expand_cost(problem: GPSProblem, samples: Samples) -> tuple[jax.Array, Quadr
     return sample_costs, cost
 
 
+def average_policy(config: GPSConfig, average, params, first: jax.Array):
+    """The deployed policy's parameters after an S-step: a_k = d a_(k-1) + (1 - d) theta_k,
+    the fit theta_k itself at the first iteration (``first``, a [] bool), d =
+    ``config.policy_average_decay``. None (no average kept) stays None."""
+    if average is None:
+        return None
+    decay = config.policy_average_decay
+    return jax.tree.map(lambda a, p: jnp.where(first, p, decay * a + (1 - decay) * p), average, params)
+
+
+def deployed_policy(state: GPSState) -> policy_lib.PolicyState:
+    """The global policy a run evaluates and ships: the S-step's last fit, with its
+    parameters replaced by their moving average where the state keeps one."""
+    if state.policy_average is None:
+        return state.policy
+    return state.policy.replace(params=state.policy_average)
+
+
 def evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     """Noise-free rollouts with the mean action (thesis 5): local controllers and global
-    policy on the training conditions, global policy on ``test_conditions`` [P, dC].
+    policy (``deployed_policy``) on the training conditions, the global policy on
+    ``test_conditions`` [P, dC].
 
     All N + N + P rollouts run as one batch (a rollout's wall time on a GPU hardly
     depends on the batch size, so three separate calls would cost three times as much).
     Returns a dict of Samples (each with M = 1) and their total costs [N or P]."""
     conditions, controllers, use_policy = _evaluation_rows(problem, state, test_conditions)
     noise = jnp.zeros((conditions.shape[0], 1, state.config.T, problem.env.dU))
-    samples = rollout_rows(problem, state, conditions, controllers, use_policy, noise)
+    samples = rollout_rows(problem, state.replace(policy=deployed_policy(state)), conditions, controllers,
+                           use_policy, noise)
     return _evaluation_result(problem, samples, state.config.conditions)
 
 
@@ -422,7 +443,10 @@ def sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditio
         groups.append((eval_conditions, eval_controllers, eval_policy,
                        jnp.zeros((eval_conditions.shape[0], 1, T, dU), noise.dtype)))
     conditions, controllers, use_policy, all_noise = jax.tree.map(lambda *parts: jnp.concatenate(parts), *groups)
-    every = rollout_rows(problem, state, conditions, controllers, use_policy, all_noise, policy_noise=bool(Mp))
+    # The policy rows are the evaluation's alone where an average is kept (GPSConfig refuses
+    # policy samples beside it), so they roll out the deployed policy.
+    every = rollout_rows(problem, state.replace(policy=deployed_policy(state)), conditions, controllers, use_policy,
+                         all_noise, policy_noise=bool(Mp))
     rows = lambda begin, end, shape: jax.tree.map(lambda a: a[begin:end].reshape(shape + a.shape[2:]), every)
     samples = rows(0, N * M, (N, M))
     policy_samples = rows(N * M, N * (M + Mp), (N, Mp)) if Mp else None

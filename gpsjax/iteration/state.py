@@ -4,7 +4,7 @@ between iterations. Pytrees only; the functions over them are ``gpsjax.iteration
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional
 
 import jax
 from flax import struct
@@ -64,4 +64,7 @@ class GPSState:
     dynamics_prior: prior_lib.MixturePrior  # [N] one GMM prior per condition
     policy_prior: prior_lib.MixturePrior  # [N]
     previous: PreviousIteration
+    # The deployed policy's MLP parameters (the tree of ``policy.params``): the moving
+    # average of the S-steps' fits (``GPSConfig.policy_average_decay``); None when off.
+    policy_average: Any = None
 

@@ -6,6 +6,8 @@ gpsjax. Both algorithms must get within a few percent of it in 10 iterations, an
 global policy must do nearly as well on initial states it never trained on.
 """
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -441,3 +443,47 @@ def test_step_rule_judges_the_objective_the_c_step_minimises(bonus):
     # BADMM: the anchor measured now is the last C-step's result (the sampling controllers).
     new = phases.adapt_step_size(config, previous, after, after, dynamics, cost, jnp.ones((1,)))
     assert float(new[0]) == pytest.approx(5.0 if bonus else 0.1)
+
+
+def test_the_deployed_policy_is_the_moving_average_of_the_fits_and_training_never_reads_it():
+    """GPSConfig.policy_average_decay: the state keeps a_k = d a_(k-1) + (1 - d) theta_k of
+    the S-steps' fits theta_k (a_1 = theta_1), computed here in NumPy from the fits of a run
+    without it; that run's controllers and fits are the same bit for bit (training never
+    reads the average); and evaluate rolls out the average, not the last fit."""
+    decay, iterations = 0.5, 3
+    fits = []
+
+    def record(i, state):
+        if i:
+            fits.append(jax.device_get(state.policy.params))
+        return state
+
+    problem, plain, _ = _train("badmm", iterations=iterations, on_iteration=record)
+    fits.append(jax.device_get(plain.policy.params))
+    _, averaged, _ = _train("badmm", iterations=iterations, policy_average_decay=decay)
+    assert plain.policy_average is None
+    for a, b in zip(jax.tree.leaves((plain.controllers, plain.policy.params)),
+                    jax.tree.leaves((averaged.controllers, averaged.policy.params))):
+        np.testing.assert_array_equal(a, b)
+    expected = fits[0]
+    for fit in fits[1:]:
+        expected = jax.tree.map(lambda a, p: decay * np.asarray(a, np.float64) + (1 - decay) * p, expected, fit)
+    for want, got in zip(jax.tree.leaves(expected), jax.tree.leaves(averaged.policy_average)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+
+    unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 6))
+    deployed = evaluate(problem, averaged, unseen)
+    by_hand = plain.replace(policy=plain.policy.replace(params=jax.tree.map(jnp.asarray, averaged.policy_average)))
+    reference, last_fit = evaluate(problem, by_hand, unseen), evaluate(problem, plain, unseen)
+    np.testing.assert_allclose(deployed["policy_test"].U, reference["policy_test"].U, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(deployed["local_cost"], last_fit["local_cost"])
+    assert np.abs(np.asarray(deployed["policy_test"].U) - np.asarray(last_fit["policy_test"].U)).max() > 1e-4
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(policy_average_decay=1.0), "policy_average_decay must be a number in [0, 1)"),
+    (dict(policy_average_decay=0.5, policy_samples=2), "cannot both be on"),
+])
+def test_a_policy_average_that_cannot_work_is_refused(changes, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        _config("badmm", **changes)

@@ -8,6 +8,7 @@ import csv
 import json
 import os
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -418,3 +419,40 @@ def test_the_memory_check_is_a_lower_bound_on_the_trajectories():
     with pytest.raises(run_config.RunError, match="4 conditions x 30 samples"):
         experiment.check_memory(config, env, 120, available=expected - 1)
 
+
+
+def test_a_run_deploying_the_average_resumes_to_the_same_rows_and_evaluates_either_policy(runs, tmp_path, capsys):
+    """With policy_average_decay the per-iteration rows are the average's: a resumed run
+    writes the rows an uninterrupted one does (the checkpoint holds the average), and
+    evaluate.py rolls out the average by default and the last fit with --last-fit, whose
+    table is the one of the same run's checkpoint with the average left out."""
+    from gpsjax.iteration.gps import evaluate, place_state
+    from gpsjax.run import experiment
+
+    straight, resumed = str(tmp_path / "straight"), str(tmp_path / "resumed")
+    average = ("--set", "policy_average_decay=0.5")
+    assert _train("--iterations", "3", "--output", straight, *average) == 0
+    assert _train("--iterations", "2", "--output", resumed, *average) == 0
+    assert _train("--iterations", "3", "--output", resumed, "--resume") == 0
+    a, b = metric_rows(straight), metric_rows(resumed)
+    assert len(a) == len(b) == 3
+    for row_a, row_b in zip(a, b):
+        for key in row_a:
+            np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
+
+    capsys.readouterr()
+    assert evaluate_script.main([straight, "--conditions", "5"]) == 0
+    deployed = capsys.readouterr().out
+    assert evaluate_script.main([straight, "--conditions", "5", "--last-fit"]) == 0
+    last_fit = capsys.readouterr().out
+    assert "moving average of its fits (decay 0.5)" in deployed and "the S-step's last fit" in last_fit
+    run = experiment.load_run(straight, tasks.get("pointmass"))
+    conditions = jnp.asarray(run.task.fresh_conditions(1, 5))
+    for state, out in ((run.state, deployed), (run.state.replace(policy_average=None), last_fit)):
+        cost = float(np.mean(evaluate(run.problem, place_state(state), conditions)["policy_test_cost"]))
+        row = next(line for line in out.splitlines() if line.startswith("global policy, unseen"))
+        np.testing.assert_allclose(float(row[24:].split()[2]), cost, rtol=1e-3)
+    # A run that keeps no average has nothing else to roll out.
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([runs[0], "--last-fit"])
+    assert exit_info.value.code == 2 and "keeps no moving average" in capsys.readouterr().err
