@@ -25,3 +25,19 @@ def fresh_process_outputs(code: str, times: int = 2) -> list:
         assert out.returncode == 0, out.stderr[-2000:]
         outputs.append(out.stdout)
     return outputs
+
+
+def straight_and_resumed_driver(repo: str, task: str, resume_after: int) -> str:
+    """Python source for a child process that runs scripts/train.py three times (one compile
+    serves all three): ``task`` for n iterations into ROOT/straight, and for
+    ``resume_after`` iterations into ROOT/resumed, then resumed there to n. Its argv: ROOT,
+    train.py's further flags as a JSON list, n. A test appends what else the child does."""
+    return f"""
+import json, sys
+sys.path.insert(0, {repo!r})
+from scripts import train
+root, tiny, n = sys.argv[1], json.loads(sys.argv[2]), int(sys.argv[3])
+assert train.main(["--task", {task!r}, "--iterations", str(n), "--output", root + "/straight", *tiny]) == 0
+assert train.main(["--task", {task!r}, "--iterations", "{resume_after}", "--output", root + "/resumed", *tiny]) == 0
+assert train.main(["--task", {task!r}, "--iterations", str(n), "--output", root + "/resumed", "--resume", *tiny]) == 0
+"""

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import sim_fixtures as sf
+from runs import straight_and_resumed_driver
 from gpsjax.allegro import hand, tactile
 from tasks import cuboid
 
@@ -365,15 +366,6 @@ TINY = ["--horizon", "10", "--samples", "4", "--conditions", "2", "--test-condit
         "--validation-conditions", "1", "--set", "policy_hidden=16", "--set", "policy_steps=20",
         "--set", "policy_batch=16", "--set", "dynamics_buffer=8", "--set", "policy_buffer=8",
         "--set", "dynamics_clusters=2", "--set", "policy_clusters=2", "--set", "em_iterations=2", "--no-progress"]
-DRIVER = """
-import json, sys
-sys.path.insert(0, {root!r})
-from scripts import train
-root, tiny, n = sys.argv[1], json.loads(sys.argv[2]), int(sys.argv[3])
-assert train.main(["--task", "cuboid", "--iterations", str(n), "--output", root + "/straight", *tiny]) == 0
-assert train.main(["--task", "cuboid", "--iterations", str(n - 1), "--output", root + "/resumed", *tiny]) == 0
-assert train.main(["--task", "cuboid", "--iterations", str(n), "--output", root + "/resumed", "--resume", *tiny]) == 0
-"""
 
 
 @pytest.fixture(scope="module")
@@ -388,7 +380,8 @@ def cuboid_child(tmp_path_factory):
     env = dict(os.environ, JAX_PLATFORMS="cpu", GPSJAX_COMPILE_CACHE="")
     out, err = os.path.join(root, "stdout.txt"), os.path.join(root, "stderr.txt")
     with open(out, "w") as stdout, open(err, "w") as stderr:  # files, not pipes: nothing can block
-        child = subprocess.Popen([sys.executable, "-c", DRIVER.format(root=repo), root, json.dumps(TINY),
+        driver = straight_and_resumed_driver(repo, "cuboid", resume_after=E2E_ITERATIONS - 1)
+        child = subprocess.Popen([sys.executable, "-c", driver, root, json.dumps(TINY),
                                   str(E2E_ITERATIONS)], env=env, cwd=repo, stdout=stdout, stderr=stderr, text=True)
     yield root, child, out, err
     if child.poll() is None:

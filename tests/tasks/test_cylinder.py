@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import sim_fixtures as sf
+from runs import straight_and_resumed_driver
 from gpsjax.allegro import hand, tactile
 from tasks import cylinder
 
@@ -315,14 +316,8 @@ TINY = PLAIN_INPUT + ["--horizon", "20", "--samples", "10", "--conditions", "2",
         "--validation-conditions", "2", "--set", "policy_hidden=16", "--set", "policy_steps=20",
         "--set", "policy_batch=16", "--set", "dynamics_buffer=20", "--set", "policy_buffer=20",
         "--set", "dynamics_clusters=2", "--set", "policy_clusters=2", "--set", "em_iterations=2", "--no-progress"]
-DRIVER = """
-import json, sys
-sys.path.insert(0, {root!r})
-from scripts import train
-root, tiny, n = sys.argv[1], json.loads(sys.argv[2]), int(sys.argv[3])
-assert train.main(["--task", "cylinder", "--iterations", str(n), "--output", root + "/straight", *tiny]) == 0
-assert train.main(["--task", "cylinder", "--iterations", "2", "--output", root + "/resumed", *tiny]) == 0
-assert train.main(["--task", "cylinder", "--iterations", str(n), "--output", root + "/resumed", "--resume", *tiny]) == 0
+# What the training child does after its three runs (tests/runs.py's driver before it).
+AFTER_TRAINING = """
 # The straight run's checkpoint evaluated as train.py does (noise-free, unseen and
 # validation conditions in one batch), and the policy's mean of each recorded observation.
 import jax, jax.numpy as jnp, numpy as np, tasks
@@ -346,7 +341,7 @@ for part in ("local", "policy_train", "policy_test"):
 np.savez(root + "/evaluation.npz", **out)
 # The touch plot of the straight run, its trace kept for the test.
 from scripts import plot_touch
-traced = {{}}
+traced = {}
 trace = plot_touch.touch_trace
 plot_touch.touch_trace = lambda run, condition: traced.setdefault("trace", (condition, trace(run, condition)))[1]
 assert plot_touch.main([root + "/straight", "--seed", "0"]) == 0
@@ -364,7 +359,8 @@ def cylinder_runs(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("cylinder"))
     repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = dict(os.environ, JAX_PLATFORMS="cpu", GPSJAX_COMPILE_CACHE="")
-    result = subprocess.run([sys.executable, "-c", DRIVER.format(root=repo), root, json.dumps(TINY),
+    driver = straight_and_resumed_driver(repo, "cylinder", resume_after=2) + AFTER_TRAINING
+    result = subprocess.run([sys.executable, "-c", driver, root, json.dumps(TINY),
                              str(E2E_ITERATIONS)], env=env, cwd=repo, capture_output=True, text=True, timeout=1200)
     assert result.returncode == 0, result.stderr[-3000:]
     return root + "/straight", root + "/resumed", result.stdout
