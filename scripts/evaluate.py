@@ -82,11 +82,15 @@ def main(argv=None) -> int:
     print(f"  unseen: {args.conditions} fresh unseen conditions (--seed {args.seed}), never trained on")
     metrics = sorted({k.split("_", 2)[-1] for k in summary if k.startswith("policy_test_")} - {"cost", "invalid"})
     sources = {"local": f"{trained} seen", "policy_train": f"{trained} seen",
-               "policy_test": f"{args.conditions} unseen"}
+               "policy_test": f"{args.conditions} unseen", "last_fit_train": f"{trained} seen",
+               "last_fit_test": f"{args.conditions} unseen"}
+    # Beside a deployed average, the S-step's last fit on the same conditions.
+    rows_shown = report.CURVES + ((("last_fit_train", "last fit, seen"), ("last_fit_test", "last fit, unseen"))
+                                  if "last_fit_test_cost" in summary else ())
     header = f"{'':24s} {'conditions':>12s} {'cost':>10s}" + "".join(f" {m:>24s}" for m in metrics) \
         + f" {'diverged':>9s}"
     print(header)
-    for key, label in report.CURVES:
+    for key, label in rows_shown:
         line = f"{label:24s} {sources[key]:>12s} {summary[f'{key}_cost']:10.4g}"
         line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
         print(line + f" {summary[f'{key}_invalid']:9d}")

@@ -2,6 +2,7 @@
 its metrics file, every file under docs/figures/ is shown or named by a document, every
 figure a document links exists, and the folder stays small (issue 43)."""
 
+import gzip
 import json
 import os
 import re
@@ -27,8 +28,10 @@ def _text(path):
 
 
 def _rows(name):
+    # A run's full metrics file can be kept gzipped (a 64-condition run's is ~0.6 MB plain).
     path = os.path.join(FIGURES, name)
-    return [json.loads(line) for line in open(path) if line.strip()]
+    with (gzip.open(path, "rt") if name.endswith(".gz") else open(path)) as lines:
+        return [json.loads(line) for line in lines if line.strip()]
 
 
 @pytest.mark.parametrize("name, key, iteration, printed", NUMBERS,

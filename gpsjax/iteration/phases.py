@@ -345,57 +345,73 @@ def deployed_policy(state: GPSState) -> policy_lib.PolicyState:
 def evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     """Noise-free rollouts with the mean action (thesis 5): local controllers and global
     policy (``deployed_policy``) on the training conditions, the global policy on
-    ``test_conditions`` [P, dC].
+    ``test_conditions`` [P, dC]; where the state keeps a moving average, the S-step's last
+    fit on both sets too (``last_fit_train``, ``last_fit_test``), so a run shows what the
+    average changed at every iteration.
 
-    All N + N + P rollouts run as one batch (a rollout's wall time on a GPU hardly
-    depends on the batch size, so three separate calls would cost three times as much).
+    All 2N + P (+ N + P) rollouts run as one batch (a rollout's wall time on a GPU hardly
+    depends on the batch size, so separate calls would cost that many times as much).
     Returns a dict of Samples (each with M = 1) and their total costs [N or P]."""
-    conditions, controllers, use_policy = _evaluation_rows(problem, state, test_conditions)
+    conditions, controllers, use_policy, last_fit = _evaluation_rows(problem, state, test_conditions)
     noise = jnp.zeros((conditions.shape[0], 1, state.config.T, problem.env.dU))
-    samples = rollout_rows(problem, state.replace(policy=deployed_policy(state)), conditions, controllers,
-                           use_policy, noise)
-    return _evaluation_result(problem, samples, state.config.conditions)
+    samples = rollout_rows(problem, state, conditions, controllers, use_policy, noise, last_fit=last_fit)
+    return _evaluation_result(problem, samples, state.config.conditions, test_conditions.shape[0])
 
 
 
 def rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, controllers: LinearGaussianController,
-                  use_policy: jax.Array, noise: jax.Array, policy_noise: bool = False) -> Samples:
+                  use_policy: jax.Array, noise: jax.Array, policy_noise: bool = False,
+                  last_fit: Optional[jax.Array] = None) -> Samples:
     """One MJX batch of R rollouts, each its own condition with one sample: row r acts
-    with the global policy's mean where ``use_policy[r]``, else with its local controller
-    and its noise (zero noise: the controller's mean action). With ``policy_noise``
-    (static) the policy rows add their noise too, shaped by the policy's covariance:
-    u = mu(o) + chol(Sigma^pi) eps (``config.policy_samples``).
+    with the global policy's mean where ``use_policy[r]`` (``deployed_policy``; the
+    S-step's last fit where also ``last_fit[r]``, [R] bool or None), else with its local
+    controller and its noise (zero noise: the controller's mean action). With
+    ``policy_noise`` (static) the policy rows add their noise too, shaped by the policy's
+    covariance: u = mu(o) + chol(Sigma^pi) eps (``config.policy_samples``).
     conditions [R, dC]; controllers leading axis R; use_policy [R]; noise [R, 1, T, dU].
-    Under vmap both actions are computed on every row (the policy is one small MLP per
+    Under vmap every action is computed on every row (the policy is one small MLP per
     step beside the physics). -> Samples [R, 1, ...]."""
     network = policy_network(state.config, problem.env)
+    deployed = deployed_policy(state)
+    fit_rows = jnp.zeros_like(use_policy) if last_fit is None else last_fit
 
     def act(args, t, x, o, eps):
-        controller, policy_row = args
-        policy_action = network.mean(state.policy, o)
+        controller, policy_row, fit_row = args
+        policy_action = network.mean(deployed, o)
+        if last_fit is not None:  # static: without an average the program has one MLP
+            policy_action = jnp.where(fit_row, network.mean(state.policy, o), policy_action)
         if policy_noise:  # static: the evaluation's program carries no product with zero noise
             policy_action = policy_action + state.policy.chol @ eps
         return jnp.where(policy_row, policy_action, linear_gaussian_action(controller, t, x, o, eps))
 
-    return rollout(problem.env, conditions, act, noise, (controllers, use_policy))
+    return rollout(problem.env, conditions, act, noise, (controllers, use_policy, fit_rows))
 
 
 def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
-    """The 2N + P evaluation rollouts: conditions [2N + P, dC], controllers (the local ones
-    for the first N rows, zeros never used on the policy rows) and the policy-row flags."""
+    """The 2N + P evaluation rollouts, and N + P more of the last fit where the state keeps
+    an average: conditions [R, dC], controllers (the local ones for the first N rows, zeros
+    never used on the policy rows), the policy-row flags [R] and the last-fit flags [R]
+    (None without an average)."""
     N, P = state.config.conditions, test_conditions.shape[0]
-    conditions = jnp.concatenate([problem.conditions, problem.conditions, test_conditions.astype(problem.conditions.dtype)])
-    zero_controller = jax.tree.map(lambda a: jnp.zeros((N + P,) + a.shape[1:], a.dtype), state.controllers)
+    tests = test_conditions.astype(problem.conditions.dtype)
+    conditions = [problem.conditions, problem.conditions, tests]
+    if state.policy_average is not None:
+        conditions += [problem.conditions, tests]
+    conditions = jnp.concatenate(conditions)
+    R = conditions.shape[0]
+    zero_controller = jax.tree.map(lambda a: jnp.zeros((R - N,) + a.shape[1:], a.dtype), state.controllers)
     controllers = jax.tree.map(lambda a, z: jnp.concatenate([a, z]), state.controllers, zero_controller)
-    return conditions, controllers, jnp.arange(2 * N + P) >= N
+    last_fit = None if state.policy_average is None else jnp.arange(R) >= 2 * N + P
+    return conditions, controllers, jnp.arange(R) >= N, last_fit
 
 
-def _evaluation_result(problem: GPSProblem, samples: Samples, N: int) -> dict:
-    """Samples [2N + P, 1, ...] of the evaluation rows -> evaluate's dict."""
+def _evaluation_result(problem: GPSProblem, samples: Samples, N: int, P: int) -> dict:
+    """Samples [2N + P (+ N + P), 1, ...] of the evaluation rows -> evaluate's dict."""
     costs = jnp.where(samples.valid[:, 0], trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)[:, 0],
                       jnp.inf)
-    rows_total = samples.valid.shape[0]
-    parts = {"local": slice(0, N), "policy_train": slice(N, 2 * N), "policy_test": slice(2 * N, rows_total)}
+    parts = {"local": slice(0, N), "policy_train": slice(N, 2 * N), "policy_test": slice(2 * N, 2 * N + P)}
+    if samples.valid.shape[0] > 2 * N + P:
+        parts.update(last_fit_train=slice(2 * N + P, 3 * N + P), last_fit_test=slice(3 * N + P, 3 * N + 2 * P))
     result = {}
     for name, rows in parts.items():
         result[name] = jax.tree.map(lambda a: a[rows], samples)
@@ -434,24 +450,27 @@ def sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditio
     N, M, Mp, T, dU = config.conditions, config.samples, config.policy_samples, config.T, problem.env.dU
     noise = exploration_noise(key, (N, M, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
     starts, sample_controllers, sample_noise = _sampling_rows(problem, config, state.controllers, noise, key)
-    groups = [(starts, sample_controllers, jnp.zeros(N * M, bool), sample_noise)]
-    if Mp:
+    averaged = state.policy_average is not None
+    groups = [(starts, sample_controllers, jnp.zeros(N * M, bool), sample_noise, jnp.zeros(N * M, bool))]
+    if Mp:  # (GPSConfig refuses policy samples beside an average: these act with the fit)
         policy_starts, policy_controllers, policy_noise = _policy_sampling_rows(problem, state, key)
-        groups.append((policy_starts, policy_controllers, jnp.ones(N * Mp, bool), policy_noise))
+        groups.append((policy_starts, policy_controllers, jnp.ones(N * Mp, bool), policy_noise,
+                       jnp.zeros(N * Mp, bool)))
     if test_conditions is not None:
-        eval_conditions, eval_controllers, eval_policy = _evaluation_rows(problem, state, test_conditions)
-        groups.append((eval_conditions, eval_controllers, eval_policy,
-                       jnp.zeros((eval_conditions.shape[0], 1, T, dU), noise.dtype)))
-    conditions, controllers, use_policy, all_noise = jax.tree.map(lambda *parts: jnp.concatenate(parts), *groups)
-    # The policy rows are the evaluation's alone where an average is kept (GPSConfig refuses
-    # policy samples beside it), so they roll out the deployed policy.
-    every = rollout_rows(problem, state.replace(policy=deployed_policy(state)), conditions, controllers, use_policy,
-                         all_noise, policy_noise=bool(Mp))
+        eval_conditions, eval_controllers, eval_policy, eval_last_fit = _evaluation_rows(problem, state, test_conditions)
+        R = eval_conditions.shape[0]
+        groups.append((eval_conditions, eval_controllers, eval_policy, jnp.zeros((R, 1, T, dU), noise.dtype),
+                       eval_last_fit if averaged else jnp.zeros(R, bool)))
+    conditions, controllers, use_policy, all_noise, last_fit = jax.tree.map(
+        lambda *parts: jnp.concatenate(parts), *groups)
+    every = rollout_rows(problem, state, conditions, controllers, use_policy, all_noise, policy_noise=bool(Mp),
+                         last_fit=last_fit if averaged else None)
     rows = lambda begin, end, shape: jax.tree.map(lambda a: a[begin:end].reshape(shape + a.shape[2:]), every)
     samples = rows(0, N * M, (N, M))
     policy_samples = rows(N * M, N * (M + Mp), (N, Mp)) if Mp else None
     evaluation = None
     if test_conditions is not None:
-        evaluation = _evaluation_result(problem, jax.tree.map(lambda a: a[N * (M + Mp):], every), N)
+        evaluation = _evaluation_result(problem, jax.tree.map(lambda a: a[N * (M + Mp):], every), N,
+                                        test_conditions.shape[0])
     return samples, policy_samples, evaluation
 

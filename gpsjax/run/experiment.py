@@ -271,19 +271,28 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
 
 def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     """Per-iteration numbers of section 5: cost and the task metrics of the local
-    controllers and of the global policy on seen (training) and unseen conditions.
+    controllers and of the global policy on seen (training) and unseen conditions; where
+    the run keeps a moving average of its policy, the same of the S-step's last fit
+    (``last_fit_*``: the deployed policy is the average).
 
     With ``num_validation`` > 0 the last that many rows of ``evaluation['policy_test']``
-    are validation conditions, summarised apart as ``policy_validation_*``."""
+    (and ``['last_fit_test']``) are validation conditions, summarised apart as
+    ``policy_validation_*`` (``last_fit_validation_*``)."""
     evaluation = dict(evaluation)
-    if num_validation:
-        tests, costs = evaluation["policy_test"], evaluation["policy_test_cost"]
-        split = costs.shape[0] - num_validation
-        evaluation["policy_test"] = jax.tree.map(lambda a: a[:split], tests)
-        evaluation["policy_test_cost"] = costs[:split]
-        evaluation["policy_validation"] = jax.tree.map(lambda a: a[split:], tests)
-        evaluation["policy_validation_cost"] = costs[split:]
-    names = ("local", "policy_train", "policy_test") + (("policy_validation",) if num_validation else ())
+    names = ["local", "policy_train", "policy_test"]
+    for prefix in ("policy", "last_fit"):
+        if f"{prefix}_test" not in evaluation:
+            continue
+        if prefix == "last_fit":
+            names += ["last_fit_train", "last_fit_test"]
+        if num_validation:
+            tests, costs = evaluation[f"{prefix}_test"], evaluation[f"{prefix}_test_cost"]
+            split = costs.shape[0] - num_validation
+            evaluation[f"{prefix}_test"] = jax.tree.map(lambda a: a[:split], tests)
+            evaluation[f"{prefix}_test_cost"] = costs[:split]
+            evaluation[f"{prefix}_validation"] = jax.tree.map(lambda a: a[split:], tests)
+            evaluation[f"{prefix}_validation_cost"] = costs[split:]
+            names.append(f"{prefix}_validation")
     summary = {}
     for name in names:
         samples = jax.device_get(evaluation[name])

@@ -37,6 +37,10 @@ PROBLEM_COUNTERS = (
     ("policy_train_invalid", "eval_seen_invalid", "diverged policy rollouts, seen conditions"),
     ("policy_test_invalid", "eval_unseen_invalid", "diverged policy rollouts, unseen conditions"),
     ("policy_validation_invalid", "eval_val_invalid", "diverged policy rollouts, validation conditions"),
+    # The S-step's last fit, evaluated beside a deployed moving average (policy_average_decay).
+    ("last_fit_train_invalid", "eval_fit_seen_invalid", "diverged last-fit rollouts, seen conditions"),
+    ("last_fit_test_invalid", "eval_fit_unseen_invalid", "diverged last-fit rollouts, unseen conditions"),
+    ("last_fit_validation_invalid", "eval_fit_val_invalid", "diverged last-fit rollouts, validation conditions"),
 )
 _NON_FINITE_COUNTED = ("policy_loss",)  # a value, not a count: 1 when non-finite
 

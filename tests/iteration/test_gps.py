@@ -478,6 +478,14 @@ def test_the_deployed_policy_is_the_moving_average_of_the_fits_and_training_neve
     np.testing.assert_allclose(deployed["policy_test"].U, reference["policy_test"].U, rtol=1e-5, atol=1e-7)
     np.testing.assert_array_equal(deployed["local_cost"], last_fit["local_cost"])
     assert np.abs(np.asarray(deployed["policy_test"].U) - np.asarray(last_fit["policy_test"].U)).max() > 1e-4
+    # Beside the average, the same batch rolls out the last fit: the plain run's policy rows.
+    assert "last_fit_test" not in last_fit
+    for name in ("train", "test"):
+        np.testing.assert_allclose(deployed[f"last_fit_{name}"].U, last_fit[f"policy_{name}"].U, rtol=1e-5, atol=1e-7)
+    # The fused program (samples and evaluation in one batch) evaluates the same rows.
+    _, _, fused = gps_iteration_evaluating(problem, averaged, jax.random.PRNGKey(50), unseen)
+    for name in ("policy_test", "last_fit_test", "last_fit_train"):
+        np.testing.assert_allclose(fused[name].U, deployed[name].U, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("changes, message", [

@@ -439,6 +439,9 @@ def test_a_run_deploying_the_average_resumes_to_the_same_rows_and_evaluates_eith
     for row_a, row_b in zip(a, b):
         for key in row_a:
             np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
+    # Every row shows the last fit beside the deployed average; a run without one does not.
+    assert all(f"last_fit_{part}_final_distance" in row for row in a for part in ("train", "test", "validation"))
+    assert not any(key.startswith("last_fit") for key in metric_rows(runs[0])[0])
 
     capsys.readouterr()
     assert evaluate_script.main([straight, "--conditions", "5"]) == 0
@@ -446,6 +449,10 @@ def test_a_run_deploying_the_average_resumes_to_the_same_rows_and_evaluates_eith
     assert evaluate_script.main([straight, "--conditions", "5", "--last-fit"]) == 0
     last_fit = capsys.readouterr().out
     assert "moving average of its fits (decay 0.5)" in deployed and "the S-step's last fit" in last_fit
+    # The deployed run's table also holds the last fit's rows: those of --last-fit's table.
+    lines = lambda out, label: next(line for line in out.splitlines() if line.startswith(label))[24:].split()[2:]
+    assert lines(deployed, "last fit, unseen") == lines(last_fit, "global policy, unseen")
+    assert not any(line.startswith("last fit") for line in last_fit.splitlines())
     run = experiment.load_run(straight, tasks.get("pointmass"))
     conditions = jnp.asarray(run.task.fresh_conditions(1, 5))
     for state, out in ((run.state, deployed), (run.state.replace(policy_average=None), last_fit)):
