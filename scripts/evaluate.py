@@ -73,9 +73,8 @@ def main(argv=None) -> int:
     summary = experiment.evaluation_summary(run.task, result)
     iteration = int(run.state.iteration)
     trained = int(run.config.conditions)
-    which = ("the S-step's last fit" if args.last_fit else
-             f"the moving average of its fits (decay {run.config.policy_average_decay:g})"
-             if state.policy_average is not None else "the S-step's last fit")
+    which = ("the S-step's last fit" if state.policy_average is None
+             else f"the moving average of its fits (decay {run.config.policy_average_decay:g})")
     print(f"{run.task.name} run {args.run_dir} after {iteration} iterations; global policy: {which}")
     print(f"  seen: the run's {trained} training conditions (its seed {run.seed}; fixed by the run, "
           f"--conditions and --seed do not change them)")

@@ -364,21 +364,23 @@ def rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, co
                   last_fit: Optional[jax.Array] = None) -> Samples:
     """One MJX batch of R rollouts, each its own condition with one sample: row r acts
     with the global policy's mean where ``use_policy[r]`` (``deployed_policy``; the
-    S-step's last fit where also ``last_fit[r]``, [R] bool or None), else with its local
-    controller and its noise (zero noise: the controller's mean action). With
-    ``policy_noise`` (static) the policy rows add their noise too, shaped by the policy's
-    covariance: u = mu(o) + chol(Sigma^pi) eps (``config.policy_samples``).
+    S-step's last fit where also ``last_fit[r]``, [R] bool, if the state keeps an average),
+    else with its local controller and its noise (zero noise: the controller's mean
+    action). With ``policy_noise`` (static) the policy rows add their noise too, shaped by
+    the policy's covariance: u = mu(o) + chol(Sigma^pi) eps (``config.policy_samples``).
     conditions [R, dC]; controllers leading axis R; use_policy [R]; noise [R, 1, T, dU].
     Under vmap every action is computed on every row (the policy is one small MLP per
     step beside the physics). -> Samples [R, 1, ...]."""
     network = policy_network(state.config, problem.env)
     deployed = deployed_policy(state)
-    fit_rows = jnp.zeros_like(use_policy) if last_fit is None else last_fit
+    # Without an average the deployed policy is the last fit: one MLP, whatever the flags.
+    two_policies = last_fit is not None and state.policy_average is not None
+    fit_rows = last_fit if two_policies else jnp.zeros_like(use_policy)
 
     def act(args, t, x, o, eps):
         controller, policy_row, fit_row = args
         policy_action = network.mean(deployed, o)
-        if last_fit is not None:  # static: without an average the program has one MLP
+        if two_policies:  # static
             policy_action = jnp.where(fit_row, network.mean(state.policy, o), policy_action)
         if policy_noise:  # static: the evaluation's program carries no product with zero noise
             policy_action = policy_action + state.policy.chol @ eps
@@ -391,7 +393,7 @@ def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.
     """The 2N + P evaluation rollouts, and N + P more of the last fit where the state keeps
     an average: conditions [R, dC], controllers (the local ones for the first N rows, zeros
     never used on the policy rows), the policy-row flags [R] and the last-fit flags [R]
-    (None without an average)."""
+    (all False without an average)."""
     N, P = state.config.conditions, test_conditions.shape[0]
     tests = test_conditions.astype(problem.conditions.dtype)
     conditions = [problem.conditions, problem.conditions, tests]
@@ -401,8 +403,7 @@ def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.
     R = conditions.shape[0]
     zero_controller = jax.tree.map(lambda a: jnp.zeros((R - N,) + a.shape[1:], a.dtype), state.controllers)
     controllers = jax.tree.map(lambda a, z: jnp.concatenate([a, z]), state.controllers, zero_controller)
-    last_fit = None if state.policy_average is None else jnp.arange(R) >= 2 * N + P
-    return conditions, controllers, jnp.arange(R) >= N, last_fit
+    return conditions, controllers, jnp.arange(R) >= N, jnp.arange(R) >= 2 * N + P
 
 
 def _evaluation_result(problem: GPSProblem, samples: Samples, N: int, P: int) -> dict:
@@ -450,7 +451,6 @@ def sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditio
     N, M, Mp, T, dU = config.conditions, config.samples, config.policy_samples, config.T, problem.env.dU
     noise = exploration_noise(key, (N, M, T, dU), config.smooth_noise, config.noise_smoothing_sigma)
     starts, sample_controllers, sample_noise = _sampling_rows(problem, config, state.controllers, noise, key)
-    averaged = state.policy_average is not None
     groups = [(starts, sample_controllers, jnp.zeros(N * M, bool), sample_noise, jnp.zeros(N * M, bool))]
     if Mp:  # (GPSConfig refuses policy samples beside an average: these act with the fit)
         policy_starts, policy_controllers, policy_noise = _policy_sampling_rows(problem, state, key)
@@ -460,11 +460,11 @@ def sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditio
         eval_conditions, eval_controllers, eval_policy, eval_last_fit = _evaluation_rows(problem, state, test_conditions)
         R = eval_conditions.shape[0]
         groups.append((eval_conditions, eval_controllers, eval_policy, jnp.zeros((R, 1, T, dU), noise.dtype),
-                       eval_last_fit if averaged else jnp.zeros(R, bool)))
+                       eval_last_fit))
     conditions, controllers, use_policy, all_noise, last_fit = jax.tree.map(
         lambda *parts: jnp.concatenate(parts), *groups)
     every = rollout_rows(problem, state, conditions, controllers, use_policy, all_noise, policy_noise=bool(Mp),
-                         last_fit=last_fit if averaged else None)
+                         last_fit=last_fit)
     rows = lambda begin, end, shape: jax.tree.map(lambda a: a[begin:end].reshape(shape + a.shape[2:]), every)
     samples = rows(0, N * M, (N, M))
     policy_samples = rows(N * M, N * (M + Mp), (N, Mp)) if Mp else None

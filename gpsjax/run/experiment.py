@@ -279,12 +279,11 @@ def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     (and ``['last_fit_test']``) are validation conditions, summarised apart as
     ``policy_validation_*`` (``last_fit_validation_*``)."""
     evaluation = dict(evaluation)
-    names = ["local", "policy_train", "policy_test"]
+    names = ["local"]
     for prefix in ("policy", "last_fit"):
         if f"{prefix}_test" not in evaluation:
             continue
-        if prefix == "last_fit":
-            names += ["last_fit_train", "last_fit_test"]
+        names += [f"{prefix}_train", f"{prefix}_test"]
         if num_validation:
             tests, costs = evaluation[f"{prefix}_test"], evaluation[f"{prefix}_test_cost"]
             split = costs.shape[0] - num_validation
