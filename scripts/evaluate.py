@@ -86,13 +86,16 @@ def main(argv=None) -> int:
     # Beside a deployed average, the S-step's last fit on the same conditions.
     rows_shown = report.CURVES + ((("last_fit_train", "last fit, seen"), ("last_fit_test", "last fit, unseen"))
                                   if "last_fit_test_cost" in summary else ())
+    # The means, the rollouts that diverged, then the median of the headline metric: a few
+    # spun cylinders or dropped boxes move the mean far from the typical rollout.
+    median_name = f"median {run.task.headline}"
     header = f"{'':24s} {'conditions':>12s} {'cost':>10s}" + "".join(f" {m:>24s}" for m in metrics) \
-        + f" {'diverged':>9s}"
+        + f" {'diverged':>9s} {median_name:>30s}"
     print(header)
     for key, label in rows_shown:
         line = f"{label:24s} {sources[key]:>12s} {summary[f'{key}_cost']:10.4g}"
         line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
-        print(line + f" {summary[f'{key}_invalid']:9d}")
+        print(line + f" {summary[f'{key}_invalid']:9d} {headline_median(run.task, result[key]):30.4g}")
     if args.per_condition:
         training = np.asarray(run.problem.conditions)
         rows = []
@@ -103,6 +106,17 @@ def main(argv=None) -> int:
         write_new_csv(args.per_condition, rows)
         print(f"per-condition rows: {args.per_condition}")
     return 0
+
+
+def headline_median(task, samples) -> float:
+    """Median over rollouts of the task's headline metric (samples: [P, 1, T, ...]); NaN
+    where a rollout's metric is (as the mean's)."""
+    import jax
+    import numpy as np
+
+    samples = jax.device_get(samples)
+    values = np.asarray(task.metrics(np.asarray(samples.X[:, 0]), np.asarray(samples.U[:, 0]))[task.headline])
+    return float(np.median(values))
 
 
 def per_condition_rows(task, conditions, samples, costs) -> list[dict]:

@@ -117,6 +117,9 @@ MARKERS_BODY = MARKER_SIGNS * HALF  # [4, 3] in the box frame
 LOG_WEIGHT = 1e-3
 LOG_OFFSET = 1e-6
 DROP_Z = -0.15  # object-frame z of the box centre below which it counts as dropped
+# A rollout succeeds with the box held (not dropped) and a final mean marker error within
+# the thesis' own unseen mean (2.3 cm, thesis 5.3; issue 41's success rate).
+SUCCESS_CM = 2.3
 # Layout of x (56) and o (124).
 JOINTS = slice(0, 32)
 MARKER_POS = slice(32, 44)  # 4 x 3, facts-sheet order
@@ -292,8 +295,9 @@ def rotation_of_markers(markers: np.ndarray) -> np.ndarray:
 
 def metrics(X: np.ndarray, U: np.ndarray) -> dict:
     """Final-state numbers of thesis Fig. 18 per rollout (X [B, T, 56]): mean marker error
-    and box-centre error in cm, orientation error in degrees, and dropped (1.0 / 0.0; NaN
-    for a non-finite state, never a silent 'held')."""
+    and box-centre error in cm, orientation error in degrees, dropped (1.0 / 0.0) and
+    success (1.0 where held and the marker error is within ``SUCCESS_CM``: its mean is the
+    success rate); NaN for a non-finite state, never a silent 'held'."""
     final = np.asarray(X[:, -1], np.float64)
     markers = final[:, MARKER_POS].reshape(-1, 4, 3)
     goal = target_markers()
@@ -303,10 +307,13 @@ def metrics(X: np.ndarray, U: np.ndarray) -> dict:
     relative = np.swapaxes(rotation_of_markers(goal), -1, -2) @ rotation_of_markers(safe)
     cosine = np.clip((np.trace(relative, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
     nan = np.where(finite, 0.0, np.nan)
-    return {"final_marker_error_cm": 100 * np.linalg.norm(markers - goal, axis=-1).mean(axis=-1),
+    marker_error = 100 * np.linalg.norm(markers - goal, axis=-1).mean(axis=-1)
+    dropped = centre[:, 2] < DROP_Z
+    return {"final_marker_error_cm": marker_error,
             "final_position_error_cm": 100 * np.linalg.norm(centre - goal.mean(axis=0), axis=-1),
             "final_orientation_error_deg": np.degrees(np.arccos(cosine)) + nan,
-            "dropped_fraction": (centre[:, 2] < DROP_Z).astype(float) + nan}
+            "dropped_fraction": dropped.astype(float) + nan,
+            "success": ((marker_error <= SUCCESS_CM) & ~dropped).astype(float) + nan}
 
 
 # --------------------------------------------------------------------------- conditions

@@ -196,10 +196,11 @@ def test_evaluate_per_condition_rows_are_the_table_rollouts_and_average_to_the_t
         np.testing.assert_allclose([[float(r[f"c{j}"]) for j in range(conditions.shape[1])] for r in group],
                                    conditions, rtol=1e-6)
         line = next(line for line in out.splitlines() if line.startswith(labels[name]))
-        # Columns: label, conditions (2 words), cost, final_distance, diverged.
-        cost, distance, diverged = line[24:].split()[2:5]
+        # Columns: label, conditions (2 words), cost, final_distance, diverged, its median.
+        cost, distance, diverged, median = line[24:].split()[2:6]
         assert np.mean([float(r["cost"]) for r in group]) == pytest.approx(float(cost), rel=1e-3)
         assert np.mean([float(r["final_distance"]) for r in group]) == pytest.approx(float(distance), rel=1e-3)
+        assert np.median([float(r["final_distance"]) for r in group]) == pytest.approx(float(median), rel=1e-3)
         assert sum(int(r["diverged"]) for r in group) == int(diverged)
     # The local and policy rows of one training condition are different rollouts, not copies.
     assert [r["cost"] for r in rows[:4]] != [r["cost"] for r in rows[4:8]]

@@ -283,6 +283,23 @@ def test_metrics_of_known_poses():
     assert 40 < m["final_position_error_cm"][3] < 50 and m["final_orientation_error_deg"][3] > 40
 
 
+def test_success_is_held_and_within_the_thesis_unseen_mean():
+    """Shifted 2.2 cm along y: a success; 2.4 cm: not; 10 cm lower (held, far off): not;
+    30 cm lower (dropped): not; non-finite: NaN."""
+    position, rpy = cuboid.TARGET_POSITION, cuboid.TARGET_RPY
+    poses = np.stack([cuboid.markers_of_pose(position + [0, 0.022, 0], rpy),
+                      cuboid.markers_of_pose(position + [0, 0.024, 0], rpy),
+                      cuboid.markers_of_pose(position + [0, 0, -0.1], rpy),
+                      cuboid.markers_of_pose(position + [0, 0, -0.3], rpy), np.full((4, 3), np.nan)])
+    X = np.zeros((len(poses), 2, 56))
+    X[:, -1] = _states(poses)
+    m = cuboid.metrics(X, None)
+    np.testing.assert_allclose(m["final_marker_error_cm"][:4], [2.2, 2.4, 10.0, 30.0], atol=1e-9)
+    np.testing.assert_array_equal(m["dropped_fraction"][:4], [0, 0, 0, 1])
+    np.testing.assert_array_equal(m["success"][:4], [1, 0, 0, 0])
+    assert np.isnan(m["success"][4])
+
+
 def test_conditions_follow_the_thesis_code_distributions():
     task = cuboid.TASK
     streams = [task.training_conditions(0, 4000), task.test_conditions(0, 4000),
