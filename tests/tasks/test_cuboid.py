@@ -450,13 +450,19 @@ def test_cuboid_resume_matches_uninterrupted_run(cuboid_runs):
 
 
 @pytest.mark.slow
-def test_privileged_input_hands_the_policy_the_markers(tmp_path):
-    """policy_state_input on the cuboid: o = [124 joints and taxels, the 4 markers'
-    positions and velocities (24)], read from x's marker entries (shapes only)."""
+def test_policy_input_options_shape_the_cuboid_run(tmp_path):
+    """Every policy-input option on the cuboid (shapes only): o = [124 joints and taxels,
+    2 x 124 of them back (the cuboid keeps all of o), t / T, the 4 markers' positions and
+    velocities (24), 3 memory values], x' = [x, m], u' = [u, m']; each past step's four
+    taxel groups get their own input scale."""
     from gpsjax.run import experiment
 
-    overrides = dict(T=4, conditions=2, samples=2, policy_state_input=True, policy_time_input=True, iterations=1)
+    overrides = dict(T=4, conditions=2, samples=2, policy_state_input=True, policy_time_input=True,
+                     policy_history=2, memory_states=3, iterations=1)
     run = experiment.build_run(str(tmp_path / "run"), cuboid.TASK, 0, overrides, 2)
     env = run.problem.env
-    assert (env.dX, env.dU, env.dO) == (56, 16, 124 + 1 + 24)
+    assert (env.dX, env.dU, env.dO) == (56 + 3, 16 + 3, 124 + 2 * 124 + 1 + 24 + 3)
+    tips = [(32 + 23 * i, 55 + 23 * i) for i in range(4)]
+    assert env.obs_groups == tuple(tips + [(a + 124 * (j + 1), b + 124 * (j + 1)) for j in range(2) for a, b in tips])
+    assert np.asarray(run.state.controllers.K).shape == (2, 4, 16 + 3, 56 + 3)
     assert cuboid.TASK.privileged_state == tuple(range(cuboid.MARKER_POS.start, cuboid.MARKER_VEL.stop))
