@@ -57,8 +57,9 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_sharded_iteration_equals_unsharded():
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT,
-               XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    # Beside conftest's fast-compile flags, not instead of them (two iterations to compile).
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, XLA_FLAGS=flags)
     result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, cwd=ROOT,
                             timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
