@@ -1,8 +1,8 @@
-"""Batched rollouts: all conditions x samples in one vmapped ``lax.scan``.
+"""Batched rollouts: all conditions x samples in one ``lax.scan`` of vmapped steps.
 
-One call rolls out N conditions x M samples of T control steps: ``vmap`` over conditions
-and over samples, ``lax.scan`` over time, ``env.step`` inside (for MJX, ``substeps``
-physics steps). Exploration noise is drawn up front so the compiled program is a pure
+One call rolls out N conditions x M samples of T control steps: ``lax.scan`` over time
+of one control step ``vmap``-ed over conditions and samples, ``env.step`` inside (for
+MJX, ``substeps`` physics steps). Exploration noise is drawn up front so the compiled program is a pure
 function of (controller, noise). This is the one rollout loop: GPS's sampling and
 evaluation, ``scripts/render.py`` (which keeps the simulator state through ``record``) and
 ``scripts/bench_sim.py`` all run it.
@@ -44,27 +44,6 @@ def exploration_noise(key: jax.Array, shape: tuple, smooth: bool = False, sigma:
 RecordFn = Callable[[Any], Any]  # sim_state -> pytree kept per step (e.g. qpos for video)
 
 
-def _rollout_one(env: Environment, condition: jax.Array, act: ActionFn, noise: jax.Array,
-                 record: RecordFn | None = None):
-    """One rollout. noise: [T, dU] -> X [T, dX], U [T, dU], O [T, dO] and, with ``record``,
-    its output on the initial state and after every control step, stacked to [T + 1, ...]."""
-
-    def control_step(sim_state, inputs):
-        t, eps = inputs
-        x = env.state(env.params, sim_state)
-        o = env.observe(env.params, sim_state)
-        u = env.clip_action(act(t, x, o, eps))  # record what is applied, not what was asked
-        recorded = () if record is None else record(sim_state)
-        return env.step(env.params, sim_state, u), (x, u, o, recorded)
-
-    T = noise.shape[0]
-    initial = env.reset(env.params, condition)
-    final, (X, U, O, recorded) = jax.lax.scan(control_step, initial, (jnp.arange(T), noise))
-    if record is not None:
-        recorded = jax.tree.map(lambda steps, last: jnp.concatenate([steps, last[None]]), recorded, record(final))
-    return X, U, O, recorded
-
-
 def _finite_or_zero(X, U, O) -> tuple:
     """Flags rollouts with any non-finite value and zeroes them (valid: [...])."""
     finite = lambda a: jnp.all(jnp.isfinite(a), axis=(-2, -1))
@@ -86,15 +65,39 @@ def rollout(env: Environment, conditions: jax.Array, act: Callable[[int], Action
     state and after each of the T steps, leaves [N, M, T + 1, ...], left as simulated
     (a viewer may want to see a rollout diverge).
     """
+    N, M, T = noise.shape[:3]
+    # The scan over time runs outside the vmaps, on a carry batched [N, M] in every leaf.
+    # A scan inside vmap (vmap(scan(step))) makes JAX's batching rule trace the step again
+    # until it knows which carry leaves are batched, and the MJX step's own loops do the
+    # same inside it: the cylinder's evaluation traced in 18 s that way, 11 s this way
+    # (docs/performance.md), with the same numbers.
+    initial = jax.vmap(lambda condition: env.reset(env.params, condition))(conditions)
+    initial = jax.tree.map(lambda a: jnp.broadcast_to(a[:, None], (N, M) + a.shape[1:]), initial)
 
-    def per_condition(condition, args_n, noise_n):
-        bound = lambda t, x, o, eps: act(args_n, t, x, o, eps)
-        return jax.vmap(lambda eps: _rollout_one(env, condition, bound, eps, record))(noise_n)
+    def control_step(args_n, sim_state, t, eps):
+        x = env.state(env.params, sim_state)
+        o = env.observe(env.params, sim_state)
+        u = env.clip_action(act(args_n, t, x, o, eps))  # record what is applied, not what was asked
+        recorded = () if record is None else record(sim_state)
+        return env.step(env.params, sim_state, u), (x, u, o, recorded)
 
     args_axis = None if act_args is None else 0
-    X, U, O, recorded = jax.vmap(per_condition, in_axes=(0, args_axis, 0))(conditions, act_args, noise)
-    samples = _finite_or_zero(X, U, O)
-    return samples if record is None else (samples, recorded)
+    per_sample = jax.vmap(control_step, in_axes=(None, 0, None, 0))
+    per_condition = jax.vmap(per_sample, in_axes=(args_axis, 0, None, 0))
+
+    def time_step(sim_states, inputs):
+        t, eps = inputs  # eps [N, M, dU]
+        return per_condition(act_args, sim_states, t, eps)
+
+    final, (X, U, O, recorded) = jax.lax.scan(time_step, initial, (jnp.arange(T), jnp.moveaxis(noise, 2, 0)))
+    time_second = lambda a: jnp.moveaxis(a, 0, 2)  # [T, N, M, ...] -> [N, M, T, ...]
+    samples = _finite_or_zero(time_second(X), time_second(U), time_second(O))
+    if record is None:
+        return samples
+    last = jax.vmap(jax.vmap(record))(final)
+    recorded = jax.tree.map(lambda steps, end: jnp.concatenate([time_second(steps), end[:, :, None]], axis=2),
+                            recorded, last)
+    return samples, recorded
 
 
 def linear_gaussian_action(controller: LinearGaussianController, t, x, o, eps):
