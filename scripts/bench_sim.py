@@ -1,5 +1,6 @@
-"""Closed-loop batched rollouts of the Allegro scenes: MJX (one jit over a vmap of a
-lax.scan of env.step) against MuJoCo C on a thread pool over all host cores.
+"""Closed-loop batched rollouts of the Allegro scenes: MJX (one jit of training's
+``rollout``: a lax.scan over time of the vmapped env.step) against MuJoCo C on a thread
+pool over all host cores.
 
 Every control step evaluates a linear feedback controller u = clip(K_t x + k_t + noise)
 on the hand state x = [q, qdot] (32), as GPS's local controllers do; T control steps of
