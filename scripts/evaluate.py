@@ -95,7 +95,8 @@ def main(argv=None) -> int:
     for key, label in rows_shown:
         line = f"{label:24s} {sources[key]:>12s} {summary[f'{key}_cost']:10.4g}"
         line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
-        print(line + f" {summary[f'{key}_invalid']:9d} {headline_median(run.task, result[key]):30.4g}")
+        median = np.median(experiment.rollout_metrics(run.task, result[key])[run.task.headline])
+        print(line + f" {summary[f'{key}_invalid']:9d} {median:30.4g}")
     if args.per_condition:
         training = np.asarray(run.problem.conditions)
         rows = []
@@ -108,28 +109,18 @@ def main(argv=None) -> int:
     return 0
 
 
-def headline_median(task, samples) -> float:
-    """Median over rollouts of the task's headline metric (samples: [P, 1, T, ...]); NaN
-    where a rollout's metric is (as the mean's)."""
-    import jax
-    import numpy as np
-
-    samples = jax.device_get(samples)
-    values = np.asarray(task.metrics(np.asarray(samples.X[:, 0]), np.asarray(samples.U[:, 0]))[task.headline])
-    return float(np.median(values))
-
-
 def per_condition_rows(task, conditions, samples, costs) -> list[dict]:
     """One dict per condition: index, its values c0.., cost, diverged (0 / 1) and the
     task's metrics of that condition's noise-free rollout (samples: [P, 1, T, ...])."""
     import jax
     import numpy as np
 
+    from gpsjax.run.experiment import rollout_metrics
+
     samples = jax.device_get(samples)
-    metrics = task.metrics(np.asarray(samples.X[:, 0]), np.asarray(samples.U[:, 0]))
+    metrics = rollout_metrics(task, samples)
     valid = np.asarray(samples.valid).reshape(len(conditions), -1).all(axis=1)
     costs = np.asarray(costs)
-    metrics = {name: np.asarray(values) for name, values in metrics.items()}
     rows = []
     for i, values in enumerate(np.asarray(conditions)):
         row = {"condition": i, **{f"c{j}": float(v) for j, v in enumerate(values)}}

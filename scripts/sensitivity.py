@@ -67,6 +67,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from gpsjax.iteration.gps import rollout_rows
+    from gpsjax.run import experiment
 
     run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
     training = np.asarray(run.problem.conditions)
@@ -83,8 +84,7 @@ def main(argv=None) -> int:
     use_policy = jnp.arange(2 * N * J) >= N * J
     noise = jnp.zeros((2 * N * J, 1, run.config.T, run.problem.env.dU))
     samples = jax.device_get(rollout_rows(run.problem, run.state, conditions, controllers, use_policy, noise))
-    metrics = {name: np.asarray(v) for name, v in run.task.metrics(np.asarray(samples.X[:, 0]),
-                                                                    np.asarray(samples.U[:, 0])).items()}
+    metrics = experiment.rollout_metrics(run.task, samples)
     valid = np.asarray(samples.valid[:, 0])
     headline = metrics[run.task.headline]
 

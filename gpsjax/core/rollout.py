@@ -2,8 +2,8 @@
 
 One call rolls out N conditions x M samples of T control steps: ``lax.scan`` over time
 of one control step ``vmap``-ed over conditions and samples, ``env.step`` inside (for
-MJX, ``substeps`` physics steps). Exploration noise is drawn up front so the compiled program is a pure
-function of (controller, noise). This is the one rollout loop: GPS's sampling and
+MJX, ``substeps`` physics steps). Exploration noise is drawn up front so the compiled
+program is a pure function of (controller, noise). This is the one rollout loop: GPS's sampling and
 evaluation, ``scripts/render.py`` (which keeps the simulator state through ``record``) and
 ``scripts/bench_sim.py`` all run it.
 """
@@ -69,8 +69,7 @@ def rollout(env: Environment, conditions: jax.Array, act: Callable[[int], Action
     # The scan over time runs outside the vmaps, on a carry batched [N, M] in every leaf.
     # A scan inside vmap (vmap(scan(step))) makes JAX's batching rule trace the step again
     # until it knows which carry leaves are batched, and the MJX step's own loops do the
-    # same inside it: the cylinder's evaluation traced in 18 s that way, 11 s this way
-    # (docs/performance.md), with the same numbers.
+    # same inside it; the saving is measured in docs/performance.md.
     initial = jax.vmap(lambda condition: env.reset(env.params, condition))(conditions)
     initial = jax.tree.map(lambda a: jnp.broadcast_to(a[:, None], (N, M) + a.shape[1:]), initial)
 

@@ -269,6 +269,14 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     return Run(directory, task, config, iterations, seed, tests, problem, state, validation, start)
 
 
+def rollout_metrics(task, samples) -> dict:
+    """The task's metrics of each noise-free rollout, {name: [P]} as numpy arrays
+    (samples: [P, 1, T, ...], one rollout per condition, on the device or the host)."""
+    samples = jax.device_get(samples)
+    metrics = task.metrics(np.asarray(samples.X[:, 0]), np.asarray(samples.U[:, 0]))
+    return {name: np.asarray(values) for name, values in metrics.items()}
+
+
 def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     """Per-iteration numbers of section 5: cost and the task metrics of the local
     controllers and of the global policy on seen (training) and unseen conditions; where
@@ -298,7 +306,7 @@ def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
         costs = np.asarray(evaluation[f"{name}_cost"])
         summary[f"{name}_cost"] = float(np.mean(costs))
         summary[f"{name}_invalid"] = int(np.sum(~np.asarray(samples.valid)))
-        for metric, values in task.metrics(np.asarray(samples.X[:, 0]), np.asarray(samples.U[:, 0])).items():
+        for metric, values in rollout_metrics(task, samples).items():
             summary[f"{name}_{metric}"] = float(np.mean(values))
     return summary
 
