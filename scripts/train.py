@@ -61,7 +61,8 @@ def _main(argv, where: dict) -> int:
     import tasks  # light: a task's module (and MJX) is imported only when it is asked for
 
     parser.add_argument("--task", help=f"{' | '.join(tasks.names())} (default finger; cylinder-thesis is the "
-                                       f"thesis code's cylinder setting; a module of tasks/ is a task)")
+                                       f"thesis code's cylinder setting, cuboid-table1 the cuboid on the thesis "
+                                       f"text's Table 1 poses; a module of tasks/ is a task)")
     parser.add_argument("--iterations", type=positive_int, help="GPS iterations (task default: thesis)")
     parser.add_argument("--seed", type=seed_int, help="default 0 (0 to 2^32 - 1)")
     parser.add_argument("--conditions", type=positive_int, help="training initial conditions N")

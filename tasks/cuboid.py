@@ -325,12 +325,13 @@ def _initial_angles(rng, n: int) -> np.ndarray:
     return np.clip(angles, ranges[:, 0] + LIMIT_MARGIN, ranges[:, 1] - LIMIT_MARGIN)
 
 
-def sample_conditions(rng: np.random.Generator, n: int) -> np.ndarray:
+def sample_conditions(rng: np.random.Generator, n: int, position_range=POSITION_RANGE,
+                      rpy_range=RPY_RANGE) -> np.ndarray:
     """[n, 22]: joint angles ~ N(mean, 0.01 I) clipped inside the ranges, then the box's
     object-frame position and roll / pitch / yaw ~ U(ranges) (positions first, as the code)."""
     angles = _initial_angles(rng, n)
-    position = np.stack([rng.uniform(lo, hi, n) for lo, hi in POSITION_RANGE], axis=-1)
-    rpy = np.stack([rng.uniform(lo, hi, n) for lo, hi in RPY_RANGE], axis=-1)
+    position = np.stack([rng.uniform(lo, hi, n) for lo, hi in position_range], axis=-1)
+    rpy = np.stack([rng.uniform(lo, hi, n) for lo, hi in rpy_range], axis=-1)
     return np.concatenate([angles, position, rpy], axis=-1).astype(np.float32)
 
 

@@ -321,6 +321,36 @@ def test_conditions_follow_the_thesis_code_distributions():
     assert sum(map(len, rows)) == len(set().union(*rows)) == 4 * 4000
 
 
+def test_table1_variant_trains_on_table1_poses_and_is_measured_on_the_cuboids_set():
+    import tasks
+    from tasks import cuboid_table1
+
+    table1 = tasks.get("cuboid-table1")
+    train = table1.training_conditions(0, 4000).astype(float)
+    # Table 1 of the thesis, in degrees and metres, yaw in this scene's sign (-pi/16 target).
+    table = [(0.05, 0.15), (-0.01, 0.01), (0.0, 0.0), (-11.5, 11.5), (-1.7, 1.7), (-13.0, -9.6)]
+    for k, (lo, hi) in enumerate(table):
+        column = train[:, 16 + k] if k < 3 else np.rad2deg(train[:, 16 + k])
+        assert lo - 1e-5 <= column.min() and column.max() <= hi + 1e-5
+        if hi > lo:
+            assert column.min() < lo + 0.02 * (hi - lo) and column.max() > hi - 0.02 * (hi - lo)
+    # x is the one real difference: a tenth of the draws lies in the code's range.
+    in_code_range = np.mean(np.abs(train[:, 16] - 0.1) <= 0.005)
+    assert 0.08 < in_code_range < 0.12
+    # The joint angles come first from the same stream: equal to the cuboid's draws.
+    np.testing.assert_array_equal(train[:, :16], cuboid.TASK.training_conditions(0, 4000)[:, :16])
+    stratified = table1.training_conditions(3, 4, "stratified")[:, 16]
+    assert sorted(np.floor((stratified - 0.05) / 0.025).astype(int)) == [0, 1, 2, 3]
+    # One fixed evaluation set for every cuboid setting.
+    for stream in ("test_conditions", "validation_conditions", "fresh_conditions"):
+        np.testing.assert_array_equal(getattr(table1, stream)(1, 100), getattr(cuboid.TASK, stream)(1, 100))
+    assert table1.defaults == cuboid.TASK.defaults and table1.cost is cuboid.TASK.cost
+    assert table1.metrics is cuboid.TASK.metrics and table1.make_env is cuboid.TASK.make_env
+    with pytest.raises(ValueError, match="not known"):
+        table1.training_conditions(0, 4, "thesis")
+    assert cuboid_table1.TASK is table1
+
+
 def test_target_markers_are_the_scene_target_sites():
     mj_model, _ = cuboid._model()
     d = mujoco.MjData(mj_model)
