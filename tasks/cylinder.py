@@ -85,7 +85,8 @@ carried over; docs/experiments.md has runs with them and with the thesis' values
     writes and reads (``memory_states = 4``; GPS with memory states, Zhang et al. 2016).
     The cylinder is axisymmetric: no taxel says how far it has turned, and without these
     the policy cannot follow time-varying controllers that act on the angle.
-  * 16 training conditions (thesis 4, from its narrow placement range).
+  * 16 training conditions (thesis 4, from its narrow placement range). 64 were worse:
+    the policy could no longer fit its own training placements (docs/results.md).
 ``--set init_var=1e-4 --set nu_min=1e-6 --set obs_scale=dim`` restores the thesis' GPS
 values, ``--set policy_time_input=false --set policy_history=0 --set memory_states=0`` its
 policy input; ``--task cylinder-thesis`` is the thesis code's setting in full.

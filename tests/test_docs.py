@@ -70,8 +70,9 @@ def test_the_figures_folder_stays_small():
 
 
 def test_the_fixed_set_evaluations_are_their_files():
-    """The 1,000-placement table's mean error and success: the 'global policy, unseen' row of
-    each evaluate.py output it names ({last,best} is two files)."""
+    """The 1,000-placement table's mean error, median (where a table gives it) and success:
+    the 'global policy, unseen' row of each evaluate.py output it names ({last,best} is two
+    files)."""
     report = _text(os.path.join("docs", "results.md"))
     rows = [line for line in report.splitlines() if line.startswith("|") and "eval1000.txt" in line]
     assert rows
@@ -79,11 +80,14 @@ def test_the_fixed_set_evaluations_are_their_files():
         name = re.search(r"`([^`]+eval1000\.txt)`", row).group(1)
         cells = [cell.strip() for cell in row.strip("|").split("|")]
         for which, cell in zip(("last", "best"), cells[1:3]):
-            mean, success = re.match(r"([\d.]+) / ([\d.]+) %", cell).groups()
+            mean, median, success = re.match(r"([\d.]+)(?: / ([\d.]+))? / ([\d.]+) %", cell).groups()
             text = open(os.path.join(FIGURES, name.replace("{last,best}", which))).read()
             unseen = next(line for line in text.splitlines() if line.startswith("global policy, unseen"))
-            values = unseen.split()[4:]  # conditions count, 'unseen', cost, |angle|, error, success, diverged
+            # 'unseen', cost, |angle|, error, success, diverged, median error (newer files)
+            values = unseen.split()[4:]
             assert f"{float(values[3]):.2f}" == mean and f"{100 * float(values[4]):.1f}" == success, (name, which)
+            if median is not None:
+                assert values[6] == median, (name, which, values)
 
 
 def test_the_readme_results_are_the_reports():
