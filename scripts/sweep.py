@@ -29,7 +29,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser  # noqa: E402
+from scripts.cli import OneLineParser, positive_float  # noqa: E402
 
 def parse_run(text: str) -> tuple[str, list[str]]:
     name, sep, flags = text.partition("=")
@@ -125,7 +125,8 @@ def curves_figure(directories: dict[str, str]):
         axis.set_yscale("log")
         axis.grid(alpha=0.3, which="both")
     axes[0].set_ylabel(" / ".join(sorted({task.headline for task, _, _ in runs.values()})))
-    axes[-1].legend(fontsize=7)
+    if runs:  # a sweep whose runs all failed before their first iteration has no lines
+        axes[-1].legend(fontsize=7)
     figure.tight_layout()
     return figure
 
@@ -142,14 +143,32 @@ def write_summary(output: str, rows: list[dict], directories: dict[str, str]) ->
     return text
 
 
+def _last_error(log_path: str) -> str:
+    """': <the log's last line>' where a run's log ends in an error line (a failed run's
+    reason on the console, not only in its log), else ''."""
+    try:
+        lines = [line.strip() for line in open(log_path, errors="replace") if line.strip()]
+    except OSError:
+        return ""
+    last = lines[-1] if len(lines) > 1 else ""  # the first line is the command itself
+    return f": {last}" if "error" in last.lower() else ""
+
+
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", required=True, help="directory for the runs and the summary")
     parser.add_argument("--run", action="append", default=[], metavar="NAME=FLAGS", help="repeatable")
     parser.add_argument("--existing", action="append", default=[], metavar="RUN_DIR",
                         help="tabulate and plot a run made earlier (repeatable; instead of --run)")
-    parser.add_argument("--timeout", type=float, default=None, help="seconds before every run still going is stopped")
+    parser.add_argument("--timeout", type=positive_float, default=None,
+                        help="seconds before every run still going is stopped")
     args = parser.parse_args(argv)
+    if os.path.exists(args.output) and not os.path.isdir(args.output):
+        parser.fail(f"--output {args.output} exists and is not a directory")
+    # A sweep writes summary.*, curves.png and (with --run) its runs' logs: an earlier
+    # sweep's are never overwritten.
+    if os.path.exists(os.path.join(args.output, "summary.md")):
+        parser.fail(f"{args.output} already holds a summary; choose another --output")
     if args.existing:
         from gpsjax.run import run_files
 
@@ -161,8 +180,9 @@ def main(argv=None) -> int:
         missing = [d for d in args.existing if not os.path.isfile(os.path.join(d, run_files.METRICS))]
         if missing:
             parser.fail(f"{missing[0]} is not a run directory (no metrics.jsonl)")
-        if os.path.exists(os.path.join(args.output, "summary.md")):
-            parser.fail(f"{args.output} already holds a summary; choose another --output")
+        unreadable = [d for d in args.existing if read_run(d) is None]
+        if unreadable:
+            parser.fail(f"{unreadable[0]} has no readable run record or no iteration in its metrics.jsonl yet")
         os.makedirs(args.output, exist_ok=True)
         # The exit status of an earlier run is not known here: "-" in the table.
         rows = [summarise(d, name, "-", None) for name, d in directories.items()]
@@ -173,10 +193,15 @@ def main(argv=None) -> int:
     except ValueError as error:
         parser.fail(str(error))
     if not runs:
-        parser.fail("give at least one --run NAME=FLAGS")
+        parser.fail("give at least one --run NAME=FLAGS (or --existing RUN_DIR to tabulate runs made earlier)")
     names = [name for name, _ in runs]
     if len(set(names)) != len(names):
         parser.fail("run names must be distinct")
+    taken = [name for name in names if os.path.exists(os.path.join(args.output, f"{name}.log"))
+             or os.path.exists(os.path.join(args.output, name))]
+    if taken:
+        parser.fail(f"{os.path.join(args.output, taken[0])} already exists (an earlier sweep's run or log); "
+                    f"choose another --output or run name")
     os.makedirs(args.output, exist_ok=True)
     env = dict(os.environ)
     # Without this every JAX process would reserve 75% of the GPU's memory at start.
@@ -203,7 +228,8 @@ def main(argv=None) -> int:
             if process.poll() is not None:
                 ended[name] = (process.returncode, time.time() - began)
                 log.close()
-                print(f"{name}: exit {process.returncode} after {ended[name][1]:.0f} s", flush=True)
+                print(f"{name}: exit {process.returncode} after {ended[name][1]:.0f} s{_last_error(log.name)}",
+                      flush=True)
         time.sleep(1.0)
     rows = [summarise(os.path.join(args.output, name), name, *ended[name]) for name in names]
     print(write_summary(args.output, rows, {name: os.path.join(args.output, name) for name in names}))

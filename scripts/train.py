@@ -105,6 +105,10 @@ def _main(argv, where: dict) -> int:
                              "gpsjax's, the task's and the scenes' files and the library versions "
                              "(default: on unless GPSJAX_TRACE_CACHE=0; off with the compile cache)")
     args = parser.parse_args(argv)
+    # An empty value (an unset "$TASK" in a script) is a mistake, not the default.
+    for flag, value in (("--task", args.task), ("--output", args.output)):
+        if value is not None and not value.strip():
+            parser.fail(f"{flag} is empty" + (f"; the tasks: {', '.join(tasks.names())}" if flag == "--task" else ""))
     # Before jax is imported: XLA reads XLA_FLAGS once, when its backend starts.
     set_deterministic_gpu_ops(args.deterministic)
 
@@ -184,6 +188,11 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     print(f"{run.task.name}: {run.iterations} iterations, N={run.config.conditions} x M={run.config.samples}, "
           f"T={run.config.T}, {run.config.algorithm}, device {_device(args.deterministic)}; writing {output}",
           flush=True)
+    if args.resume:
+        # A run killed before its first checkpoint resumes from nothing: say so, rather
+        # than let a fresh start pass for a continued one.
+        print(f"resuming after iteration {start}, its last checkpoint" if start else
+              f"--resume: {output} holds no checkpoint yet, so training starts at iteration 1", flush=True)
     headline = run.task.headline
     rows = run_files.read_metrics(output)
     if start < run.iterations:

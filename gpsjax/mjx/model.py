@@ -75,6 +75,8 @@ def load_model(
     """
     text = isinstance(mjcf, str) and mjcf.lstrip().startswith("<")
     path = None if text else pathlib.Path(mjcf)
+    if path is not None and path.is_dir():
+        raise ValueError(f"model path {path} is a directory, not an MJCF file")
     if path is not None and not path.is_file():
         raise ValueError(f"model file not found: {path}")
     what = "MJCF string" if text else f"model file {path}"
@@ -83,8 +85,10 @@ def load_model(
     try:
         spec = mujoco.MjSpec.from_string(mjcf) if text else mujoco.MjSpec.from_file(str(path))
     except Exception as err:  # mujoco raises ValueError with a multi-line message
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ValueError(f"malformed {what}: {first}") from None
+        # Its lines joined into one: the first ("XML parse error 14:") alone does not say
+        # what or where; the next ("... Line number=3: XMLElement name=body") does.
+        lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+        raise ValueError(f"malformed {what}: {' '.join(lines) or type(err).__name__}") from None
 
     joints = tuple(joints)
     arm = None if armature is None else np.broadcast_to(np.asarray(armature, float), (len(joints),))

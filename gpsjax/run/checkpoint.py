@@ -328,11 +328,13 @@ def write_sidecar(path: str, record: dict) -> None:
     os.replace(temporary, path)
 
 
-def read_sidecar(path: str) -> dict:
+def read_sidecar(path: str, what: str = "run record") -> dict:
+    """The JSON file at ``path``; ``what`` names it in the CheckpointError of a missing or
+    unreadable one."""
     try:
         with open(path) as handle:
             return json.load(handle)
     except FileNotFoundError:
-        raise CheckpointError(f"no run record at {path}") from None
+        raise CheckpointError(f"no {what} at {path}") from None
     except (OSError, json.JSONDecodeError) as error:
-        raise CheckpointError(f"run record {path} is unreadable: {error}") from None
+        raise CheckpointError(f"{what} {path} is unreadable: {error}") from None

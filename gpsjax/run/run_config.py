@@ -74,6 +74,10 @@ class RunSettings(NamedTuple):
     start: str = "task"
 
 
+# What --set reads for a kind whose syntax is not Python's own literal.
+_ACCEPTED = {tuple: " (comma-separated integers, e.g. 64,64)", bool: " (true, false, 1 or 0)"}
+
+
 def parse_overrides(assignments: list[str]) -> dict:
     """["init_var=1e-3", "policy_hidden=64,64"] -> {field: value}, typed by GPSConfig's
     defaults; an unknown field or a value of the wrong kind is a RunError."""
@@ -96,7 +100,8 @@ def parse_overrides(assignments: list[str]) -> dict:
             else:
                 values[name] = kind(text)
         except ValueError:
-            raise RunError(f"--set {name}: {text!r} is not a valid {kind.__name__}") from None
+            raise RunError(f"--set {name}: {text!r} is not a valid {kind.__name__}"
+                           f"{_ACCEPTED.get(kind, '')}") from None
     return values
 
 

@@ -452,7 +452,7 @@ def read_best(directory: str) -> Optional[dict]:
     path = os.path.join(directory, BEST_RECORD)
     if not os.path.exists(path):
         return None
-    record = checkpoint.read_sidecar(path)
+    record = checkpoint.read_sidecar(path, "best-iteration record")
     if not isinstance(record, dict) or not isinstance(record.get("iteration"), int) or "score" not in record:
         raise checkpoint.CheckpointError(f"{path} is malformed: {record!r}"[:200])
     return record

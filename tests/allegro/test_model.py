@@ -120,6 +120,13 @@ def test_bad_files_raise_one_line_value_error(tmp_path):
     with pytest.raises(ValueError, match="malformed") as err:
         model.load_model(bad)
     assert "\n" not in str(err.value)
+    # MuJoCo's whole message on the line: which element, on which line of the file.
+    bad.write_text("<mujoco>\n<worldbody>\n<body>\n</mujoco>\n")
+    with pytest.raises(ValueError, match=r"malformed model file .*Line number=3.*name=body") as err:
+        model.load_model(bad)
+    assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="is a directory, not an MJCF file"):
+        model.load_model(tmp_path)
 
 
 def test_contact_filtering_and_friction():

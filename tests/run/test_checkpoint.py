@@ -55,3 +55,16 @@ def test_any_other_missing_array_is_still_refused(tmp_path):
     shapes["x"] = jnp.zeros(4)  # an added field does not excuse a shape mismatch
     with pytest.raises(checkpoint.CheckpointError, match="shape"):
         checkpoint.restore(str(tmp_path), shapes)
+
+
+def test_a_damaged_sidecar_is_named_for_what_it_records(tmp_path):
+    from gpsjax.run import run_files
+
+    (tmp_path / "best.json").write_text("{not json")
+    with pytest.raises(checkpoint.CheckpointError, match=r"^best-iteration record .*best\.json is unreadable"):
+        run_files.read_best(str(tmp_path))
+    (tmp_path / "run.json").write_text("{not json")
+    with pytest.raises(checkpoint.CheckpointError, match=r"^run record .*run\.json is unreadable"):
+        checkpoint.read_sidecar(str(tmp_path / "run.json"))
+    with pytest.raises(checkpoint.CheckpointError, match="^no run record at"):
+        checkpoint.read_sidecar(str(tmp_path / "missing.json"))

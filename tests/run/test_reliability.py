@@ -9,6 +9,7 @@ the final state. Only the Ctrl-C test starts a process of its own.
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -169,6 +170,11 @@ def test_resume_after_a_kill_repairs_and_equals_the_uninterrupted_run(kill, stra
     out, err = capsys.readouterr()
     assert (warning is None or warning in err) and "Traceback" not in err
     assert "best validation iteration 3 " in out
+    # Where it resumed from, said: a kill before the first checkpoint starts over.
+    if kill is _kill_before_the_first_checkpoint:
+        assert "holds no checkpoint yet, so training starts at iteration 1" in out
+    else:
+        assert re.search(r"resuming after iteration [1-3], its last checkpoint", out), out
     _assert_same_run(directory, straight)
 
 

@@ -243,6 +243,9 @@ def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsy
 
 @pytest.mark.parametrize("args, message", [
     (["--task", "juggling"], "unknown task"),
+    (["--task", ""], "--task is empty; the tasks: cuboid"),
+    (["--set", "policy_hidden=[64]"], "comma-separated integers, e.g. 64,64"),
+    (["--set", "policy_time_input=yes"], "(true, false, 1 or 0)"),
     (["--iterations", "0"], "positive"),
     (["--samples", "-3"], "positive"),
     (["--conditions", "two"], "not an integer"),
@@ -271,6 +274,14 @@ def test_bad_arguments_get_one_line_and_exit_2(args, message, capsys, tmp_path):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not (tmp_path / "x").exists()
+
+
+def test_an_empty_output_is_refused_not_replaced_by_the_default(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(["--task", "pointmass", "--output", ""])
+    assert exit_info.value.code == 2 and "--output is empty" in capsys.readouterr().err
+    assert not os.listdir(tmp_path)  # no runs/pointmass-seed0 in its place
 
 
 def test_refuses_to_overwrite_or_mismatched_resume(runs, capsys):

@@ -87,3 +87,46 @@ def test_existing_runs_are_tabulated_and_plotted_without_starting_any(tmp_path, 
     with pytest.raises(SystemExit):
         sweep.main(["--output", str(tmp_path / "t2"), "--existing", str(tmp_path / "none")])
     assert "not a run directory" in capsys.readouterr().err
+
+
+def _refused(argv, capsys) -> str:
+    with pytest.raises(SystemExit) as exit_info:
+        sweep.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_a_sweep_never_overwrites_an_earlier_one_and_refuses_bad_flags_in_one_line(tmp_path, capsys):
+    output = tmp_path / "sweep"
+    output.mkdir()
+    (output / "a.log").write_text("an earlier sweep's log\n")
+    # A second --run sweep into the same folder would rewrite a.log (and a's run): refused
+    # before anything starts, the log kept.
+    assert "already exists" in _refused(["--output", str(output), "--run", "a=--task pointmass"], capsys)
+    assert (output / "a.log").read_text() == "an earlier sweep's log\n"
+    (output / "summary.md").write_text("| earlier |\n")
+    assert "already holds a summary" in _refused(["--output", str(output), "--run", "b=--task pointmass"], capsys)
+    a_file = tmp_path / "afile"
+    a_file.write_text("x")
+    assert "is not a directory" in _refused(["--output", str(a_file), "--run", "a=--task pointmass"], capsys)
+    for timeout in ("-5", "0", "nan", "soon"):
+        assert "--timeout" in _refused(["--output", str(tmp_path / "t"), "--timeout", timeout,
+                                        "--run", "a=--task pointmass"], capsys)
+    assert not (tmp_path / "t").exists()
+
+
+def test_an_existing_run_without_an_iteration_is_refused(tmp_path, capsys):
+    empty = str(tmp_path / "empty")
+    _fake_run(empty, [], best_iteration=0)
+    err = _refused(["--output", str(tmp_path / "table"), "--existing", empty], capsys)
+    assert "no iteration" in err and not (tmp_path / "table").exists()
+
+
+def test_a_failed_runs_reason_reaches_the_console(tmp_path):
+    log = tmp_path / "a.log"
+    log.write_text("python train.py --task nosuch\ntrain.py: error: unknown task 'nosuch'\n")
+    assert sweep._last_error(str(log)) == ": train.py: error: unknown task 'nosuch'"
+    log.write_text("python train.py\niteration 3: cost=1\n")
+    assert sweep._last_error(str(log)) == ""
+    assert sweep._last_error(str(tmp_path / "missing.log")) == ""
