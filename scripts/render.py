@@ -503,7 +503,8 @@ def main(argv=None) -> int:
         record = checkpoint.read_sidecar(os.path.join(args.run_dir, run_files.RUN_RECORD))
         if not isinstance(record, dict):
             raise run_config.RunError(f"run record in {args.run_dir} is malformed")
-        task = run_config.resolve_task(record.get("task"), tasks.get)
+        task = run_config.resolve_task(record.get("task"), tasks.get,
+                                       os.path.join(args.run_dir, run_files.RUN_RECORD))
     except (run_config.RunError, checkpoint.CheckpointError) as error:
         parser.fail(str(error))
     if task.render is None:

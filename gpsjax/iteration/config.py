@@ -165,7 +165,7 @@ class GPSConfig:
         if (not isinstance(hidden, tuple) or not hidden
                 or any(not isinstance(h, int) or isinstance(h, bool) or h < 1 for h in hidden)):
             problems.append(f"policy_hidden must be one or more positive layer widths, got {hidden!r}")
-        if isinstance(self.T, int) and self.T < 2:
+        if isinstance(self.T, int) and 1 <= self.T < 2:  # T < 1 is said above already
             problems.append(f"T must be at least 2, got {self.T}")
         if self.algorithm not in ALGORITHMS:
             problems.append(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")

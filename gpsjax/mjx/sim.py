@@ -210,6 +210,9 @@ def make_environment(
     observe = observe or state
     if action_to_ctrl is None:
         dU = mj_model.nu
+        if dU == 0:
+            raise ValueError("make_environment: the model has no actuators, so nothing for GPS to control "
+                             "(add <actuator> elements, or give action_to_ctrl and dU)")
         lo, hi = (np.asarray(b, np.float32) for b in ctrl_bounds(mj_model))
     else:
         if dU is None:

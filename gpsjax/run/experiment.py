@@ -496,7 +496,7 @@ def load_run(directory: str, tasks: TaskSource, best: bool = False) -> Run:
         seed = int(record["seed"])
     except (KeyError, TypeError, ValueError) as error:
         raise RunError(f"run record in {directory} is malformed: {error}") from None
-    task = resolve_task(name, tasks)
+    task = resolve_task(name, tasks, os.path.join(directory, RUN_RECORD))
     overrides = config.to_dict()
     overrides["iterations"] = record.get("iterations", 1)
     run = build_run(directory, task, seed, overrides, int(record.get("test_conditions", 1)),

@@ -39,10 +39,12 @@ def check_task(task, where: str) -> Task:
     return task
 
 
-def resolve_task(name: str, tasks: TaskSource) -> Task:
+def resolve_task(name: str, tasks: TaskSource, source: Optional[str] = None) -> Task:
     """The Task of a run whose record names ``name``: ``tasks`` itself when it is a Task
     (RunError if its name differs), else ``tasks(name)`` (a LookupError from it becomes a
-    RunError: scripts pass ``tasks.get``)."""
+    RunError: scripts pass ``tasks.get``). ``source``: the file the name was read from
+    (a run's run.json), named in that RunError."""
+    where = f"{source} names " if source else ""
     if isinstance(tasks, Task):
         if tasks.name != name:
             raise RunError(f"the run is of task {name!r}, not {tasks.name!r}")
@@ -54,8 +56,8 @@ def resolve_task(name: str, tasks: TaskSource) -> Task:
     except LookupError as error:
         # A resolver says "no such task" with a LookupError (tasks.get's UnknownTask, or a
         # dict's KeyError); here that is a request that cannot be honoured.
-        raise RunError(f"unknown task {name!r}" if isinstance(error, KeyError) or not str(error)
-                       else str(error)) from None
+        raise RunError(where + (f"unknown task {name!r}" if isinstance(error, KeyError) or not str(error)
+                                else str(error))) from None
     return check_task(task, f"the task resolver for {name!r}")
 
 

@@ -224,7 +224,8 @@ def resume_settings(directory: str, tasks: TaskSource, task: Optional[str] = Non
                            f"or choose another --output")
     iterations = (overrides or {}).get("iterations")
     values["iterations"] = int(record.get("iterations", 1)) if iterations is None else iterations
-    return RunSettings(task=resolve_task(stored["task"], tasks), seed=stored["seed"], overrides=values,
+    return RunSettings(task=resolve_task(stored["task"], tasks, os.path.join(directory, RUN_RECORD)),
+                       seed=stored["seed"], overrides=values,
                        test_conditions=stored["test_conditions"],
                        validation_conditions=stored["validation_conditions"], start=stored["start"])
 

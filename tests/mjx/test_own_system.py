@@ -42,6 +42,11 @@ def test_generic_model_and_environment():
         env.reset(env.params, jnp.zeros(3))
     with pytest.raises(ValueError, match="^malformed MJCF string: "):
         model.load_model("<mujoco><worldbody>")
+    # A model without actuators has nothing to control: refused, not an environment with dU = 0.
+    passive = model.load_model("<mujoco><worldbody><body><joint type='slide'/><geom size='0.1'/></body>"
+                               "</worldbody></mujoco>")
+    with pytest.raises(ValueError, match="the model has no actuators"):
+        sim.make_environment(*passive, substeps=1)
 
 
 def test_own_system_example_cost_falls(capsys):
