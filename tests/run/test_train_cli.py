@@ -276,6 +276,14 @@ def test_bad_arguments_get_one_line_and_exit_2(args, message, capsys, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.parametrize("horizon, problem", [("0", "T must be a positive integer, got 0"),
+                                              ("1", "T must be at least 2, got 1")])
+def test_a_horizon_below_two_is_one_problem(horizon, problem, capsys, tmp_path):
+    with pytest.raises(SystemExit):
+        train.main(["--task", "pointmass", "--set", f"T={horizon}", "--output", str(tmp_path / "x")])
+    assert capsys.readouterr().err.strip().endswith(f"error: {problem}")
+
+
 def test_an_empty_output_is_refused_not_replaced_by_the_default(capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exit_info:
