@@ -583,7 +583,9 @@ def main(argv=None) -> int:
         import imageio.v3 as iio
 
         paths = final_frame_paths(args.final_frame, args.conditions)
-        for path, frame in zip(paths, frames):
+        # frames first: zip then runs the generator to its end, which closes its progress
+        # bar at n/n (with paths first it stopped one frame short of it).
+        for frame, path in zip(frames, paths):
             iio.imwrite(path, frame)
         print(f"wrote {', '.join(paths)}: the final state of {args.conditions} clip(s) after {T} steps, "
               f"{args.width}x{args.height}, OpenGL {backend}{ghost}")
