@@ -144,14 +144,17 @@ def write_summary(output: str, rows: list[dict], directories: dict[str, str]) ->
 
 
 def _last_error(log_path: str) -> str:
-    """': <the log's last line>' where a run's log ends in an error line (a failed run's
-    reason on the console, not only in its log), else ''."""
+    """': <the log's last line>' where a failed run's log ends in an error (train.py's
+    one-line "error: ..." or a traceback's last line, "SomeError: ..."), so its reason is
+    on the console and not only in its log; else ''."""
+    import re
+
     try:
         lines = [line.strip() for line in open(log_path, errors="replace") if line.strip()]
     except OSError:
         return ""
     last = lines[-1] if len(lines) > 1 else ""  # the first line is the command itself
-    return f": {last}" if "error" in last.lower() else ""
+    return f": {last}" if re.search(r"(^|\s)error: |^\w*(Error|Exception)\b", last) else ""
 
 
 def main(argv=None) -> int:
@@ -163,6 +166,8 @@ def main(argv=None) -> int:
     parser.add_argument("--timeout", type=positive_float, default=None,
                         help="seconds before every run still going is stopped")
     args = parser.parse_args(argv)
+    if not args.output.strip():
+        parser.fail("--output is empty")
     if os.path.exists(args.output) and not os.path.isdir(args.output):
         parser.fail(f"--output {args.output} exists and is not a directory")
     # A sweep writes summary.*, curves.png and (with --run) its runs' logs: an earlier
@@ -197,8 +202,11 @@ def main(argv=None) -> int:
     names = [name for name, _ in runs]
     if len(set(names)) != len(names):
         parser.fail("run names must be distinct")
-    taken = [name for name in names if os.path.exists(os.path.join(args.output, f"{name}.log"))
-             or os.path.exists(os.path.join(args.output, name))]
+    # A run given --resume continues its own directory and appends to its log (a sweep
+    # stopped by --timeout resumes in place); any other run there would replace them.
+    resumed = {name for name, flags in runs if "--resume" in flags}
+    taken = [name for name in names if name not in resumed and (
+        os.path.exists(os.path.join(args.output, f"{name}.log")) or os.path.exists(os.path.join(args.output, name)))]
     if taken:
         parser.fail(f"{os.path.join(args.output, taken[0])} already exists (an earlier sweep's run or log); "
                     f"choose another --output or run name")
@@ -211,7 +219,7 @@ def main(argv=None) -> int:
     for name, flags in runs:
         if "--task" not in flags:
             flags = ["--task", "finger", *flags]
-        log = open(os.path.join(args.output, f"{name}.log"), "w")
+        log = open(os.path.join(args.output, f"{name}.log"), "a" if name in resumed else "w")
         command = [sys.executable, train, "--no-progress", "--output", os.path.join(args.output, name), *flags]
         log.write(" ".join(shlex.quote(c) for c in command) + "\n")
         log.flush()
@@ -228,8 +236,8 @@ def main(argv=None) -> int:
             if process.poll() is not None:
                 ended[name] = (process.returncode, time.time() - began)
                 log.close()
-                print(f"{name}: exit {process.returncode} after {ended[name][1]:.0f} s{_last_error(log.name)}",
-                      flush=True)
+                reason = _last_error(log.name) if process.returncode else ""
+                print(f"{name}: exit {process.returncode} after {ended[name][1]:.0f} s{reason}", flush=True)
         time.sleep(1.0)
     rows = [summarise(os.path.join(args.output, name), name, *ended[name]) for name in names]
     print(write_summary(args.output, rows, {name: os.path.join(args.output, name) for name in names}))

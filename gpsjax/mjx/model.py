@@ -75,6 +75,8 @@ def load_model(
     """
     text = isinstance(mjcf, str) and mjcf.lstrip().startswith("<")
     path = None if text else pathlib.Path(mjcf)
+    if path is not None and not str(mjcf).strip():
+        raise ValueError("the model path is empty")
     if path is not None and path.is_dir():
         raise ValueError(f"model path {path} is a directory, not an MJCF file")
     if path is not None and not path.is_file():

@@ -208,11 +208,11 @@ def make_environment(
     own_reset = reset or joint_reset_fn(mj_model)
     state = state or joint_state_fn(mj_model)
     observe = observe or state
+    if mj_model.nu == 0:  # an action reaches the model only through its actuators' ctrl
+        raise ValueError("make_environment: the model has no actuators, so nothing for GPS to control "
+                         "(add <actuator> elements to the MJCF)")
     if action_to_ctrl is None:
         dU = mj_model.nu
-        if dU == 0:
-            raise ValueError("make_environment: the model has no actuators, so nothing for GPS to control "
-                             "(add <actuator> elements, or give action_to_ctrl and dU)")
         lo, hi = (np.asarray(b, np.float32) for b in ctrl_bounds(mj_model))
     else:
         if dU is None:

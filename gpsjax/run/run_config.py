@@ -44,7 +44,7 @@ def resolve_task(name: str, tasks: TaskSource, source: Optional[str] = None) -> 
     (RunError if its name differs), else ``tasks(name)`` (a LookupError from it becomes a
     RunError: scripts pass ``tasks.get``). ``source``: the file the name was read from
     (a run's run.json), named in that RunError."""
-    where = f"{source} names " if source else ""
+    where = f"{source}: " if source else ""
     if isinstance(tasks, Task):
         if tasks.name != name:
             raise RunError(f"the run is of task {name!r}, not {tasks.name!r}")

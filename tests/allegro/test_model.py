@@ -127,6 +127,8 @@ def test_bad_files_raise_one_line_value_error(tmp_path):
     assert "\n" not in str(err.value)
     with pytest.raises(ValueError, match="is a directory, not an MJCF file"):
         model.load_model(tmp_path)
+    with pytest.raises(ValueError, match="^the model path is empty$"):
+        model.load_model("")
 
 
 def test_contact_filtering_and_friction():

@@ -66,7 +66,7 @@ def test_missing_or_corrupt_run_directory(tmp_path, capsys):
     (tmp_path / "run.json").write_text("{not json")
     assert "unreadable" in _one_line_exit(capsys, [str(tmp_path)])
     (tmp_path / "run.json").write_text('{"task": "juggling"}')
-    assert f"{tmp_path / 'run.json'} names unknown task 'juggling'" in _one_line_exit(capsys, [str(tmp_path)])
+    assert f"{tmp_path / 'run.json'}: unknown task 'juggling'" in _one_line_exit(capsys, [str(tmp_path)])
 
 
 @pytest.mark.parametrize("args, message", [

@@ -114,6 +114,7 @@ def test_a_sweep_never_overwrites_an_earlier_one_and_refuses_bad_flags_in_one_li
         assert "--timeout" in _refused(["--output", str(tmp_path / "t"), "--timeout", timeout,
                                         "--run", "a=--task pointmass"], capsys)
     assert not (tmp_path / "t").exists()
+    assert "--output is empty" in _refused(["--output", "", "--run", "a=--task pointmass"], capsys)
 
 
 def test_an_existing_run_without_an_iteration_is_refused(tmp_path, capsys):
@@ -129,4 +130,33 @@ def test_a_failed_runs_reason_reaches_the_console(tmp_path):
     assert sweep._last_error(str(log)) == ": train.py: error: unknown task 'nosuch'"
     log.write_text("python train.py\niteration 3: cost=1\n")
     assert sweep._last_error(str(log)) == ""
+    # A finished run's last line names its plot: an output called error-scale is no error.
+    log.write_text("python train.py\nplot: sweeps/error-scale/a/learning_curve.png\n")
+    assert sweep._last_error(str(log)) == ""
+    log.write_text("python train.py\nTraceback (most recent call last):\nRuntimeError: boom\n")
+    assert sweep._last_error(str(log)) == ": RuntimeError: boom"
     assert sweep._last_error(str(tmp_path / "missing.log")) == ""
+
+
+def test_a_run_given_resume_continues_in_place_and_appends_to_its_log(tmp_path, monkeypatch):
+    output = tmp_path / "sweep"
+    (output / "a").mkdir(parents=True)
+    (output / "a.log").write_text("the first part's log\n")
+    started = []
+
+    class Finished:  # stands in for train.py's process: records its command, exits 0 at once
+        def __init__(self, command, stdout, **_):
+            started.append(command)
+            self.returncode = 0
+
+        def poll(self):
+            return 0
+
+        def terminate(self):
+            pass
+
+    monkeypatch.setattr(sweep.subprocess, "Popen", Finished)
+    assert sweep.main(["--output", str(output), "--run", "a=--task pointmass --resume"]) == 0
+    log = (output / "a.log").read_text()
+    assert log.startswith("the first part's log\n") and "--resume" in log.splitlines()[1]
+    assert started[0][-3:] == ["--task", "pointmass", "--resume"]

@@ -74,7 +74,7 @@ def test_an_unknown_name_is_one_line_and_a_run_error_where_a_run_asks():
     with pytest.raises(run_config.RunError, match=r"^unknown task 'juggling'$"):
         run_config.resolve_task("juggling", {}.__getitem__)
     # A name read from a run's record says where it came from (a task renamed since).
-    with pytest.raises(run_config.RunError, match=r"^runs/a/run.json names unknown task 'juggling'; choose one of "):
+    with pytest.raises(run_config.RunError, match=r"^runs/a/run.json: unknown task 'juggling'; choose one of "):
         run_config.resolve_task("juggling", tasks.get, "runs/a/run.json")
 
 
