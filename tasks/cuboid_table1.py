@@ -27,7 +27,6 @@ import dataclasses
 
 import numpy as np
 
-from gpsjax.run.task import Task
 from tasks import cuboid
 
 POSITION_RANGE = ((0.05, 0.15), (-0.01, 0.01), (0.0, 0.0))
@@ -39,24 +38,13 @@ def sample_training_conditions(rng: np.random.Generator, n: int) -> np.ndarray:
     return cuboid.sample_conditions(rng, n, POSITION_RANGE, RPY_RANGE)
 
 
-class CuboidTable1Task(Task):
-    """Trains on Table 1's poses; tests, validates and evaluates on the cuboid's."""
-
-    def test_conditions(self, seed: int, n: int) -> np.ndarray:
-        return cuboid.TASK.test_conditions(seed, n)
-
-    def validation_conditions(self, seed: int, n: int) -> np.ndarray:
-        return cuboid.TASK.validation_conditions(seed, n)
-
-    def fresh_conditions(self, seed: int, n: int) -> np.ndarray:
-        return cuboid.TASK.fresh_conditions(seed, n)
-
-
-TASK = CuboidTable1Task(**{
-    **{field.name: getattr(cuboid.TASK, field.name) for field in dataclasses.fields(cuboid.TASK)},
-    "name": "cuboid-table1",
-    "description": "reconfiguring the cuboid, trained on the thesis text's Table 1 poses (x 0.1 +- 0.05 m)",
-    "sample_conditions": sample_training_conditions,
+TASK = dataclasses.replace(
+    cuboid.TASK,
+    name="cuboid-table1",
+    description="reconfiguring the cuboid, trained on the thesis text's Table 1 poses (x 0.1 +- 0.05 m)",
+    sample_conditions=sample_training_conditions,
+    # Tested, validated and evaluated on the cuboid's own poses (the same streams).
+    sample_unseen_conditions=cuboid.sample_conditions,
     # The thesis code's four conditions come from its own (narrow) range, not Table 1's.
-    "thesis_conditions": None,
-})
+    thesis_conditions=None,
+)

@@ -345,26 +345,15 @@ def render_target(mj_model, qpos: np.ndarray):
     return goal, ("cylinder_stripe",)
 
 
-class CylinderTask(Task):
-    """The thesis drew the policy's unseen conditions from a narrower placement range than
-    the training ones: unseen, validation and fresh conditions use it."""
-
-    def test_conditions(self, seed: int, n: int) -> np.ndarray:
-        return sample_policy_conditions(np.random.default_rng([seed, 1]), n)
-
-    def validation_conditions(self, seed: int, n: int) -> np.ndarray:
-        return sample_policy_conditions(np.random.default_rng([seed, 3]), n)
-
-    def fresh_conditions(self, seed: int, n: int) -> np.ndarray:
-        return sample_policy_conditions(np.random.default_rng([seed, 2]), n)
-
-
-TASK = CylinderTask(
+TASK = Task(
     name="cylinder",
     description="rolling a fixed cylinder by 180 deg (thesis 4.3)",
     make_env=make_env,
     cost=cost,
     sample_conditions=sample_conditions,
+    # The thesis drew the policy's unseen conditions from a narrower placement range than
+    # the training ones: unseen, validation and fresh conditions use it.
+    sample_unseen_conditions=sample_policy_conditions,
     thesis_conditions=thesis_conditions,
     # Jitter (GPSConfig.condition_jitter, in metres) moves the placement only: the joints'
     # initial angles are a condition's identity for its local controller.

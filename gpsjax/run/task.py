@@ -44,7 +44,7 @@ class Task:
     its file name with ``_`` read as ``-``); make_env() -> Environment (built once per process);
     cost: l(x [dX], u [dU]) -> []; sample_conditions(rng, n) -> [n, dC] condition
     parameters (training and unseen test conditions come from the same distribution with
-    different seeds); metrics(X [B, T, dX], U [B, T, dU]) -> {name: [B]} per-rollout
+    different seeds, unless ``sample_unseen_conditions`` is given); metrics(X [B, T, dX], U [B, T, dU]) -> {name: [B]} per-rollout
     numbers; headline: the metric the progress bar and summary table lead with;
     defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
     algorithm_defaults: {algorithm: fields} applied over ``defaults`` for that algorithm;
@@ -66,7 +66,10 @@ class Task:
     observation entry (0: never noised), or None where the task allows no input noise;
     history_entries: (start, stop) of o kept by ``GPSConfig.policy_history`` (None: all);
     privileged_state: indices of x given to the policy by ``GPSConfig.policy_state_input``
-    (None: the task defines none; gpsjax.iteration.policy_inputs)."""
+    (None: the task defines none; gpsjax.iteration.policy_inputs);
+    sample_unseen_conditions(rng, n) -> [n, dC]: the distribution of the unseen, validation
+    and fresh conditions where it differs from the training one (None: ``sample_conditions``),
+    e.g. the thesis' narrower range for the cylinder's policy."""
 
     name: str
     description: str
@@ -95,6 +98,8 @@ class Task:
     history_entries: Optional[tuple] = None
     # Entries of x that ``GPSConfig.policy_state_input`` hands the policy (None: not defined).
     privileged_state: Optional[tuple] = None
+    # Where unseen, validation and fresh conditions come from, if not sample_conditions.
+    sample_unseen_conditions: Optional[Callable[[np.random.Generator, int], np.ndarray]] = None
 
     def training_conditions(self, seed: int, n: int, sampling: str = "random") -> np.ndarray:
         """[n, dC]. ``sampling`` "random": n independent draws (the thesis); "stratified":
@@ -116,16 +121,19 @@ class Task:
 
     def test_conditions(self, seed: int, n: int) -> np.ndarray:
         # A different stream from training: "unseen" conditions are never trained on.
-        return self.sample_conditions(np.random.default_rng([seed, 1]), n)
+        return self._unseen(np.random.default_rng([seed, 1]), n)
 
     def validation_conditions(self, seed: int, n: int) -> np.ndarray:
         # A third stream: for choosing the best iteration without looking at the test set.
-        return self.sample_conditions(np.random.default_rng([seed, 3]), n)
+        return self._unseen(np.random.default_rng([seed, 3]), n)
 
     def fresh_conditions(self, seed: int, n: int) -> np.ndarray:
         # A fourth stream, for evaluate.py and render.py after training: with any seed,
         # never a run's training, test or validation conditions.
-        return self.sample_conditions(np.random.default_rng([seed, 2]), n)
+        return self._unseen(np.random.default_rng([seed, 2]), n)
+
+    def _unseen(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        return (self.sample_unseen_conditions or self.sample_conditions)(rng, n)
 
 
 _NORMAL = statistics.NormalDist()
