@@ -44,8 +44,8 @@ class Task:
     its file name with ``_`` read as ``-``); make_env() -> Environment (built once per process);
     cost: l(x [dX], u [dU]) -> []; sample_conditions(rng, n) -> [n, dC] condition
     parameters (training and unseen test conditions come from the same distribution with
-    different seeds, unless ``sample_unseen_conditions`` is given); metrics(X [B, T, dX], U [B, T, dU]) -> {name: [B]} per-rollout
-    numbers; headline: the metric the progress bar and summary table lead with;
+    different seeds, unless ``sample_unseen_conditions`` is given); metrics(X [B, T, dX],
+    U [B, T, dU]) -> {name: [B]} per-rollout numbers; headline: the metric the progress bar and summary table lead with;
     defaults: GPSConfig fields and ``iterations`` that reproduce the thesis setting;
     algorithm_defaults: {algorithm: fields} applied over ``defaults`` for that algorithm;
     start_defaults: {start: fields} applied over both for that start ("zero", a name of
