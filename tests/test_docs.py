@@ -70,9 +70,12 @@ def test_the_figures_folder_stays_small():
 
 
 def test_the_fixed_set_evaluations_are_their_files():
-    """The 1,000-placement table's mean error, median (where a table gives it) and success:
-    the 'global policy, unseen' row of each evaluate.py output it names ({last,best} is two
-    files)."""
+    """The 1,000-placement tables' mean error, median (where a table gives it), success and
+    boxes dropped per 100 (where it gives them): the 'global policy, unseen' row of each
+    evaluate.py output it names ({last,best} is two files), read by its column names, the
+    error being the headline metric of the task the file names."""
+    import tasks
+
     report = _text(os.path.join("docs", "results.md"))
     rows = [line for line in report.splitlines() if line.startswith("|") and "eval1000.txt" in line]
     assert rows
@@ -80,14 +83,22 @@ def test_the_fixed_set_evaluations_are_their_files():
         name = re.search(r"`([^`]+eval1000\.txt)`", row).group(1)
         cells = [cell.strip() for cell in row.strip("|").split("|")]
         for which, cell in zip(("last", "best"), cells[1:3]):
-            mean, median, success = re.match(r"([\d.]+)(?: / ([\d.]+))? / ([\d.]+) %", cell).groups()
-            text = open(os.path.join(FIGURES, name.replace("{last,best}", which))).read()
-            unseen = next(line for line in text.splitlines() if line.startswith("global policy, unseen"))
-            # 'unseen', cost, |angle|, error, success, diverged, median error (newer files)
-            values = unseen.split()[4:]
-            assert f"{float(values[3]):.2f}" == mean and f"{100 * float(values[4]):.1f}" == success, (name, which)
+            mean, median, success, dropped = re.match(
+                r"([\d.]+)(?: / ([\d.]+))? / ([\d.]+) %(?: \(([\d.]+) dropped\))?", cell).groups()
+            lines = open(os.path.join(FIGURES, name.replace("{last,best}", which))).read().splitlines()
+            headline = tasks.get(lines[0].split()[0]).headline  # "cuboid run DIR after 80 iterations ..."
+            header = next(line for line in lines if line.split()[:1] == ["conditions"])
+            # "median final_marker_error_cm" is one column; the data rows lead with
+            # "global policy, unseen 1000 unseen", five words for the header's "conditions".
+            names = re.sub(r"median (\S+)", r"median_\1", header).split()[1:]
+            unseen = next(line for line in lines if line.startswith("global policy, unseen"))
+            column = dict(zip(names, unseen.split()[5:], strict=True))
+            assert f"{float(column[headline]):.2f}" == mean, (name, which, headline)
+            assert f"{100 * float(column['success']):.1f}" == success, (name, which)
             if median is not None:
-                assert values[6] == median, (name, which, values)
+                assert column[f"median_{headline}"] == median, (name, which, column)
+            if dropped is not None:
+                assert f"{100 * float(column['dropped_fraction']):.1f}" == dropped, (name, which, column)
 
 
 def test_the_readme_results_are_the_reports():
