@@ -92,11 +92,11 @@ def _main(argv, where: dict) -> int:
                         help="deterministic GPU ops (XLA_FLAGS=--xla_gpu_deterministic_ops=true, appended to "
                              "any XLA_FLAGS given): same seed, same GPU, same numbers, resume included; "
                              "CPU runs repeat without it (default: %(default)s)")
-    parser.add_argument("--one-rollout", action="store_true",
+    parser.add_argument("--one-rollout", action=argparse.BooleanOptionalAction, default=True,
                         help="one program per iteration: its samples and the previous state's evaluation "
-                             "simulated as one batch (issue 16; equal numbers up to float rounding, one extra "
-                             "iteration's work at the end; a run may be resumed with or without it; "
-                             "default: two programs)")
+                             "simulated as one batch (equal numbers up to float rounding, one compile fewer, one "
+                             "extra iteration's work at the end; a run may be resumed with or without it; "
+                             "--no-one-rollout: an iteration program and an evaluation program; default: on)")
     parser.add_argument("--trace-cache", action=argparse.BooleanOptionalAction,
                         default=os.environ.get("GPSJAX_TRACE_CACHE", "1") != "0",
                         help="keep the traced programs beside the compile cache (DIR/traced), so a warm start "

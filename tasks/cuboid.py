@@ -378,7 +378,10 @@ TASK = Task(
     plot_metrics=METRIC_NAMES[1:],  # one panel each, as thesis Fig. 18
     defaults=dict(iterations=80, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
-                  init_var=1e-3, nu_min=5e-3, obs_scale="group"),
+                  init_var=1e-3, nu_min=5e-3, obs_scale="group",
+                  # The thesis' one eta per dual-search pass: every cuboid result in
+                  # docs/results.md used it; eight at once is measured on finger only.
+                  eta_candidates=1),
     render=RenderView(hand.scene_path("cuboid"), target=render_target, taxels=True),
     # 2-core CPU with other jobs loading it (load ~8): first iteration 252 s (T = 10), later 12 s
     cpu_compile_seconds=240.0,

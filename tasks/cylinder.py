@@ -372,7 +372,10 @@ TASK = Task(
     defaults=dict(iterations=50, T=100, conditions=16, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
                   init_var=1e-3, nu_min=5e-3, obs_scale="group",
-                  policy_time_input=True, policy_history=3, memory_states=4),
+                  policy_time_input=True, policy_history=3, memory_states=4,
+                  # The thesis' one eta per dual-search pass: every cylinder result in
+                  # docs/results.md used it; eight at once is measured on finger only.
+                  eta_candidates=1),
     starts={"press": press_controllers},
     render=RenderView(hand.scene_path("cylinder"), target=render_target, taxels=True),
     # 2-core CPU with other jobs loading it (load ~7): first iteration 212 s (T = 20), later 13 s

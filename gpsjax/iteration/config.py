@@ -39,8 +39,9 @@ class GPSConfig:
     em_iterations: int = static(10)
     eta_iterations: int = static(50)  # max dual-search steps (facts §6: <= 50)
     # eta values per dual-search round, evaluated at once (1: the thesis' sequential search;
-    # K > 1 trades K-fold work per round for fewer sequential rounds, which pays on a GPU)
-    eta_candidates: int = static(1)
+    # K > 1 trades K-fold work per round for fewer sequential rounds, which pays on a GPU;
+    # a task's defaults may pin 1, and docs/performance.md has the measurements)
+    eta_candidates: int = static(8)
     inner_iterations: int = static(1)  # BADMM inner loop (facts §5: 1)
     policy_hidden: tuple = static((150,) * 6)
     policy_steps: int = static(4000)  # Adam steps per S-step (thesis code: 10k)

@@ -321,7 +321,7 @@ def _programs(trace_cache=None):
             trace_cache.wrap("gps_iteration_evaluating", gps._gps_iteration_evaluating))
 
 
-def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[bool] = None,
+def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bool] = None,
             trace_cache=None) -> Iterable[dict]:
     """Runs iterations start..iterations-1, saving after each; yields each metrics row.
 
@@ -330,7 +330,7 @@ def iterate(run: Run, start: int, one_rollout: bool = False, overlap: Optional[b
     the device's; on CPU it is dispatched after them.
     ``seconds`` in a row is the wall-clock time between consecutive rows.
 
-    ``one_rollout``: one program per iteration (``gps_iteration_evaluating``), whose
+    ``one_rollout`` (default): one program per iteration (``gps_iteration_evaluating``), whose
     samples and the evaluation of the state it starts from are one MJX batch, so a
     state's evaluation arrives with the next iteration: row k is written once iteration
     k + 1 is done, and the run ends with one iteration computed only for the evaluation

@@ -83,23 +83,25 @@ def mdgps_run():
 
 
 @pytest.fixture(scope="module")
-def parallel_eta_run():
-    """BADMM whose dual search evaluates 8 values of eta per round (issue 16's lever)."""
-    return _train("badmm", eta_candidates=8)
+def sequential_eta_run():
+    """BADMM with the thesis' dual search: one value of eta per pass (the default evaluates
+    8 per round)."""
+    return _train("badmm", eta_candidates=1)
 
 
-@pytest.mark.parametrize("algorithm", ["badmm", "mdgps", "badmm, 8 eta per round"])
+@pytest.mark.parametrize("algorithm", ["badmm", "mdgps", "badmm, one eta per pass"])
 def test_reaches_the_optimal_cost_and_generalises(algorithm, request):
     if algorithm == "badmm":
         (problem, state, history), _ = request.getfixturevalue("badmm_run")
+        assert state.config.eta_candidates == 8
     elif algorithm == "mdgps":
         problem, state, history, _ = request.getfixturevalue("mdgps_run")
     else:
-        problem, state, history = request.getfixturevalue("parallel_eta_run")
-        # Fewer sequential search rounds than the thesis' one-eta-per-pass search needed.
-        (_, _, sequential), _ = request.getfixturevalue("badmm_run")
+        problem, state, history = request.getfixturevalue("sequential_eta_run")
+        # The default's 8 values per round need fewer sequential rounds than this search.
+        (_, _, parallel), _ = request.getfixturevalue("badmm_run")
         rounds = lambda h: np.mean([np.mean(m["eta_iterations"]) for m in h])
-        assert rounds(history) < 0.6 * rounds(sequential), (rounds(history), rounds(sequential))
+        assert rounds(parallel) < 0.6 * rounds(history), (rounds(parallel), rounds(history))
     T = state.config.T
     optimum = _optimum(problem.conditions, T)
     unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 16))

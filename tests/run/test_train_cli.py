@@ -60,39 +60,47 @@ def test_resume_reproduces_an_uninterrupted_run(runs):
 
 
 @pytest.fixture(scope="module")
-def one_rollout_runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("one-rollout")
+def two_program_runs(tmp_path_factory):
+    """The loop of --no-one-rollout: an iteration program and an evaluation program."""
+    root = tmp_path_factory.mktemp("two-programs")
     straight, resumed = str(root / "straight"), str(root / "resumed")
-    assert _train("--iterations", "3", "--output", straight, "--one-rollout") == 0
-    assert _train("--iterations", "2", "--output", resumed, "--one-rollout") == 0
-    assert _train("--iterations", "3", "--output", resumed, "--resume", "--one-rollout") == 0
+    assert _train("--iterations", "3", "--output", straight, "--no-one-rollout") == 0
+    assert _train("--iterations", "2", "--output", resumed, "--no-one-rollout") == 0
+    assert _train("--iterations", "3", "--output", resumed, "--resume", "--no-one-rollout") == 0
     return straight, resumed
 
 
-def test_one_rollout_rows_evaluate_their_own_checkpoint_and_resume_equally(one_rollout_runs, runs):
-    """With --one-rollout a state's evaluation comes from the next iteration's program, so
-    each metrics row must still describe its own checkpoint: row k's numbers equal
-    ``evaluate`` of checkpoint k + 1; a resumed run equals an uninterrupted one; and it
-    learns as the two-program loop does (same rows, same falling cost)."""
+def test_one_rollout_rows_evaluate_their_own_checkpoint_and_resume_equally(runs, two_program_runs):
+    """In the default loop (one rollout) a state's evaluation comes from the next
+    iteration's program, so each metrics row must still describe its own checkpoint: row
+    k's numbers equal ``evaluate`` of checkpoint k + 1; a resumed run equals an
+    uninterrupted one; and it learns as the two-program loop does (same rows, same
+    falling cost, the same samples in its first iteration)."""
     from gpsjax.run import experiment
     from gpsjax.iteration.gps import evaluate, place_state
 
-    straight, resumed = one_rollout_runs
+    straight, resumed = runs
     a, b = metric_rows(straight), metric_rows(resumed)
-    assert [r["iteration"] for r in a] == [r["iteration"] for r in b] == [0, 1, 2]
+    assert [r["iteration"] for r in a] == [r["iteration"] for r in b] == [0, 1, 2, 3]
     for row_a, row_b in zip(a, b):
         for key in row_a:
             np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
     run = experiment.load_run(straight, tasks.get)
     tests = np.concatenate([run.test_conditions, run.validation_conditions])
-    for step in (1, 3):
+    for step in (1, 4):
         _, state = checkpoint.restore(os.path.join(straight, "checkpoints"), run.state, step)
         evaluation = evaluate(run.problem, place_state(state), tests)
         summary = experiment.evaluation_summary(run.task, evaluation, int(run.validation_conditions.shape[0]))
         for key, value in summary.items():
             np.testing.assert_allclose(a[step - 1][key], value, rtol=1e-4, atol=1e-6, err_msg=f"{key} at {step}")
-    two_programs = metric_rows(runs[0])[:3]
+    two_programs = metric_rows(two_program_runs[0])
     assert set(a[0]) == set(two_programs[0])
+    # The two loops differ by float rounding, which the iterations after the first amplify.
+    for key in ("local_cost", "policy_test_cost"):
+        np.testing.assert_allclose(a[2][key], two_programs[2][key], rtol=2e-2, err_msg=key)
+    resumed_two = metric_rows(two_program_runs[1])
+    for row_a, row_b in zip(two_programs, resumed_two):
+        np.testing.assert_allclose(row_a["policy_test_cost"], row_b["policy_test_cost"], rtol=1e-5)
     assert a[-1]["local_cost"] < a[0]["local_cost"]
     np.testing.assert_allclose(a[0]["sample_cost"], two_programs[0]["sample_cost"], rtol=1e-5)
 
@@ -104,7 +112,7 @@ def test_overlapping_as_on_a_gpu_writes_the_same_rows(one_rollout, request, tmp_
     so no pool starvation), it must write what the sequential order writes."""
     from gpsjax.run import experiment, run_files
 
-    straight = request.getfixturevalue("one_rollout_runs" if one_rollout else "runs")[0]
+    straight = request.getfixturevalue("runs" if one_rollout else "two_program_runs")[0]
     stored = experiment.load_run(straight, tasks.get)
     run = experiment.build_run(str(tmp_path / "overlap"), stored.task, stored.seed,
                                dict(stored.config.to_dict(), iterations=3), 8, 20)
