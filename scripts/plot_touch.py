@@ -30,9 +30,9 @@ def touch_trace(run, condition):
     last angle is the one the run's metrics call final.
 
     The rollout is row 0 of the run's own ``evaluate`` batch (its unseen and validation
-    conditions, the first replaced by ``condition``): the program train.py compiled, so a
-    compile cache (or the process that trained) holds it, where a one-rollout program of
-    its own would compile the MJX step twice more. Only the settle is a program of its own."""
+    conditions, the first replaced by ``condition``): the run's ``evaluate`` program, which a
+    ``--no-one-rollout`` training compiles, so a compile cache may hold it. Only the settle
+    is a program of its own."""
     import jax
     import jax.numpy as jnp
     import numpy as np

@@ -346,7 +346,8 @@ trace = plot_touch.touch_trace
 plot_touch.touch_trace = lambda run, condition: traced.setdefault("trace", (condition, trace(run, condition)))[1]
 assert plot_touch.main([root + "/straight", "--seed", "0"]) == 0
 condition, trace = traced["trace"]
-# One evaluate program for the three runs, the loaded checkpoint and the touch plot.
+# One evaluate program for the loaded checkpoint and the touch plot (the runs' one-rollout
+# program is another).
 np.savez(root + "/touch.npz", condition=condition, evaluate_programs=evaluate._cache_size(), **trace)
 """
 
@@ -452,7 +453,8 @@ def test_touch_plot_reads_the_settle_as_mujoco_c(cylinder_runs):
     np.testing.assert_allclose(trace["settle"], summed, atol=1e-2, rtol=0.1)
     np.testing.assert_allclose(trace["settle"][-5:], summed[-5:], atol=1e-2, rtol=2e-2)
     np.testing.assert_allclose(trace["taxels"][0], trace["settle"][-1], rtol=1e-6)
-    # Its rollout is the training runs' evaluate program (a row of its batch), not one of its own.
+    # Its rollout is a row of the run's evaluate batch (the program the checkpoint's evaluation
+    # above compiled), not a program of its own.
     assert int(trace["evaluate_programs"]) == 1
     assert trace["angle"][0] == 0.0 and np.isfinite(trace["angle"]).all()
     assert os.path.getsize(os.path.join(straight, "touch.png")) > 10_000

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gpsjax.run import checkpoint
-from gpsjax.iteration.gps import evaluate, gps_iteration
+from gpsjax.iteration.gps import evaluate, gps_iteration, gps_iteration_evaluating
 from runs import metric_rows
 from scripts import train
 
@@ -33,11 +33,12 @@ TINY = ["--start", "pd", "--set", "init_var=1e-4", "--set", "nu_min=1e-6",
 def finger_runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("finger")
     straight, resumed = str(root / "straight"), str(root / "resumed")
-    compiled = gps_iteration._cache_size(), evaluate._cache_size()
+    programs = (gps_iteration, evaluate, gps_iteration_evaluating)
+    compiled = [program._cache_size() for program in programs]
     assert train.main(["--task", "finger", "--iterations", "4", "--output", straight, *TINY]) == 0
     assert train.main(["--task", "finger", "--iterations", "2", "--output", resumed, *TINY]) == 0
     assert train.main(["--task", "finger", "--iterations", "4", "--output", resumed, "--resume", *TINY]) == 0
-    new_programs = gps_iteration._cache_size() - compiled[0], evaluate._cache_size() - compiled[1]
+    new_programs = tuple(program._cache_size() - before for program, before in zip(programs, compiled))
     return straight, resumed, new_programs
 
 
@@ -65,8 +66,10 @@ def test_finger_resume_matches_uninterrupted_run(finger_runs):
 
 
 def test_three_runs_and_a_resume_compile_each_program_once(finger_runs):
+    """The default loop is one program (the iteration with its evaluation batch): compiled
+    once for three runs and a resume, and neither two-program half at all."""
     _, _, new_programs = finger_runs
-    assert new_programs == (1, 1)
+    assert new_programs == (0, 0, 1)
 
 
 def test_a_loaded_run_evaluates_with_the_training_runs_program(finger_runs):
@@ -80,10 +83,11 @@ def test_a_loaded_run_evaluates_with_the_training_runs_program(finger_runs):
     straight, _, _ = finger_runs
     run = experiment.load_run(straight, tasks.get)
     assert run.config.policy_hidden == (16,)
-    compiled = evaluate._cache_size()
+    compiled = gps_iteration_evaluating._cache_size()
     tests = np.concatenate([run.test_conditions, run.validation_conditions])  # train.py's batch
-    evaluation = evaluate(run.problem, run.state, jax.numpy.asarray(tests))
-    assert evaluate._cache_size() == compiled
+    _, _, evaluation = gps_iteration_evaluating(run.problem, run.state, jax.random.PRNGKey(0),
+                                                jax.numpy.asarray(tests))
+    assert gps_iteration_evaluating._cache_size() == compiled
     assert np.isfinite(np.asarray(evaluation["policy_test"].X)).all()
 
 
