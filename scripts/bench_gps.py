@@ -5,9 +5,10 @@
     python scripts/bench_gps.py --task finger --phases
 
 Compile time is reported separately; steady-state times are the mean of --repeat
-iterations after the first, each ended with block_until_ready. Beside them the same
-iteration and evaluation as one program whose samples and evaluation rollouts are one
-batch (``gps_iteration_evaluating``).
+iterations after the first, each ended with block_until_ready: the two-program loop
+(``gps_iteration``, then ``evaluate``), and beside it the training loop's default, the
+same iteration and evaluation as one program whose samples and evaluation rollouts are
+one batch (``gps_iteration_evaluating``).
 
 --phases times each phase of one iteration as its own compiled program, fed with the
 previous phase's outputs (after one real iteration, so buffers and priors hold data):

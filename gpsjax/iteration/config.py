@@ -209,12 +209,19 @@ class GPSConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> "GPSConfig":
+        """A stored config (run.json). A field it lacks takes its default, except where the
+        default changed after the field was added: a record without it predates the field,
+        so the value that reproduces its run is the behaviour of then (``RECORDED_BEFORE``)."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(values) - names
         if unknown:
             raise ValueError(f"unknown config fields: {sorted(unknown)}")
-        return cls(**values)
+        return cls(**{**RECORDED_BEFORE, **values})
 
+
+# Fields whose default changed after they were added, with the value a run recorded
+# without them ran: one eta per dual-search pass before eta_candidates (default 8 since).
+RECORDED_BEFORE = {"eta_candidates": 1}
 
 # Every traced field: (lower bound, strictly above it?[, inclusive upper bound]). All must also be finite: an inf
 # or NaN here runs to the end with rc 0 and learns nothing (init_var=inf drops every

@@ -183,8 +183,9 @@ def batch_bytes(config, env, evaluated: int) -> int:
     """A lower bound on the memory an iteration holds at once: the float32 trajectories
     [.., T, dX + dU + dO] of the larger of its two rollout batches, the N x M samples or
     the evaluation's (local and policy on the N training conditions, the policy on
-    ``evaluated`` more; the default loop runs them as two programs, one after the other).
-    The simulator's own state per rollout, the dynamics fit and the S-step come on top."""
+    ``evaluated`` more). The default loop simulates both as one batch, which holds their
+    sum; the two-program loop (``one_rollout=False``) one after the other. The simulator's
+    own state per rollout, the dynamics fit and the S-step come on top."""
     per_rollout = 4 * (env.dX + env.dU + env.dO) * config.T
     return per_rollout * max(config.conditions * config.samples, 2 * config.conditions + evaluated)
 
@@ -402,7 +403,8 @@ def evaluation_conditions(run: Run) -> np.ndarray:
     """[P + V, dC]: the batch a run's ``evaluate`` takes, its unseen test conditions then
     its validation ones (validation rows ride in the unseen-test batch: one rollout call
     either way). Whatever evaluates a run outside the loop (plot_touch, bench_gps) passes
-    this shape, so it reuses the program training compiled."""
+    this shape, so it reuses the ``evaluate`` program of the two-program loop where a
+    compile cache holds it."""
     if run.validation_conditions.shape[0] == 0:
         return np.asarray(run.test_conditions)
     return np.concatenate([run.test_conditions, run.validation_conditions])

@@ -336,7 +336,7 @@ def test_a_search_that_fell_back_restarts_from_the_configured_eta():
 
     cost, dynamics, anchor, _ = jax.tree.map(lambda *a: jnp.stack(a), *(_jax_problem(_system(s)) for s in (0, 1)))
     cost = cost.replace(cv=cost.cv.at[1].set(jnp.nan))  # no usable pass for condition 1
-    config = GPSConfig(T=3, conditions=2, eta_init=0.25)
+    config = GPSConfig(T=3, conditions=2, eta_init=0.25, eta_candidates=1)  # the cylinder's search
     c_step = jax.jit(phases.c_step, static_argnums=0)(config, cost, dynamics, anchor, jnp.ones(2), jnp.array([2.0, 2.0]))
     assert not bool(c_step.search.fallback[0]) and bool(c_step.search.fallback[1])
     assert float(c_step.eta[1]) == pytest.approx(config.eta_max, rel=1e-6)  # reported as before
@@ -357,6 +357,17 @@ def test_every_matrix_product_is_full_float32():
         dots = [line for line in lowered.as_text().splitlines() if "stablehlo.dot_general" in line]
         assert dots and all("precision = [HIGHEST, HIGHEST]" in line for line in dots), \
             [line for line in dots if "HIGHEST" not in line][:3]
+
+
+def test_a_config_recorded_before_a_field_keeps_the_behaviour_it_ran_with():
+    """eta_candidates' default is 8, but a run.json written before the field existed ran
+    one eta per pass: reading it back (resume, evaluate.py) must give 1, and a stored
+    value must win over both."""
+    stored = GPSConfig().to_dict()
+    assert stored["eta_candidates"] == 8
+    del stored["eta_candidates"]
+    assert GPSConfig.from_dict(stored).eta_candidates == 1
+    assert GPSConfig.from_dict(dict(stored, eta_candidates=4)).eta_candidates == 4
 
 
 @pytest.mark.parametrize("obs_scale, expected", [("dim", ()), ("group", ((0, 2), (2, 6)))])

@@ -99,8 +99,10 @@ def test_one_rollout_rows_evaluate_their_own_checkpoint_and_resume_equally(runs,
     for key in ("local_cost", "policy_test_cost"):
         np.testing.assert_allclose(a[2][key], two_programs[2][key], rtol=2e-2, err_msg=key)
     resumed_two = metric_rows(two_program_runs[1])
-    for row_a, row_b in zip(two_programs, resumed_two):
-        np.testing.assert_allclose(row_a["policy_test_cost"], row_b["policy_test_cost"], rtol=1e-5)
+    assert len(resumed_two) == len(two_programs) == 3
+    for row_a, row_b in zip(two_programs, resumed_two):  # the two-program loop resumes equally too
+        for key in row_a:
+            np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
     assert a[-1]["local_cost"] < a[0]["local_cost"]
     np.testing.assert_allclose(a[0]["sample_cost"], two_programs[0]["sample_cost"], rtol=1e-5)
 

@@ -74,9 +74,9 @@ def test_three_runs_and_a_resume_compile_each_program_once(finger_runs):
 
 def test_a_loaded_run_evaluates_with_the_training_runs_program(finger_runs):
     """A run read back from disk (run.json's config, the checkpoint) is the same static
-    signature as the state training produced: evaluate.py, render.py and a resume without
-    the --set flags reuse the compiled program (run.json stores policy_hidden as a JSON
-    list; as a list it was a different static value and evaluate compiled again)."""
+    signature as the state training produced: a resume without the --set flags reuses the
+    compiled iteration program (run.json stores policy_hidden as a JSON list; as a list it
+    was a different static value and the program compiled again)."""
     import tasks
     from gpsjax.run import experiment
 
