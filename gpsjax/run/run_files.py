@@ -258,7 +258,8 @@ def prepare_directory(run: Run, resume: bool) -> int:
         saved = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
         saved.setdefault("start", "task")  # runs recorded before starts were selectable
         if isinstance(saved.get("config"), dict):
-            # A field added to GPSConfig since the run was recorded takes its default, as
+            # A field added to GPSConfig since the run was recorded takes its default (or,
+            # where that default changed since, GPSConfig.from_dict's RECORDED_BEFORE value), as
             # the checkpoint's restore does (checkpoint._leaf_differences): a run made
             # before an upgrade stays resumable. Unreadable values stay as stored, and the
             # comparison below names them.
