@@ -332,9 +332,14 @@ def test_a_search_that_fell_back_restarts_from_the_configured_eta():
     search from config.eta_init, not from eta_max: there a pass is non-PD in round-off, and
     on an H200 (cylinder seed 0, 2026-12-20) each later search stopped after that one round
     and fell back again, 40 iterations in a row. The other conditions keep their eta."""
-    from test_cstep import _jax_problem, _system
+    from builders import jax_controller, jax_cost, jax_dynamics, random_controller, random_cost, random_dynamics
 
-    cost, dynamics, anchor, _ = jax.tree.map(lambda *a: jnp.stack(a), *(_jax_problem(_system(s)) for s in (0, 1)))
+    def problem(seed, T=3, dX=3, dU=2):
+        rng = np.random.default_rng(seed)
+        return (jax_cost(random_cost(rng, T, dX + dU)), jax_dynamics(random_dynamics(rng, T, dX, dU)),
+                jax_controller(random_controller(rng, T, dX, dU)))
+
+    cost, dynamics, anchor = jax.tree.map(lambda *a: jnp.stack(a), *(problem(s) for s in (0, 1)))
     cost = cost.replace(cv=cost.cv.at[1].set(jnp.nan))  # no usable pass for condition 1
     config = GPSConfig(T=3, conditions=2, eta_init=0.25, eta_candidates=1)  # the cylinder's search
     c_step = jax.jit(phases.c_step, static_argnums=0)(config, cost, dynamics, anchor, jnp.ones(2), jnp.array([2.0, 2.0]))
