@@ -23,30 +23,35 @@ TIPS = ("thumb", "index")  # the first two tips of hand.TIP_GEOMS, the ones the 
 CONTACT = 1e-3  # N summed over a tip's taxels: "in contact" for the printed summary
 
 
-def touch_trace(run, condition):
+def touch_trace(run, condition, program=None):
     """{settle [S, 2], taxels [T, 2] (summed per tip: N), angle [T] (rad)} for one
     condition [dC]: settle rows after each settle step (the last one is the reset state),
     then the states of the policy's noise-free rollout, x_0 (the reset) to x_{T-1}, whose
     last angle is the one the run's metrics call final.
 
-    The rollout is row 0 of the run's own ``evaluate`` batch (its unseen and validation
-    conditions, the first replaced by ``condition``): the run's ``evaluate`` program, which a
-    ``--no-one-rollout`` training compiles, so a compile cache may hold it. Only the settle
-    is a program of its own."""
+    The rollout is row 0 of the evaluation batch of the training loop's own program
+    (``program``, default ``gps_iteration_evaluating``: its unseen and validation
+    conditions, the first replaced by ``condition``), so the program a default training
+    compiled, which the compile cache then holds, serves here too: one iteration's work
+    instead of a compile of its own (minutes for the cylinder on a CPU). Only the settle is
+    a program of its own."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from gpsjax.allegro import tactile
-    from gpsjax.iteration.gps import evaluate
+    from gpsjax.iteration.gps import gps_iteration_evaluating
     from tasks import cylinder
 
     mj_model, _ = cylinder._model()
     from gpsjax.run.experiment import evaluation_conditions
 
+    program = gps_iteration_evaluating if program is None else program
     tests = np.array(evaluation_conditions(run))  # a copy: row 0 becomes the fresh condition
     tests[0] = condition
-    policy_rows = evaluate(run.problem, run.state, jnp.asarray(tests))["policy_test"]
+    # The evaluation is noise-free: the key only draws the iteration's samples, unused here.
+    _, _, evaluation = program(run.problem, run.state, jax.random.PRNGKey(0), jnp.asarray(tests))
+    policy_rows = evaluation["policy_test"]
     settle = jax.jit(cylinder.settle_taxels_fn(mj_model))(run.problem.env.params, jnp.asarray(condition))
     X, O, settle = (np.asarray(a) for a in jax.device_get((policy_rows.X[0, 0], policy_rows.O[0, 0], settle)))
     if not bool(policy_rows.valid[0, 0]):  # evaluate zeroes a rollout that went non-finite: say so
@@ -113,7 +118,7 @@ def main(argv=None) -> int:
     from tasks import cylinder
 
     try:
-        experiment.enable_compile_cache(args.compile_cache)
+        cache_directory = experiment.enable_compile_cache(args.compile_cache)
     except run_config.RunError as error:
         parser.fail(str(error))
     try:
@@ -131,7 +136,12 @@ def main(argv=None) -> int:
     iteration = int(run.state.iteration)
     print(f"cylinder run {args.run_dir} after {iteration} iterations{' (best/)' if args.best else ''}: "
           f"settle and policy rollout on one fresh unseen condition (seed {args.seed})", flush=True)
-    trace = touch_trace(run, condition)
+    from gpsjax.mjx.model import MODELS_DIR
+
+    # The program as train.py wraps it, so a traced form it stored is read back here too.
+    traced = (experiment.make_trace_cache(cache_directory, [MODELS_DIR])
+              if os.environ.get("GPSJAX_TRACE_CACHE", "1") != "0" else None)
+    trace = touch_trace(run, condition, experiment.training_programs(traced)[2])
     dt = float(run.problem.env.params.opt.timestep) * cylinder.SUBSTEPS
     if not all(np.isfinite(np.asarray(v)).all() for v in trace.values()):
         parser.fail("the rollout went non-finite; nothing plotted")

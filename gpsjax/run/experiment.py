@@ -312,7 +312,7 @@ def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     return summary
 
 
-def _programs(trace_cache=None):
+def training_programs(trace_cache=None):
     """The loop's three compiled programs: gps_iteration, evaluate and
     gps_iteration_evaluating, through ``trace_cache`` (a gpsjax.run.trace_cache.TraceCache)
     when one is given, so a warm start reads their traced form back."""
@@ -353,7 +353,7 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
     record = read_best(run.directory) if start > 0 else None
     best = record["score"] if record is not None else np.inf
 
-    iteration_program, evaluate_program, evaluating_program = _programs(trace_cache)
+    iteration_program, evaluate_program, evaluating_program = training_programs(trace_cache)
     # Each call does iteration i from its state: (state after it, its metrics, an evaluation).
     # The key depends only on (seed, iteration), so a resumed run draws what an
     # uninterrupted one would have drawn.

@@ -319,15 +319,17 @@ TINY = PLAIN_INPUT + ["--horizon", "20", "--samples", "10", "--conditions", "2",
 # What the training child does after its three runs (tests/runs.py's driver before it).
 AFTER_TRAINING = """
 # The straight run's checkpoint evaluated as train.py does (noise-free, unseen and
-# validation conditions in one batch), and the policy's mean of each recorded observation.
+# validation conditions in one batch, by the training loop's own program), and the
+# policy's mean of each recorded observation.
 import jax, jax.numpy as jnp, numpy as np, tasks
 from gpsjax.run import experiment, run_config
-from gpsjax.iteration.gps import evaluate, place_state
+from gpsjax.iteration.gps import evaluate, gps_iteration_evaluating
 from gpsjax.iteration.phases import policy_network
 run = experiment.load_run(root + "/straight", tasks.get)
-state = place_state(run.state)
+state = run.state
 tests = np.concatenate([run.test_conditions, run.validation_conditions])
-result = evaluate(run.problem, state, jnp.asarray(tests))
+trained_programs = gps_iteration_evaluating._cache_size()
+_, _, result = gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(0), jnp.asarray(tests))
 network = policy_network(state.config, run.problem.env)
 mean = jax.jit(jax.vmap(jax.vmap(lambda o: network.mean(state.policy, o))))
 out = dict(train_conditions=np.asarray(run.problem.conditions), test_conditions=tests,
@@ -343,12 +345,13 @@ np.savez(root + "/evaluation.npz", **out)
 from scripts import plot_touch
 traced = {}
 trace = plot_touch.touch_trace
-plot_touch.touch_trace = lambda run, condition: traced.setdefault("trace", (condition, trace(run, condition)))[1]
+plot_touch.touch_trace = lambda run, condition, program: traced.setdefault(
+    "trace", (condition, trace(run, condition, program)))[1]
 assert plot_touch.main([root + "/straight", "--seed", "0"]) == 0
 condition, trace = traced["trace"]
-# One evaluate program for the loaded checkpoint and the touch plot (the runs' one-rollout
-# program is another).
-np.savez(root + "/touch.npz", condition=condition, evaluate_programs=evaluate._cache_size(), **trace)
+# The loaded checkpoint and the touch plot ran the training's program: nothing compiled again.
+np.savez(root + "/touch.npz", condition=condition, evaluate_programs=evaluate._cache_size(),
+         new_programs=gps_iteration_evaluating._cache_size() - trained_programs, **trace)
 """
 
 
@@ -453,9 +456,9 @@ def test_touch_plot_reads_the_settle_as_mujoco_c(cylinder_runs):
     np.testing.assert_allclose(trace["settle"], summed, atol=1e-2, rtol=0.1)
     np.testing.assert_allclose(trace["settle"][-5:], summed[-5:], atol=1e-2, rtol=2e-2)
     np.testing.assert_allclose(trace["taxels"][0], trace["settle"][-1], rtol=1e-6)
-    # Its rollout is a row of the run's evaluate batch (the program the checkpoint's evaluation
-    # above compiled), not a program of its own.
-    assert int(trace["evaluate_programs"]) == 1
+    # Its rollout is a row of the evaluation batch of the program the training compiled
+    # (gps_iteration_evaluating), not a program of its own, and no evaluate was compiled.
+    assert int(trace["new_programs"]) == 0 and int(trace["evaluate_programs"]) == 0
     assert trace["angle"][0] == 0.0 and np.isfinite(trace["angle"]).all()
     assert os.path.getsize(os.path.join(straight, "touch.png")) > 10_000
     assert "thumb tip: in contact" in stdout and "index tip: in contact" in stdout
@@ -499,22 +502,21 @@ def test_default_start_is_the_thesis_zero_start_and_press_is_named(tmp_path):
 
 
 def test_touch_trace_of_a_diverged_rollout_is_not_finite(monkeypatch):
-    """evaluate zeroes a rollout that went non-finite (and flags it invalid); the touch
+    """The evaluation zeroes a rollout that went non-finite (and flags it invalid); the touch
     trace must not pass those zeros off as readings, so plot_touch refuses to plot."""
     from types import SimpleNamespace
 
-    import gpsjax.iteration.gps
     from gpsjax.core.types import Samples
     from scripts import plot_touch
 
     T, dO = 5, 60
     rows = Samples(X=np.zeros((1, 1, T, 14)), U=np.zeros((1, 1, T, 6)), O=np.zeros((1, 1, T, dO)),
                    valid=np.zeros((1, 1), bool))
-    monkeypatch.setattr(gpsjax.iteration.gps, "evaluate", lambda problem, state, tests: {"policy_test": rows})
     monkeypatch.setattr(cylinder, "settle_taxels_fn", lambda mj_model: lambda params, c: np.ones((3, 92)))
     run = SimpleNamespace(test_conditions=np.zeros((1, 10)), validation_conditions=np.zeros((0, 10)),
                           problem=SimpleNamespace(env=SimpleNamespace(params=None)), state=None)
-    trace = plot_touch.touch_trace(run, np.ones(10))
+    program = lambda problem, state, key, tests: (state, {}, {"policy_test": rows})  # the training's signature
+    trace = plot_touch.touch_trace(run, np.ones(10), program)
     assert trace["settle"].shape == (3, 2) and np.isfinite(trace["settle"]).all()
     assert np.isnan(trace["taxels"]).all() and np.isnan(trace["angle"]).all()
 
