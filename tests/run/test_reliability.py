@@ -423,7 +423,7 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
     directory = str(tmp_path / "interrupted")
     command = [sys.executable, os.path.join(ROOT, "scripts", "train.py"), "--task", "pointmass", "--horizon", "5",
                "--samples", "2", "--conditions", "2", "--iterations", "60", "--test-conditions", "2",
-               "--validation-conditions", "1", "--set", "policy_steps=60000", "--no-progress", "--output", directory,
+               "--validation-conditions", "1", "--set", "policy_steps=20000", "--no-progress", "--output", directory,
                "--compile-cache", ""]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     # With default_sigint's handler here the child starts with SIGINT at SIG_DFL (exec
@@ -434,7 +434,8 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
         for line in process.stdout:
             if line.startswith("iteration 2:"):
                 break
-        # Now iteration 3 is running (60k Adam steps: seconds); the answer must not wait
+        # Now iteration 3 is running (20k Adam steps: about 10 s on a 2-core CPU, where the
+        # answer took 0.2 s); the answer must not wait
         # for it, neither inside the wait for its result nor at the interpreter's exit.
         process.send_signal(signal.SIGINT)
         sent = time.perf_counter()
