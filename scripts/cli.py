@@ -89,6 +89,13 @@ def add_compile_cache_argument(parser: argparse.ArgumentParser) -> None:
                              "compiling (default $GPSJAX_COMPILE_CACHE or ~/.cache/gpsjax/xla; '' disables)")
 
 
+def trace_cache_default(environ=None) -> bool:
+    """Whether a script keeps traced programs beside the compile cache unless told: on
+    unless GPSJAX_TRACE_CACHE=0 (train.py's --trace-cache default; plot_touch reads the
+    programs train.py stored the same way)."""
+    return (os.environ if environ is None else environ).get("GPSJAX_TRACE_CACHE", "1") != "0"
+
+
 DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops"
 
 

@@ -17,7 +17,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, add_compile_cache_argument, non_negative_int, run_directory  # noqa: E402
+from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int, run_directory,  # noqa: E402
+                         trace_cache_default)
 
 TIPS = ("thumb", "index")  # the first two tips of hand.TIP_GEOMS, the ones the policy reads
 CONTACT = 1e-3  # N summed over a tip's taxels: "in contact" for the printed summary
@@ -54,7 +55,7 @@ def touch_trace(run, condition, program=None):
     policy_rows = evaluation["policy_test"]
     settle = jax.jit(cylinder.settle_taxels_fn(mj_model))(run.problem.env.params, jnp.asarray(condition))
     X, O, settle = (np.asarray(a) for a in jax.device_get((policy_rows.X[0, 0], policy_rows.O[0, 0], settle)))
-    if not bool(policy_rows.valid[0, 0]):  # evaluate zeroes a rollout that went non-finite: say so
+    if not bool(policy_rows.valid[0, 0]):  # the evaluation zeroes a rollout that went non-finite: say so
         X, O = np.full_like(X, np.nan), np.full_like(O, np.nan)
     n = len(TIPS) * tactile.TAXELS_PER_TIP
 
@@ -139,8 +140,7 @@ def main(argv=None) -> int:
     from gpsjax.mjx.model import MODELS_DIR
 
     # The program as train.py wraps it, so a traced form it stored is read back here too.
-    traced = (experiment.make_trace_cache(cache_directory, [MODELS_DIR])
-              if os.environ.get("GPSJAX_TRACE_CACHE", "1") != "0" else None)
+    traced = experiment.make_trace_cache(cache_directory, [MODELS_DIR]) if trace_cache_default() else None
     trace = touch_trace(run, condition, experiment.training_programs(traced)[2])
     dt = float(run.problem.env.params.opt.timestep) * cylinder.SUBSTEPS
     if not all(np.isfinite(np.asarray(v)).all() for v in trace.values()):

@@ -15,7 +15,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (Heartbeat, OneLineParser, add_compile_cache_argument, non_negative_int, seed_int,  # noqa: E402
-                         positive_float, positive_int, set_deterministic_gpu_ops)
+                         positive_float, positive_int, set_deterministic_gpu_ops, trace_cache_default)
 
 # --deterministic's default. XLA's deterministic GPU ops make two runs with one seed on one
 # GPU, and a run killed and resumed, give the same numbers (H200, finger, 2026-12-19: every
@@ -98,7 +98,7 @@ def _main(argv, where: dict) -> int:
                              "extra iteration's work at the end; a run may be resumed with or without it; "
                              "--no-one-rollout: an iteration program and an evaluation program; default: on)")
     parser.add_argument("--trace-cache", action=argparse.BooleanOptionalAction,
-                        default=os.environ.get("GPSJAX_TRACE_CACHE", "1") != "0",
+                        default=trace_cache_default(),
                         help="keep the traced programs beside the compile cache (DIR/traced), so a warm start "
                              "skips tracing as well as compiling (a cuboid resume's first iteration on a 2-core CPU: "
                              "155 s -> 75 s); the same program, so the same numbers; keyed on the functions, "

@@ -403,8 +403,9 @@ def evaluation_conditions(run: Run) -> np.ndarray:
     """[P + V, dC]: the batch a run's ``evaluate`` takes, its unseen test conditions then
     its validation ones (validation rows ride in the unseen-test batch: one rollout call
     either way). Whatever evaluates a run outside the loop (plot_touch, bench_gps) passes
-    this shape, so it reuses the ``evaluate`` program of the two-program loop where a
-    compile cache holds it."""
+    this shape, so it reuses a program training compiled where a compile cache holds it:
+    the default loop's ``gps_iteration_evaluating`` (plot_touch), or the two-program loop's
+    ``evaluate``."""
     if run.validation_conditions.shape[0] == 0:
         return np.asarray(run.test_conditions)
     return np.concatenate([run.test_conditions, run.validation_conditions])
