@@ -114,9 +114,10 @@ def check_obs_groups(obs_groups: tuple, dO: int) -> None:
 
 
 def trace_step(params, reset, step, state, observe, clip_action, dU: int, condition, *, failure: str,
-               cost=None) -> tuple:
+               cost=None, reset_state: bool = False) -> tuple:
     """Shapes (``jax.ShapeDtypeStruct``) of x, o, the clipped zero action u and x after one
-    step from ``condition``, and of cost(x, u) when a cost is given: ``jax.eval_shape``,
+    step from ``condition``, then of cost(x, u) when a cost is given, then of the reset's
+    simulator state (its own pytree type) with ``reset_state``: ``jax.eval_shape``,
     nothing compiled or run. A function that fails to trace raises a one-line ValueError,
     ``failure`` followed by the error's first line. ``Environment.create`` and
     ``gps.check_problem`` both check a system with it."""
@@ -126,7 +127,8 @@ def trace_step(params, reset, step, state, observe, clip_action, dU: int, condit
         x, o = state(params, sim_state), observe(params, sim_state)
         u = clip_action(jnp.zeros((dU,), x.dtype))
         out = (x, o, u, state(params, step(params, sim_state, u)))
-        return out if cost is None else out + (cost(x, u),)
+        out = out if cost is None else out + (cost(x, u),)
+        return out + (sim_state,) if reset_state else out
 
     try:
         return jax.eval_shape(shapes, params, condition)

@@ -42,11 +42,14 @@ def init_controllers(config: GPSConfig, dX: int, dU: int, K: Optional[jax.Array]
     return LinearGaussianController.from_cov(K, k, cov)
 
 
-def check_problem(problem: GPSProblem) -> None:
+def check_problem(problem: GPSProblem):
     """Raises a one-line ValueError where the problem's pieces do not fit together: the
     conditions must be a float array [N, dC]; reset, step, state and observe must give
     the Environment's declared dX and dO; the cost must map (x [dX], u [dU]) to a scalar.
-    Shapes only (``jax.eval_shape``): nothing is compiled or run."""
+    Shapes only (``jax.eval_shape``): nothing is compiled or run. Returns the shapes of the
+    reset's simulator state (a pytree of ``jax.ShapeDtypeStruct`` of the reset's own type),
+    so a caller asking more of it need not trace the reset again (an MJX settle takes
+    seconds to trace)."""
     env, conditions = problem.env, problem.conditions
     if conditions.ndim != 2 or not jnp.issubdtype(conditions.dtype, jnp.floating):
         raise ValueError(f"conditions must be a float array [N, dC], got {conditions.dtype} {tuple(conditions.shape)}")
@@ -58,28 +61,27 @@ def check_problem(problem: GPSProblem) -> None:
             raise ValueError(f"{name} must be finite, non-negative and of shape {shape}, "
                              f"got {tuple(jnp.shape(scale))}")
 
-    x, o, _, stepped, cost = trace_step(env.params, env.reset, env.step, env.state, env.observe, env.clip_action,
-                                        env.dU, conditions[0], failure="the environment or cost failed on a condition",
-                                        cost=problem.cost_fn)
+    x, o, _, stepped, cost, reset_state = trace_step(
+        env.params, env.reset, env.step, env.state, env.observe, env.clip_action, env.dU, conditions[0],
+        failure="the environment or cost failed on a condition", cost=problem.cost_fn, reset_state=True)
     for name, got, want in (("state", x.shape, (env.dX,)), ("state after a step", stepped.shape, (env.dX,)),
                             ("observation", o.shape, (env.dO,))):
         if tuple(got) != want:
             raise ValueError(f"the environment's {name} has shape {tuple(got)}, but it declares {want}")
     if tuple(cost.shape) != ():
         raise ValueError(f"cost_fn(x, u) must return a scalar, got shape {tuple(cost.shape)}")
+    return reset_state
 
 
 def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
                    controllers: Optional[LinearGaussianController] = None) -> GPSState:
     """A fresh GPS state for ``problem`` (checked first: ``check_problem``)."""
-    check_problem(problem)
+    reset_state = check_problem(problem)
     if problem.conditions.shape[0] != config.conditions:
         raise ValueError(f"config.conditions={config.conditions} but the problem has "
                          f"{problem.conditions.shape[0]} training conditions")
     # A config asking for policy inputs the environment does not give would run without them.
-    # Traced only when asked: a reset can be a whole MJX settle.
-    if policy_inputs.requested(config) and not isinstance(
-            jax.eval_shape(problem.env.reset, problem.env.params, problem.conditions[0]), policy_inputs.AugmentedState):
+    if policy_inputs.requested(config) and not isinstance(reset_state, policy_inputs.AugmentedState):
         raise ValueError("the config asks for policy inputs (time, history, memory or state input) but the "
                          "environment is not wrapped with them: use gpsjax.iteration.policy_inputs.augment(env, cost, "
                          "policy_inputs.from_config(config, ...))")

@@ -23,7 +23,7 @@ import pytest
 import tasks
 from gpsjax.run import checkpoint, experiment, run_files, report
 from gpsjax.iteration.config import GPSConfig
-from runs import metric_rows
+from runs import metric_rows, optimised_env
 from scripts import evaluate as evaluate_script
 from scripts import train
 
@@ -425,7 +425,7 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
                "--samples", "2", "--conditions", "2", "--iterations", "60", "--test-conditions", "2",
                "--validation-conditions", "1", "--set", "policy_steps=20000", "--no-progress", "--output", directory,
                "--compile-cache", ""]
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env = optimised_env(JAX_PLATFORMS="cpu")  # the Adam steps run faster, the answer stays 0.2 s
     # With default_sigint's handler here the child starts with SIGINT at SIG_DFL (exec
     # resets a handled signal, only an ignored one stays ignored), so its Python installs
     # its own Ctrl-C handler; no preexec_fn, which would fork this multithreaded process.
@@ -434,7 +434,7 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
         for line in process.stdout:
             if line.startswith("iteration 2:"):
                 break
-        # Now iteration 3 is running (20k Adam steps: about 10 s on a 2-core CPU, where the
+        # Now iteration 3 is running (20k Adam steps: seconds on a 2-core CPU, where the
         # answer took 0.2 s); the answer must not wait
         # for it, neither inside the wait for its result nor at the interpreter's exit.
         process.send_signal(signal.SIGINT)

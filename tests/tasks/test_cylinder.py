@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import sim_fixtures as sf
-from runs import straight_and_resumed_driver
+from runs import optimised_env, straight_and_resumed_driver
 from gpsjax.allegro import hand, tactile
 from tasks import cylinder
 
@@ -305,7 +305,7 @@ def test_render_draws_the_taxel_readings_on_the_fingertips():
 # --------------------------------------------------------------------------- end to end
 # scripts/train.py three times in one child process (so one compile serves all three, as
 # in test_finger): a straight run, and a run stopped after 2 iterations then resumed. The
-# child inherits conftest's fast-compile XLA_FLAGS.
+# child takes conftest's XLA_FLAGS with the backend optimisations back on (runs.optimised_env).
 E2E_ITERATIONS = 4
 # 10 samples (not finger's 4): with 4 the local cost rose 1 % over 4 iterations at T = 20.
 # The policy sees o alone (the thesis' input): the defaults' time step, history and memory
@@ -362,7 +362,7 @@ def cylinder_runs(tmp_path_factory):
 
     root = str(tmp_path_factory.mktemp("cylinder"))
     repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    env = dict(os.environ, JAX_PLATFORMS="cpu", GPSJAX_COMPILE_CACHE="")
+    env = optimised_env(JAX_PLATFORMS="cpu", GPSJAX_COMPILE_CACHE="")  # ten iterations: runs.optimised_env
     driver = straight_and_resumed_driver(repo, "cylinder", resume_after=2) + AFTER_TRAINING
     result = subprocess.run([sys.executable, "-c", driver, root, json.dumps(TINY),
                              str(E2E_ITERATIONS)], env=env, cwd=repo, capture_output=True, text=True, timeout=1200)
