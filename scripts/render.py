@@ -13,7 +13,11 @@ is never replaced unless --overwrite. ``--final-frame PNG`` writes each clip's f
 state as a picture instead (thesis Fig. 19). Playback defaults to real time, capped at 50 frames
 per second (the finger task's 10 ms control steps then play at half speed).
 
-Offscreen OpenGL: MUJOCO_GL from the environment if set, else EGL, then OSMesa.
+Offscreen OpenGL: MUJOCO_GL from the environment if set, else EGL, then OSMesa. A
+machine without either (a headless GPU host) can still simulate: ``--save-rollout NPZ``
+writes the recorded rollout (states, taxels, the clips' metrics) without rendering, and
+``python scripts/render.py NPZ --final-frame PNG`` (or ``--output``) renders it on a
+machine that has OpenGL, with MuJoCo alone (no checkpoint, no JAX program).
 Bad input exits 2 with one line; a missing library or OpenGL backend exits 1.
 """
 
@@ -428,11 +432,75 @@ def _environment_fail(parser: OneLineParser, message: str):
     sys.exit(1)
 
 
+ROLLOUT_SUFFIX = ".npz"
+# What --save-rollout writes (and a saved rollout must hold): arrays with leading axes
+# [K, T + 1] as record_policy returns them, [K] for valid and the clips' metric lines.
+ROLLOUT_ARRAYS = ("qpos", "mocap_pos", "mocap_quat", "time", "taxels", "valid", "clip_lines")
+
+
+def _source(parser: OneLineParser, text: str) -> str:
+    """The positional argument: a saved rollout (.npz, an existing file) or a run directory."""
+    if text.lower().endswith(ROLLOUT_SUFFIX):
+        if not os.path.isfile(text):
+            parser.fail(f"{text} is not a saved rollout (no such file)")
+        return text
+    try:
+        return run_directory(text)
+    except argparse.ArgumentTypeError as error:
+        parser.fail(str(error))
+
+
+def _load_rollout(parser: OneLineParser, path: str):
+    """(task name, iteration, rollout dict) of a file --save-rollout wrote; one line and exit 2
+    for anything else."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as saved:
+            rollout = {name: saved[name] for name in saved.files}
+    except Exception as error:  # not a zip, truncated, pickled objects: not ours
+        parser.fail(f"{path} is not a rollout saved by render.py --save-rollout ({type(error).__name__})")
+    missing = [name for name in ROLLOUT_ARRAYS + ("task", "iteration") if name not in rollout]
+    if missing:
+        parser.fail(f"{path} is not a rollout saved by render.py --save-rollout (missing {', '.join(missing)})")
+    K = rollout["qpos"].shape[0]
+    if rollout["qpos"].ndim != 3 or any(rollout[name].shape[0] != K for name in ROLLOUT_ARRAYS):
+        parser.fail(f"{path}: its arrays do not share one clip axis")
+    return str(rollout.pop("task")), int(rollout.pop("iteration")), rollout
+
+
+def _simulate(parser: OneLineParser, args, task):
+    """Rolls the run's deployed policy out on the fresh conditions: (iteration, rollout dict
+    of ROLLOUT_ARRAYS), the clips' metric lines printed."""
+    import numpy as np
+
+    from gpsjax.iteration.phases import deployed_policy, policy_network
+    from gpsjax.run import checkpoint, experiment, run_config
+
+    try:
+        run = experiment.load_run(args.source, task)
+    except (run_config.RunError, checkpoint.CheckpointError, ValueError) as error:
+        parser.fail(str(error))
+    env, T = run.problem.env, int(run.config.T)
+    conditions = run.task.fresh_conditions(args.seed, args.conditions)
+    iteration = int(run.state.iteration)
+    print(f"{task.name} run {args.source} after {iteration} iterations: rolling out the global policy "
+          f"(mean action) on {args.conditions} fresh unseen conditions (seed {args.seed}), T={T}", flush=True)
+    recorded = record_policy(env, policy_network(run.state.config, env), deployed_policy(run.state), conditions, T)
+    metrics = run.task.metrics(np.asarray(recorded["X"]), np.asarray(recorded["U"]))
+    lines = [(" ".join(f"{name}={float(values[k]):.4g}" for name, values in metrics.items())
+              if recorded["valid"][k] else "no metrics: the rollout went non-finite") for k in range(args.conditions)]
+    rollout = {name: np.asarray(recorded[name]) for name in ROLLOUT_ARRAYS if name != "clip_lines"}
+    rollout["clip_lines"] = np.array(lines)
+    return iteration, rollout
+
+
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir", type=run_directory)
-    parser.add_argument("--conditions", type=positive_int, default=4, help="fresh unseen conditions (clips)")
-    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the fresh conditions")
+    parser.add_argument("source", metavar="RUN_DIR",
+                        help="a run directory, or a rollout (.npz) that --save-rollout wrote")
+    parser.add_argument("--conditions", type=positive_int, help="fresh unseen conditions (clips; default 4)")
+    parser.add_argument("--seed", type=non_negative_int, help="seed of the fresh conditions (default 0)")
     parser.add_argument("--output", help="video path, .mp4 or .gif (default RUN_DIR/policy.mp4, or .gif "
                                          "without imageio-ffmpeg)")
     parser.add_argument("--fps", type=positive_float, help="frames per second (default: real time, at most 50)")
@@ -445,44 +513,78 @@ def main(argv=None) -> int:
     parser.add_argument("--final-frame", metavar="PNG",
                         help="instead of a video, each clip's final state as a PNG (thesis Fig. 19): PNG for one "
                              "clip, PNG's name with -1, -2, ... before .png for several")
+    parser.add_argument("--save-rollout", metavar="NPZ",
+                        help="simulate and write the recorded rollout to NPZ instead of rendering: needs no "
+                             "OpenGL; render it elsewhere with render.py NPZ")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
+    args.source = _source(parser, args.source)
+    saved = args.source.lower().endswith(ROLLOUT_SUFFIX)
+    if saved:
+        if args.save_rollout is not None:
+            parser.fail(f"{args.source} is a saved rollout already: --save-rollout takes a run directory")
+        for flag, value in (("--conditions", args.conditions), ("--seed", args.seed)):
+            if value is not None:
+                parser.fail(f"{flag} chooses the conditions of a new rollout; {args.source} holds its own")
+    args.conditions = 4 if args.conditions is None else args.conditions
+    args.seed = 0 if args.seed is None else args.seed
+    clips = None if saved else args.conditions  # a saved rollout's clip count is read from it below
 
     if args.width > 4096 or args.height > 4096:
         parser.fail(f"--width and --height must be at most 4096, got {args.width}x{args.height}")
-    if args.final_frame is not None:
+    output = None
+    if args.save_rollout is not None:
+        if args.output is not None or args.final_frame is not None:
+            parser.fail("--save-rollout writes the rollout instead of pictures: pass it, --output or "
+                        "--final-frame, not two")
+        if not args.save_rollout.lower().endswith(ROLLOUT_SUFFIX):
+            parser.fail(f"--save-rollout {args.save_rollout!r} must end in {ROLLOUT_SUFFIX}")
+        _refuse_existing(parser, args.save_rollout, args.overwrite, "--save-rollout")
+        reason = unwritable_reason(args.save_rollout)
+        if reason:
+            parser.fail(f"cannot write {args.save_rollout}: {reason}")
+    elif args.final_frame is not None:
         if args.output is not None:
             parser.fail("--final-frame writes PNGs instead of the video: pass it or --output, not both")
         if os.path.splitext(args.final_frame)[1].lower() != ".png":
             parser.fail(f"--final-frame {args.final_frame!r} must end in .png")
         if not os.path.isdir(os.path.dirname(os.path.abspath(args.final_frame))):
             parser.fail(f"the directory of --final-frame {args.final_frame!r} does not exist")
-        for path in final_frame_paths(args.final_frame, args.conditions):
-            _refuse_existing(parser, path, args.overwrite, "--final-frame")
-        output = None
-    elif args.output is None:
-        output = os.path.join(args.run_dir, "policy.mp4" if mp4_available() else "policy.gif")
     else:
-        output = args.output
-        if os.path.splitext(output)[1].lower() not in VIDEO_SUFFIXES:
-            parser.fail(f"--output {output!r} must end in .mp4 or .gif")
-        if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
-            parser.fail(f"the directory of --output {output!r} does not exist")
-    for path in [output] if output is not None else final_frame_paths(args.final_frame, args.conditions):
-        reason = unwritable_reason(path)
-        if reason:
-            parser.fail(f"cannot write {path}: {reason}")
-    if output is not None:
+        if args.output is None:
+            if saved:
+                parser.fail("a saved rollout needs --output or --final-frame (it has no run directory to write to)")
+            output = os.path.join(args.source, "policy.mp4" if mp4_available() else "policy.gif")
+        else:
+            output = args.output
+            if os.path.splitext(output)[1].lower() not in VIDEO_SUFFIXES:
+                parser.fail(f"--output {output!r} must end in .mp4 or .gif")
+            if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
+                parser.fail(f"the directory of --output {output!r} does not exist")
         _refuse_existing(parser, output, args.overwrite, "--output")
+        reason = unwritable_reason(output)
+        if reason:
+            parser.fail(f"cannot write {output}: {reason}")
         if os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
             _environment_fail(parser, "writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
                                       "or pass --output with a .gif name")
 
+    def check_final_frames(clips: int) -> None:
+        for path in final_frame_paths(args.final_frame, clips):
+            _refuse_existing(parser, path, args.overwrite, "--final-frame")
+            reason = unwritable_reason(path)
+            if reason:
+                parser.fail(f"cannot write {path}: {reason}")
+
+    if args.final_frame is not None and clips is not None:
+        check_final_frames(clips)
+
+    rendering = args.save_rollout is None
     # MuJoCo's import fails outright on a bad MUJOCO_GL: check a requested backend first.
     # Otherwise the probe waits until the task is known to have a scene.
-    if os.environ.get("MUJOCO_GL", "").strip() and "mujoco" not in sys.modules:
+    if rendering and os.environ.get("MUJOCO_GL", "").strip() and "mujoco" not in sys.modules:
         try:
             select_gl_backend()
         except EnvironmentProblem as error:
@@ -492,74 +594,83 @@ def main(argv=None) -> int:
     from gpsjax.run import checkpoint, experiment  # heavy imports after the cheap checks
     from gpsjax.run import run_files, run_config
 
-    try:
-        experiment.enable_compile_cache(args.compile_cache)
-    except run_config.RunError as error:
-        parser.fail(str(error))
-
-    # The task first, from the record alone: a task without a scene fails before the
-    # (possibly slow) rebuild of its run.
-    try:
-        record = checkpoint.read_sidecar(os.path.join(args.run_dir, run_files.RUN_RECORD))
-        if not isinstance(record, dict):
-            raise run_config.RunError(f"run record in {args.run_dir} is malformed")
-        task = run_config.resolve_task(record.get("task"), tasks.get,
-                                       os.path.join(args.run_dir, run_files.RUN_RECORD))
-    except (run_config.RunError, checkpoint.CheckpointError) as error:
-        parser.fail(str(error))
+    if saved:
+        name, iteration, rollout = _load_rollout(parser, args.source)
+        try:
+            task = tasks.get(name)
+        except tasks.UnknownTask as error:
+            parser.fail(f"{args.source}: {error}")
+        clips = rollout["qpos"].shape[0]
+        if args.final_frame is not None:
+            check_final_frames(clips)
+    else:
+        try:
+            experiment.enable_compile_cache(args.compile_cache)
+        except run_config.RunError as error:
+            parser.fail(str(error))
+        # The task first, from the record alone: a task without a scene fails before the
+        # (possibly slow) rebuild of its run.
+        try:
+            record = checkpoint.read_sidecar(os.path.join(args.source, run_files.RUN_RECORD))
+            if not isinstance(record, dict):
+                raise run_config.RunError(f"run record in {args.source} is malformed")
+            task = run_config.resolve_task(record.get("task"), tasks.get,
+                                           os.path.join(args.source, run_files.RUN_RECORD))
+        except (run_config.RunError, checkpoint.CheckpointError) as error:
+            parser.fail(str(error))
     if task.render is None:
         parser.fail(f"task {task.name!r} has no MuJoCo scene to render (Task.render is None)")
 
-    try:
-        backend = select_gl_backend()
-    except EnvironmentProblem as error:
-        _environment_fail(parser, str(error))
+    backend = None
+    if rendering:
+        try:
+            backend = select_gl_backend()
+        except EnvironmentProblem as error:
+            _environment_fail(parser, str(error))
 
     import numpy as np
 
     from gpsjax.allegro import hand, tactile
-    from gpsjax.iteration.phases import deployed_policy, policy_network
 
     try:
         mj_model = lit_model(task.render.scene)
         camera_id(mj_model, args.camera)
     except ValueError as error:
         parser.fail(str(error))
-    try:
-        run = experiment.load_run(args.run_dir, task)
-    except (run_config.RunError, checkpoint.CheckpointError, ValueError) as error:
-        parser.fail(str(error))
-
-    env, T = run.problem.env, int(run.config.T)
-    conditions = run.task.fresh_conditions(args.seed, args.conditions)
-    iteration = int(run.state.iteration)
-    print(f"{task.name} run {args.run_dir} after {iteration} iterations: rolling out the global policy "
-          f"(mean action) on {args.conditions} fresh unseen conditions (seed {args.seed}), T={T}", flush=True)
-    recorded = record_policy(env, policy_network(run.state.config, env), deployed_policy(run.state), conditions, T)
-    qpos = np.array(recorded["qpos"], np.float64)
-    mocap_pos = np.array(recorded["mocap_pos"], np.float64)
-    mocap_quat = np.array(recorded["mocap_quat"], np.float64)
+    if not saved:
+        iteration, rollout = _simulate(parser, args, task)
+    else:
+        print(f"{task.name} rollout {args.source} (a policy after {iteration} iterations): {clips} clip(s)", flush=True)
+    qpos = np.array(rollout["qpos"], np.float64)
+    mocap_pos = np.array(rollout["mocap_pos"], np.float64)
+    mocap_quat = np.array(rollout["mocap_quat"], np.float64)
     if qpos.shape[-1] != mj_model.nq or mocap_pos.shape[-2] != mj_model.nmocap:
         parser.fail(f"scene {os.path.basename(task.render.scene)} (nq={mj_model.nq}, nmocap={mj_model.nmocap}) does not match "
                     f"the task's simulator (nq={qpos.shape[-1]}, nmocap={mocap_pos.shape[-2]})")
+    if args.save_rollout is not None:
+        for k, line in enumerate(rollout["clip_lines"]):
+            print(f"clip {k + 1}: {line}", flush=True)
+        with open(args.save_rollout, "wb") as handle:
+            np.savez_compressed(handle, task=np.array(task.name), iteration=np.array(iteration), **rollout)
+        print(f"wrote {args.save_rollout}: {clips} clip(s) x {qpos.shape[1]} states of the {task.name} policy after "
+              f"{iteration} iterations; render it with: python scripts/render.py {args.save_rollout} --final-frame PNG")
+        return 0
+    T = qpos.shape[1] - 1
     diverged = _hold_non_finite(qpos, mocap_pos, mocap_quat)
 
-    times = np.asarray(recorded["time"], np.float64)
+    times = np.asarray(rollout["time"], np.float64)
     dt = float(times[0, 1] - times[0, 0]) if T >= 1 else 0.0
     real_fps = 1.0 / dt if dt > 0 else MAX_DEFAULT_FPS
     fps = args.fps or min(real_fps, MAX_DEFAULT_FPS)
-    metrics = run.task.metrics(np.asarray(recorded["X"]), np.asarray(recorded["U"]))
-    for k in range(args.conditions):
-        numbers = (" ".join(f"{name}={float(values[k]):.4g}" for name, values in metrics.items())
-                   if recorded["valid"][k] else "no metrics: the rollout went non-finite")
+    for k in range(clips):
         note = f" (non-finite from step {diverged[k]}: last finite frame held)" if diverged[k] is not None else ""
-        print(f"clip {k + 1}: {numbers}{note}", flush=True)
+        print(f"clip {k + 1}: {rollout['clip_lines'][k]}{note}", flush=True)
 
     count = qpos.shape[0] * qpos.shape[1]
     draw_taxels = task.render.taxels if args.taxels is None else args.taxels
     taxels = None
     if draw_taxels:
-        taxels = np.array(recorded["taxels"], np.float64)
+        taxels = np.array(rollout["taxels"], np.float64)
         taxels = taxels.reshape(count, taxels.shape[-1])
         tips = sum(_has_geom(mj_model, name) for name in hand.TIP_GEOMS)
         if taxels.shape[-1] != tips * tactile.TAXELS_PER_TIP:
@@ -572,7 +683,7 @@ def main(argv=None) -> int:
     qpos, mocap_pos = qpos.reshape(count, mj_model.nq), mocap_pos.reshape(count, mj_model.nmocap, 3)
     mocap_quat = mocap_quat.reshape(count, mj_model.nmocap, 4)
     if args.final_frame is not None:  # only the state after each clip's last action
-        last = np.arange(args.conditions) * (T + 1) + T
+        last = np.arange(clips) * (T + 1) + T
         qpos, mocap_pos, mocap_quat = qpos[last], mocap_pos[last], mocap_quat[last]
         taxels = None if taxels is None else taxels[last]
     frames = render_frames(mj_model, qpos, mocap_pos, mocap_quat,
@@ -582,12 +693,12 @@ def main(argv=None) -> int:
     if args.final_frame is not None:
         import imageio.v3 as iio
 
-        paths = final_frame_paths(args.final_frame, args.conditions)
+        paths = final_frame_paths(args.final_frame, clips)
         # frames first: zip then runs the generator to its end, which closes its progress
         # bar at n/n (with paths first it stopped one frame short of it).
         for frame, path in zip(frames, paths):
             iio.imwrite(path, frame)
-        print(f"wrote {', '.join(paths)}: the final state of {args.conditions} clip(s) after {T} steps, "
+        print(f"wrote {', '.join(paths)}: the final state of {clips} clip(s) after {T} steps, "
               f"{args.width}x{args.height}, OpenGL {backend}{ghost}")
         return 0
     try:
@@ -599,7 +710,7 @@ def main(argv=None) -> int:
     if taxels is not None:
         ghost += (f"; taxels reading >= {TAXEL_MIN_N:g} N are dots on the fingertips, yellow to red at "
                   f"{TAXEL_FULL_N:g} N")
-    print(f"wrote {output}: {args.conditions} clips x {T + 1} frames = {count} frames, {args.width}x{args.height}, "
+    print(f"wrote {output}: {clips} clips x {T + 1} frames = {count} frames, {args.width}x{args.height}, "
           f"{fps:g} fps ({fps / real_fps:.2g}x real time), OpenGL {backend}{ghost}")
     return 0
 

@@ -139,7 +139,9 @@ def test_render_script_on_a_finger_run(finger_run, capsys):
     still = os.path.join(finger_run, "final.png")
     assert render.main([finger_run, "--conditions", "2", "--seed", "5", "--width", "96", "--height", "72",
                         "--final-frame", still, "--no-progress", "--taxels"]) == 0
-    assert "the final state of 2 clip(s)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "the final state of 2 clip(s)" in out
+    direct_lines = [line for line in out.splitlines() if line.startswith("clip ")]
     for clip in (1, 2):
         picture = iio.imread(os.path.join(finger_run, f"final-{clip}.png"))
         assert picture.shape == (72, 96, 3)
@@ -149,6 +151,59 @@ def test_render_script_on_a_finger_run(finger_run, capsys):
     assert "must end in .png" in _one_line_exit(capsys, [finger_run, "--final-frame", still + ".gif"])
     assert "already exists" in _one_line_exit(capsys, [finger_run, "--output",
                                                        os.path.join(finger_run, "policy.gif")])
+    # The same rollout simulated where no OpenGL works (the backend probe made to fail) and
+    # saved (--save-rollout), then rendered from the file with MuJoCo alone: the same final
+    # frames pixel for pixel, and the same clip metrics.
+    saved = os.path.join(finger_run, "rollout.npz")
+
+    def no_opengl():
+        raise render.EnvironmentProblem("no offscreen OpenGL here")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(render, "select_gl_backend", no_opengl)
+        assert render.main([finger_run, "--conditions", "2", "--seed", "5", "--save-rollout", saved]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {saved}: 2 clip(s) x 5 states" in out
+    assert [line for line in out.splitlines() if line.startswith("clip ")] == direct_lines
+    replayed = os.path.join(finger_run, "replayed.png")
+    assert render.main([saved, "--width", "96", "--height", "72", "--final-frame", replayed, "--no-progress",
+                        "--taxels"]) == 0
+    out = capsys.readouterr().out
+    assert [line for line in out.splitlines() if line.startswith("clip ")] == direct_lines
+    for clip in (1, 2):
+        np.testing.assert_array_equal(iio.imread(os.path.join(finger_run, f"replayed-{clip}.png")),
+                                      iio.imread(os.path.join(finger_run, f"final-{clip}.png")))
+
+
+def test_saved_rollout_misuse_is_one_line(finger_run, tmp_path, capsys):
+    """A saved rollout (render.py --save-rollout's .npz; here one written by hand) holds its
+    own conditions and has no run directory to write to; what is no such file is refused
+    before any simulation or rendering, with one line and exit 2."""
+    saved, png = str(tmp_path / "rollout.npz"), str(tmp_path / "f.png")
+    clips, states = 2, 5
+    np.savez(saved, task=np.array("finger"), iteration=np.array(1), qpos=np.zeros((clips, states, 3)),
+             mocap_pos=np.zeros((clips, states, 0, 3)), mocap_quat=np.zeros((clips, states, 0, 4)),
+             time=np.zeros((clips, states)), taxels=np.zeros((clips, states, 23)), valid=np.ones(clips, bool),
+             clip_lines=np.array(["a", "b"]))
+    for argv, message in [
+        ([saved, "--conditions", "3", "--final-frame", png], "holds its own"),
+        ([saved, "--seed", "3", "--final-frame", png], "holds its own"),
+        ([saved, "--save-rollout", str(tmp_path / "again.npz")], "is a saved rollout already"),
+        ([saved], "needs --output or --final-frame"),
+        ([finger_run, "--save-rollout", saved], "already exists"),
+        ([finger_run, "--save-rollout", str(tmp_path / "r.txt")], "must end in .npz"),
+        ([finger_run, "--save-rollout", str(tmp_path / "r.npz"), "--final-frame", png], "not two"),
+        ([str(tmp_path / "none.npz"), "--final-frame", png], "no such file"),
+    ]:
+        assert message in _one_line_exit(capsys, argv), argv
+    (tmp_path / "junk.npz").write_bytes(b"not a zip archive")
+    assert "is not a rollout saved by render.py" in _one_line_exit(capsys, [str(tmp_path / "junk.npz"),
+                                                                            "--final-frame", png])
+    np.savez(tmp_path / "part.npz", qpos=np.zeros((1, 2, 3)))
+    assert "missing" in _one_line_exit(capsys, [str(tmp_path / "part.npz"), "--final-frame", png])
+    np.savez(tmp_path / "other.npz", **{**dict(np.load(saved)), "task": np.array("juggling")})
+    assert "unknown task 'juggling'" in _one_line_exit(capsys, [str(tmp_path / "other.npz"), "--final-frame", png])
+    assert not os.path.exists(png) and not os.path.exists(tmp_path / "r.npz")
 
 
 @needs_gl
