@@ -410,6 +410,36 @@ def policy_covariance(
     return jnp.where(total > 0, cov, default)
 
 
+def proximal_targets(targets: jax.Array, precision: jax.Array, previous: jax.Array,
+                     weight: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Folds a pull toward the previous policy into the S-step's quadratic (not in the
+    thesis; ``GPSConfig.policy_prox``).
+
+    Per sample, (mu - mu*)^T L (mu - mu*) + p ||mu - b||^2 with p = weight * tr(L) / dU
+    (the prox relative to the sample's own precision) equals, up to a constant in mu,
+    (mu - mu')^T L' (mu - mu') with L' = L + p I and mu' = L'^-1 (L mu* + p b): the same
+    regression, its targets and precisions changed. Where L = 0 (a step the S-step does
+    not weigh) p = 0 and the sample is left as it was.
+
+    Args:
+      targets: [S, dU] mu*; precision: [S, dU, dU] L; previous: [S, dU] b, the previous
+        fit's mean action on the same observations; weight: [] or [S] prox >= 0.
+
+    Returns:
+      targets [S, dU] mu', precision [S, dU, dU] L'.
+    """
+    dU = targets.shape[-1]
+    pull = weight * jnp.trace(precision, axis1=-2, axis2=-1) / dU  # [S]
+    eye = jnp.eye(dU, dtype=precision.dtype)
+    folded = precision + pull[:, None, None] * eye
+    pulled = (pull > 0)[:, None]
+    # Where there is no pull the solve would be of L alone (maybe singular): solve I instead.
+    system = jnp.where(pulled[..., None], folded, eye)
+    right = jnp.einsum("suv,sv->su", precision, targets) + pull[:, None] * previous
+    solved = jnp.linalg.solve(system, right[..., None])[..., 0]
+    return jnp.where(pulled, solved, targets), folded
+
+
 def badmm_targets(
     K: jax.Array,
     k: jax.Array,

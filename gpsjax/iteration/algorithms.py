@@ -57,7 +57,7 @@ def _badmm_update(problem, config, state, samples, training, cost, dynamics, anc
                                lagrange=lagrange)
         eta = c_step.warm_start
         s_step = phases.s_step(problem, config, policy_state, c_step.controllers, training, nu, lagrange,
-                               jax.random.fold_in(key, inner))
+                               jax.random.fold_in(key, inner), first_fit=(state.iteration == 0) & (inner == 0))
         policy_state = s_step.policy
         policy_controller = phases.linearize_policy(problem, config, policy_state, linearization.prior,
                                                     samples).controller
@@ -80,7 +80,7 @@ def _mdgps_update(problem, config, state, samples, training, cost, dynamics, anc
     nu, lagrange = state.nu, state.lagrange
     c_step = phases.c_step(config, cost, dynamics, anchor, step_mult, state.eta)
     s_step = phases.s_step(problem, config, state.policy, c_step.controllers, training, jnp.ones_like(nu),
-                           jnp.zeros_like(lagrange), key)
+                           jnp.zeros_like(lagrange), key, first_fit=state.iteration == 0)
     policy_controller = phases.linearize_policy(problem, config, s_step.policy, linearization.prior,
                                                 samples).controller
     policy_kl, _ = phases.policy_divergence(c_step.controllers, policy_controller, dynamics)

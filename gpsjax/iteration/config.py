@@ -78,6 +78,13 @@ class GPSConfig:
     # without only in what is evaluated. The thesis deploys the last fit: 0. Static: at 0
     # the state carries no average (the checkpoint's tree is the thesis').
     policy_average_decay: float = static(0.0)
+    # A pull of the S-step's fit toward the previous fit's actions on the same samples
+    # (policy.proximal_targets: + p ||mu(o) - mu_prev(o)||^2 per sample, p this value times
+    # the sample's mean precision): a trust region for the policy in action space, against
+    # fits that move from one iteration to the next where the new targets leave them free.
+    # Off at the first S-step (the initial network is no fit). Not in the thesis: 0. Static:
+    # at 0 the S-step's program carries no second pass of the network.
+    policy_prox: float = static(0.0)
     # Half-width of a uniform jitter of every sampling rollout's start, in the units of
     # ``GPSProblem.condition_jitter_scale`` (the task's; e.g. metres of the cylinder's
     # placement): each of the M samples of a condition starts from its own draw around the
@@ -238,7 +245,7 @@ TRACED_RANGES = {
     "nu_min": (0, True), "nu_max": (0, True), "entropy_bonus": (0, False),
 }
 # Static numeric fields with a range: (lower, strictly above?, inclusive upper).
-STATIC_RANGES = {"policy_averaging": (0, False, 1), "condition_jitter": (0, False),
+STATIC_RANGES = {"policy_averaging": (0, False, 1), "condition_jitter": (0, False), "policy_prox": (0, False),
                  "policy_input_noise": (0, False), "memory_cost": (0, False)}
 
 

@@ -203,12 +203,14 @@ def c_step(config: GPSConfig, cost, dynamics, anchor, step_mult, eta_init, nu=No
 
 
 def s_step(problem: GPSProblem, config: GPSConfig, policy_state, controllers: LinearGaussianController,
-            samples: Samples, nu, lagrange, key) -> SStep:
+            samples: Samples, nu, lagrange, key, first_fit: jax.Array | bool = False) -> SStep:
     """Supervised policy update: targets K x + k shifted by the lambda term, weighted by
     nu_t C^-1 (3.5.1), regressed from the observations; covariance in closed form (3.5.2).
     samples: [N, M + Mp, ...], the controllers' M samples of each condition first, then
     the policy's own Mp (``config.policy_samples``; labelled alike, but the input z-score
-    is taken from the controllers' alone)."""
+    is taken from the controllers' alone). With ``config.policy_prox`` the regression also
+    pulls toward ``policy_state``'s own actions (the previous fit), except where
+    ``first_fit`` ([] bool: the state's first S-step, whose network is the initial one)."""
     network = policy_network(config, problem.env)
     # The Adam state holds its learning rate; config.policy_lr (traced) is the truth.
     policy_state = policy_lib.set_learning_rate(policy_state, config.policy_lr)
@@ -222,12 +224,17 @@ def s_step(problem: GPSProblem, config: GPSConfig, policy_state, controllers: Li
     if config.policy_samples:
         from_controllers = jnp.arange(M) < config.samples  # [M + Mp]
         normalizer_rows = jnp.broadcast_to(from_controllers[None, :, None], (N, M, T)).reshape(S)
+    targets, precision = targets.reshape(S, dU), precision.reshape(S, dU, dU)
+    if config.policy_prox > 0:  # static
+        previous = network.mean(policy_state, samples.O.reshape(S, -1))
+        weight = jnp.where(first_fit, 0.0, config.policy_prox).astype(precision.dtype)
+        targets, precision = policy_lib.proximal_targets(targets, precision, previous, weight)
     input_noise = None  # static: at 0 the Adam loop is built without the draws
     if problem.policy_input_noise_scale is not None and config.policy_input_noise > 0:
         input_noise = config.policy_input_noise * problem.policy_input_noise_scale
     policy_state, train_metrics = policy_lib.train(
-        network, policy_state, samples.O.reshape(S, -1), targets.reshape(S, dU),
-        precision.reshape(S, dU, dU), weights.reshape(S), key, config.policy_steps, config.policy_batch,
+        network, policy_state, samples.O.reshape(S, -1), targets, precision, weights.reshape(S), key,
+        config.policy_steps, config.policy_batch,
         config.policy_weight_decay, config.policy_averaging, input_noise, normalizer_rows)
     cov = policy_lib.policy_covariance(controllers.inv_cov, nu, diagonal=config.diagonal_policy_cov)
     return SStep(policy=policy_lib.set_covariance(policy_state, cov), metrics=train_metrics)

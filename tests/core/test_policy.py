@@ -430,3 +430,36 @@ def test_input_noise_fits_the_errors_in_variables_regression_in_closed_form():
     np.testing.assert_allclose(pred, expected, atol=0.05)
     # Loss metrics stay those of the noise-free data: the noisy fit is not exact on them.
     assert float(metrics["final_loss"]) > 0.05
+
+
+def test_proximal_targets_fold_the_pull_to_the_previous_fit_into_one_quadratic():
+    """(mu - mu*)^T L (mu - mu*) + p ||mu - b||^2, p = w tr(L) / dU, and the folded
+    (mu - mu')^T L' (mu - mu') differ by a constant in mu (checked at random mu, in float64
+    NumPy against the float32 fold), so their minimiser is one; a sample the S-step does not
+    weigh (L = 0) keeps its target and its zero precision."""
+    rng = np.random.default_rng(11)
+    S, dU, w = 6, 3, 0.7
+    A = rng.standard_normal((S, dU, dU))
+    L = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(dU)
+    L[2] = 0.0
+    target, previous = rng.standard_normal((S, dU)), rng.standard_normal((S, dU))
+    folded_target, folded_precision = map(np.asarray, P.proximal_targets(
+        jnp.asarray(target, jnp.float32), jnp.asarray(L, jnp.float32), jnp.asarray(previous, jnp.float32),
+        jnp.float32(w)))
+
+    def quadratic(mu, t, precision):
+        d = mu - t
+        return np.einsum("su,suv,sv->s", d, precision, d)
+
+    pull = w * np.trace(L, axis1=1, axis2=2) / dU
+    differences = np.array([quadratic(mu, folded_target, folded_precision)
+                            - (quadratic(mu, target, L) + pull * ((mu - previous) ** 2).sum(-1))
+                            for mu in rng.standard_normal((5, S, dU)) * 3.0])
+    assert np.ptp(differences, axis=0).max() < 1e-4 * np.abs(differences).max()
+    np.testing.assert_array_equal(folded_target[2], np.float32(target[2]))
+    np.testing.assert_array_equal(folded_precision[2], 0.0)
+    # No pull, no change.
+    unchanged, same = P.proximal_targets(jnp.asarray(target, jnp.float32), jnp.asarray(L, jnp.float32),
+                                         jnp.asarray(previous, jnp.float32), jnp.float32(0.0))
+    np.testing.assert_array_equal(unchanged, np.float32(target))
+    np.testing.assert_array_equal(same, np.float32(L))

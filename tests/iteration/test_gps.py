@@ -513,3 +513,29 @@ def test_the_deployed_policy_is_the_moving_average_of_the_fits_and_training_neve
 def test_a_policy_average_that_cannot_work_is_refused(changes, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         _config("badmm", **changes)
+
+
+def test_a_policy_prox_holds_later_fits_at_the_previous_fits_actions_but_not_the_first():
+    """GPSConfig.policy_prox: each S-step after the first also pulls toward the previous
+    fit's actions on its samples (policy.proximal_targets). With a pull a thousand times
+    the samples' own precision, the second and third fits move the policy's actions on
+    the training conditions' trajectories far less than the first fit did, while the
+    first fit, on which the pull is off (its starting network is no fit), moves them from
+    the initial network's as far as a fit does."""
+    policies = []
+
+    def record(i, state):
+        policies.append(state.policy)
+        return state
+
+    problem, state, history = _train("badmm", iterations=3, on_iteration=record, policy_prox=1e3)
+    policies.append(state.policy)
+    # Observations where the fits were made: the trained policy's noise-free rollouts.
+    probe = evaluate(problem, state, problem.conditions)["policy_train"].O.reshape(-1, problem.env.dO)
+    network = phases.policy_network(state.config, problem.env)
+    actions = [np.asarray(network.mean(policy, probe)) for policy in policies]
+    moved = [np.abs(b - a).mean() for a, b in zip(actions, actions[1:])]
+    assert moved[0] > 0.05, moved  # the first fit learns the controllers' actions
+    # Measured (CPU): later moves 9 % and 1 % of the first with the pull, 65 % and 30 % without.
+    assert max(moved[1:]) < 0.2 * moved[0], moved
+    assert all(np.isfinite(h["policy_loss"]) for h in history)

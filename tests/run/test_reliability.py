@@ -466,6 +466,7 @@ def test_ctrl_c_says_where_it_stopped_exits_130_and_keeps_the_run(tmp_path, defa
 @pytest.mark.parametrize("args, message", [
     (["--set", "init_var=inf"], "init_var must be a finite number > 0, got inf"),
     (["--set", "regularization=-1"], "regularization must be a finite number >= 0, got -1.0"),
+    (["--set", "policy_prox=-1"], "policy_prox must be a finite number >= 0, got -1.0"),
     (["--set", "dynamics_prior_strength=-1"], "dynamics_prior_strength must be a finite number >= 0"),
     (["--set", "policy_lr=inf"], "policy_lr must be a finite number > 0"),
     (["--set", "kl_step=inf"], "kl_step must be a finite number > 0"),
