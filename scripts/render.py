@@ -17,7 +17,7 @@ Offscreen OpenGL: MUJOCO_GL from the environment if set, else EGL, then OSMesa. 
 machine without either (a headless GPU host) can still simulate: ``--save-rollout NPZ``
 writes the recorded rollout (states, taxels, the clips' metrics) without rendering, and
 ``python scripts/render.py NPZ --final-frame PNG`` (or ``--output``) renders it on a
-machine that has OpenGL, with MuJoCo alone (no checkpoint, no JAX program).
+machine that has OpenGL (no checkpoint needed, nothing compiled).
 Bad input exits 2 with one line; a missing library or OpenGL backend exits 1.
 """
 
@@ -439,8 +439,8 @@ ROLLOUT_ARRAYS = ("qpos", "mocap_pos", "mocap_quat", "time", "taxels", "valid", 
 
 
 def _source(parser: OneLineParser, text: str) -> str:
-    """The positional argument: a saved rollout (.npz, an existing file) or a run directory."""
-    if text.lower().endswith(ROLLOUT_SUFFIX):
+    """The positional argument: a run directory, or a saved rollout (.npz, an existing file)."""
+    if not os.path.isdir(text) and text.lower().endswith(ROLLOUT_SUFFIX):
         if not os.path.isfile(text):
             parser.fail(f"{text} is not a saved rollout (no such file)")
         return text
@@ -452,21 +452,38 @@ def _source(parser: OneLineParser, text: str) -> str:
 
 def _load_rollout(parser: OneLineParser, path: str):
     """(task name, iteration, rollout dict) of a file --save-rollout wrote; one line and exit 2
-    for anything else."""
+    for anything else (a missing array, shapes that do not fit together, no finite state)."""
     import numpy as np
+
+    def refuse(why: str):
+        parser.fail(f"{path} is not a rollout saved by render.py --save-rollout ({why})")
 
     try:
         with np.load(path, allow_pickle=False) as saved:
             rollout = {name: saved[name] for name in saved.files}
     except Exception as error:  # not a zip, truncated, pickled objects: not ours
-        parser.fail(f"{path} is not a rollout saved by render.py --save-rollout ({type(error).__name__})")
+        refuse(type(error).__name__)
     missing = [name for name in ROLLOUT_ARRAYS + ("task", "iteration") if name not in rollout]
     if missing:
-        parser.fail(f"{path} is not a rollout saved by render.py --save-rollout (missing {', '.join(missing)})")
-    K = rollout["qpos"].shape[0]
-    if rollout["qpos"].ndim != 3 or any(rollout[name].shape[0] != K for name in ROLLOUT_ARRAYS):
-        parser.fail(f"{path}: its arrays do not share one clip axis")
-    return str(rollout.pop("task")), int(rollout.pop("iteration")), rollout
+        refuse(f"missing {', '.join(missing)}")
+    task, iteration = rollout.pop("task"), rollout.pop("iteration")
+    if task.shape != () or task.dtype.kind != "U" or iteration.shape != () or iteration.dtype.kind not in "iu":
+        refuse("its task must be one name and its iteration one integer")
+    qpos = rollout["qpos"]
+    if qpos.ndim != 3 or qpos.shape[0] < 1 or qpos.shape[1] < 1:
+        refuse(f"qpos must be [clips >= 1, states >= 1, nq], got {qpos.shape}")
+    K, S = qpos.shape[:2]
+    ranks = {"mocap_pos": (4, 3), "mocap_quat": (4, 4), "time": (2, None), "taxels": (3, None)}
+    for name, (rank, last) in ranks.items():
+        shape = rollout[name].shape
+        if len(shape) != rank or shape[:2] != (K, S) or (last is not None and shape[-1] != last):
+            refuse(f"{name} has shape {shape}, not [{K}, {S}, ...] as qpos")
+    for name in ("valid", "clip_lines"):
+        if rollout[name].shape != (K,):
+            refuse(f"{name} has shape {rollout[name].shape}, not [{K}]")
+    if any(rollout[name].dtype.kind not in "fiu" for name in ranks) or qpos.dtype.kind not in "fiu":
+        refuse("its states must be numbers")
+    return str(task), int(iteration), rollout
 
 
 def _simulate(parser: OneLineParser, args, task):
@@ -497,15 +514,15 @@ def _simulate(parser: OneLineParser, args, task):
 
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
-    parser.add_argument("source", metavar="RUN_DIR",
+    parser.add_argument("source", metavar="RUN_DIR|NPZ",
                         help="a run directory, or a rollout (.npz) that --save-rollout wrote")
     parser.add_argument("--conditions", type=positive_int, help="fresh unseen conditions (clips; default 4)")
     parser.add_argument("--seed", type=non_negative_int, help="seed of the fresh conditions (default 0)")
     parser.add_argument("--output", help="video path, .mp4 or .gif (default RUN_DIR/policy.mp4, or .gif "
                                          "without imageio-ffmpeg)")
     parser.add_argument("--fps", type=positive_float, help="frames per second (default: real time, at most 50)")
-    parser.add_argument("--width", type=positive_int, default=640)
-    parser.add_argument("--height", type=positive_int, default=480)
+    parser.add_argument("--width", type=positive_int, help="picture width (default 640)")
+    parser.add_argument("--height", type=positive_int, help="picture height (default 480)")
     parser.add_argument("--camera", help="a named camera of the scene (default: MuJoCo's free camera)")
     parser.add_argument("--taxels", action=argparse.BooleanOptionalAction, default=None,
                         help="draw the taxel readings on the fingertips (default: for tasks whose policy "
@@ -528,6 +545,14 @@ def main(argv=None) -> int:
         for flag, value in (("--conditions", args.conditions), ("--seed", args.seed)):
             if value is not None:
                 parser.fail(f"{flag} chooses the conditions of a new rollout; {args.source} holds its own")
+    if args.save_rollout is not None:  # what only a picture uses would be ignored
+        given = [flag for flag, value in (("--fps", args.fps), ("--width", args.width), ("--height", args.height),
+                                          ("--camera", args.camera), ("--taxels", args.taxels)) if value is not None]
+        if given:
+            parser.fail(f"{', '.join(given)} shape(s) a picture; --save-rollout draws none (pass them when "
+                        f"rendering the saved file)")
+    args.width = 640 if args.width is None else args.width
+    args.height = 480 if args.height is None else args.height
     args.conditions = 4 if args.conditions is None else args.conditions
     args.seed = 0 if args.seed is None else args.seed
     clips = None if saved else args.conditions  # a saved rollout's clip count is read from it below
@@ -597,9 +622,9 @@ def main(argv=None) -> int:
     if saved:
         name, iteration, rollout = _load_rollout(parser, args.source)
         try:
-            task = tasks.get(name)
-        except tasks.UnknownTask as error:
-            parser.fail(f"{args.source}: {error}")
+            task = run_config.resolve_task(name, tasks.get, args.source)
+        except run_config.RunError as error:
+            parser.fail(str(error))
         clips = rollout["qpos"].shape[0]
         if args.final_frame is not None:
             check_final_frames(clips)
@@ -650,13 +675,27 @@ def main(argv=None) -> int:
     if args.save_rollout is not None:
         for k, line in enumerate(rollout["clip_lines"]):
             print(f"clip {k + 1}: {line}", flush=True)
-        with open(args.save_rollout, "wb") as handle:
-            np.savez_compressed(handle, task=np.array(task.name), iteration=np.array(iteration), **rollout)
+        # As VideoWriter: a temporary file moved into place, so Ctrl-C leaves no truncated file
+        # under the name and a file that appeared meanwhile is not replaced without --overwrite.
+        directory, name = os.path.split(os.path.abspath(args.save_rollout))
+        temporary = os.path.join(directory, f".{name}.{os.getpid()}.partial{ROLLOUT_SUFFIX}")
+        try:
+            with open(temporary, "wb") as handle:
+                np.savez_compressed(handle, task=np.array(task.name), iteration=np.array(iteration), **rollout)
+            if not args.overwrite and os.path.exists(args.save_rollout):
+                parser.fail(f"{args.save_rollout} appeared while simulating; not overwritten (pass --overwrite)")
+            os.replace(temporary, args.save_rollout)
+        finally:
+            if os.path.exists(temporary):
+                os.remove(temporary)
         print(f"wrote {args.save_rollout}: {clips} clip(s) x {qpos.shape[1]} states of the {task.name} policy after "
               f"{iteration} iterations; render it with: python scripts/render.py {args.save_rollout} --final-frame PNG")
         return 0
     T = qpos.shape[1] - 1
     diverged = _hold_non_finite(qpos, mocap_pos, mocap_quat)
+    unseen = [k + 1 for k, step in enumerate(diverged) if step == 0]
+    if unseen:  # no finite frame to hold (only a saved file can start so)
+        parser.fail(f"clip(s) {', '.join(map(str, unseen))} of {args.source} have no finite state to draw")
 
     times = np.asarray(rollout["time"], np.float64)
     dt = float(times[0, 1] - times[0, 0]) if T >= 1 else 0.0

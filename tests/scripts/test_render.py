@@ -164,6 +164,7 @@ def test_render_script_on_a_finger_run(finger_run, capsys):
         assert render.main([finger_run, "--conditions", "2", "--seed", "5", "--save-rollout", saved]) == 0
     out = capsys.readouterr().out
     assert f"wrote {saved}: 2 clip(s) x 5 states" in out
+    assert not [name for name in os.listdir(finger_run) if "partial" in name]
     assert [line for line in out.splitlines() if line.startswith("clip ")] == direct_lines
     replayed = os.path.join(finger_run, "replayed.png")
     assert render.main([saved, "--width", "96", "--height", "72", "--final-frame", replayed, "--no-progress",
@@ -193,6 +194,9 @@ def test_saved_rollout_misuse_is_one_line(finger_run, tmp_path, capsys):
         ([finger_run, "--save-rollout", saved], "already exists"),
         ([finger_run, "--save-rollout", str(tmp_path / "r.txt")], "must end in .npz"),
         ([finger_run, "--save-rollout", str(tmp_path / "r.npz"), "--final-frame", png], "not two"),
+        ([finger_run, "--save-rollout", str(tmp_path / "r.npz"), "--output", str(tmp_path / "v.gif")], "not two"),
+        ([finger_run, "--save-rollout", str(tmp_path / "r.npz"), "--width", "64", "--taxels"],
+         "--width, --taxels shape(s) a picture"),
         ([str(tmp_path / "none.npz"), "--final-frame", png], "no such file"),
     ]:
         assert message in _one_line_exit(capsys, argv), argv
@@ -201,9 +205,26 @@ def test_saved_rollout_misuse_is_one_line(finger_run, tmp_path, capsys):
                                                                             "--final-frame", png])
     np.savez(tmp_path / "part.npz", qpos=np.zeros((1, 2, 3)))
     assert "missing" in _one_line_exit(capsys, [str(tmp_path / "part.npz"), "--final-frame", png])
-    np.savez(tmp_path / "other.npz", **{**dict(np.load(saved)), "task": np.array("juggling")})
-    assert "unknown task 'juggling'" in _one_line_exit(capsys, [str(tmp_path / "other.npz"), "--final-frame", png])
-    assert not os.path.exists(png) and not os.path.exists(tmp_path / "r.npz")
+    fields = dict(np.load(saved))
+    for changes, message in [
+        (dict(task=np.array("juggling")), "unknown task 'juggling'"),
+        (dict(qpos=np.zeros(3)), "qpos must be [clips >= 1, states >= 1, nq]"),
+        (dict(time=np.zeros((clips, states + 1))), "time has shape (2, 6), not [2, 5, ...] as qpos"),
+        (dict(valid=np.ones(3, bool)), "valid has shape (3,), not [2]"),
+        (dict(iteration=np.array([1, 2])), "its iteration one integer"),
+    ]:
+        np.savez(tmp_path / "other.npz", **{**fields, **changes})
+        assert message in _one_line_exit(capsys, [str(tmp_path / "other.npz"), "--final-frame", png]), changes
+    # A clip with no finite state has no frame to hold: refused before anything is drawn.
+    mj_model, _ = hand.load_hand(hand.scene_path("finger"))
+    shapes = dict(qpos=(mj_model.nq,), mocap_pos=(mj_model.nmocap, 3), mocap_quat=(mj_model.nmocap, 4))
+    diverged = {**fields, **{name: np.zeros((clips, states) + shape) for name, shape in shapes.items()}}
+    diverged["qpos"][1] = np.nan
+    np.savez(tmp_path / "nan.npz", **diverged)
+    with pytest.MonkeyPatch.context() as patch:  # the refusal comes before any OpenGL is used
+        patch.setattr(render, "select_gl_backend", lambda: "none")
+        assert "clip(s) 2 of" in _one_line_exit(capsys, [str(tmp_path / "nan.npz"), "--final-frame", png])
+    assert not os.path.exists(png)
 
 
 @needs_gl
