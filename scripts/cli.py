@@ -62,6 +62,18 @@ def run_directory(text: str) -> str:
     return text
 
 
+def read_run_record(run_dir: str) -> dict:
+    """RUN_DIR/run.json as a dict, read before the (slow) rebuild of a run so that a script
+    can refuse a run of the wrong task early: ``CheckpointError`` where the file is missing
+    or unreadable, ``RunError`` where it holds no mapping."""
+    from gpsjax.run import checkpoint, run_config, run_files
+
+    record = checkpoint.read_sidecar(os.path.join(run_dir, run_files.RUN_RECORD))
+    if not isinstance(record, dict):
+        raise run_config.RunError(f"run record in {run_dir} is malformed")
+    return record
+
+
 def unwritable_reason(path: str) -> Optional[str]:
     """Why a new file at ``path`` could not be written (its directory missing, not a
     directory, read-only, no permission), or None where it can: checked before the work

@@ -17,8 +17,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int, run_directory,  # noqa: E402
-                         trace_cache_default)
+from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
+                         read_run_record, run_directory, trace_cache_default)
 
 TIPS = ("thumb", "index")  # the first two tips of hand.TIP_GEOMS, the ones the policy reads
 CONTACT = 1e-3  # N summed over a tip's taxels: "in contact" for the printed summary
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     import tasks
-    from gpsjax.run import checkpoint, experiment, run_files, run_config
+    from gpsjax.run import checkpoint, experiment, run_config
     from tasks import cylinder
 
     try:
@@ -123,9 +123,7 @@ def main(argv=None) -> int:
     except run_config.RunError as error:
         parser.fail(str(error))
     try:
-        record = checkpoint.read_sidecar(os.path.join(args.run_dir, run_files.RUN_RECORD))
-        if not isinstance(record, dict):
-            raise run_config.RunError(f"run record in {args.run_dir} is malformed")
+        record = read_run_record(args.run_dir)
         if record.get("task") != "cylinder":
             raise run_config.RunError(f"{args.run_dir} is a {record.get('task')!r} run; the touch plot is "
                                       f"for cylinder runs")

@@ -31,7 +31,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
-                         positive_float, positive_int, run_directory, unwritable_reason)
+                         positive_float, positive_int, read_run_record, run_directory, unwritable_reason)
 
 GL_CANDIDATES = ("egl", "osmesa")
 GL_HINT = ("install an offscreen OpenGL library: EGL (apt-get install libegl1, with a GPU driver or Mesa) "
@@ -636,10 +636,7 @@ def main(argv=None) -> int:
         # The task first, from the record alone: a task without a scene fails before the
         # (possibly slow) rebuild of its run.
         try:
-            record = checkpoint.read_sidecar(os.path.join(args.source, run_files.RUN_RECORD))
-            if not isinstance(record, dict):
-                raise run_config.RunError(f"run record in {args.source} is malformed")
-            task = run_config.resolve_task(record.get("task"), tasks.get,
+            task = run_config.resolve_task(read_run_record(args.source).get("task"), tasks.get,
                                            os.path.join(args.source, run_files.RUN_RECORD))
         except (run_config.RunError, checkpoint.CheckpointError) as error:
             parser.fail(str(error))
