@@ -118,6 +118,24 @@ def mp4_available() -> bool:
     return True
 
 
+def temporary_beside(path: str) -> str:
+    """A hidden temporary name in ``path``'s directory, with its suffix: a file is written
+    there and then moved onto ``path`` (``move_into_place``), so an interrupted write never
+    leaves a truncated file under the final name."""
+    directory, name = os.path.split(os.path.abspath(path))
+    return os.path.join(directory, f".{name}.{os.getpid()}.partial{os.path.splitext(path)[1].lower()}")
+
+
+def move_into_place(temporary: str, path: str, overwrite: bool, doing: str) -> str:
+    """Moves the finished ``temporary`` onto ``path``; FileExistsError (the temporary file
+    removed) where ``path`` appeared while ``doing`` and ``overwrite`` is off."""
+    if not overwrite and os.path.exists(path):
+        os.remove(temporary)
+        raise FileExistsError(f"{path} appeared while {doing}; not overwritten (pass --overwrite)")
+    os.replace(temporary, path)
+    return path
+
+
 class VideoWriter:
     """Appends uint8 frames [H, W, 3] to an .mp4 (imageio-ffmpeg) or .gif (pillow) file.
 
@@ -127,8 +145,7 @@ class VideoWriter:
     def __init__(self, path: str, fps: float, overwrite: bool = False):
         self.path, self.fps, self.overwrite = path, float(fps), overwrite
         self.suffix = os.path.splitext(path)[1].lower()
-        directory, name = os.path.split(os.path.abspath(path))
-        self.temporary = os.path.join(directory, f".{name}.{os.getpid()}.partial{self.suffix}")
+        self.temporary = temporary_beside(path)
         self.frames = 0
         if self.suffix == ".mp4":
             if not mp4_available():
@@ -159,11 +176,7 @@ class VideoWriter:
 
     def close(self) -> str:
         self._writer.close()
-        if not self.overwrite and os.path.exists(self.path):
-            os.remove(self.temporary)
-            raise FileExistsError(f"{self.path} appeared while rendering; not overwritten (pass --overwrite)")
-        os.replace(self.temporary, self.path)
-        return self.path
+        return move_into_place(self.temporary, self.path, self.overwrite, "rendering")
 
     def abort(self) -> None:
         try:
@@ -420,11 +433,15 @@ def final_frame_paths(path: str, clips: int) -> list[str]:
 
 
 def _refuse_existing(parser: OneLineParser, path: str, overwrite: bool, flag: str) -> None:
-    """One line and exit 2 where an output path is a directory, or a file without --overwrite."""
+    """One line and exit 2 where an output path is a directory, a file without --overwrite,
+    or a place that cannot be written (``unwritable_reason``)."""
     if os.path.isdir(path):
         parser.fail(f"{path} is a directory")
     if os.path.exists(path) and not overwrite:
         parser.fail(f"{path} already exists; pass --overwrite to replace it or choose another {flag}")
+    reason = unwritable_reason(path)
+    if reason:
+        parser.fail(f"cannot write {path}: {reason}")
 
 
 def _environment_fail(parser: OneLineParser, message: str):
@@ -567,9 +584,6 @@ def main(argv=None) -> int:
         if not args.save_rollout.lower().endswith(ROLLOUT_SUFFIX):
             parser.fail(f"--save-rollout {args.save_rollout!r} must end in {ROLLOUT_SUFFIX}")
         _refuse_existing(parser, args.save_rollout, args.overwrite, "--save-rollout")
-        reason = unwritable_reason(args.save_rollout)
-        if reason:
-            parser.fail(f"cannot write {args.save_rollout}: {reason}")
     elif args.final_frame is not None:
         if args.output is not None:
             parser.fail("--final-frame writes PNGs instead of the video: pass it or --output, not both")
@@ -589,9 +603,6 @@ def main(argv=None) -> int:
             if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
                 parser.fail(f"the directory of --output {output!r} does not exist")
         _refuse_existing(parser, output, args.overwrite, "--output")
-        reason = unwritable_reason(output)
-        if reason:
-            parser.fail(f"cannot write {output}: {reason}")
         if os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
             _environment_fail(parser, "writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
                                       "or pass --output with a .gif name")
@@ -599,9 +610,6 @@ def main(argv=None) -> int:
     def check_final_frames(clips: int) -> None:
         for path in final_frame_paths(args.final_frame, clips):
             _refuse_existing(parser, path, args.overwrite, "--final-frame")
-            reason = unwritable_reason(path)
-            if reason:
-                parser.fail(f"cannot write {path}: {reason}")
 
     if args.final_frame is not None and clips is not None:
         check_final_frames(clips)
@@ -672,16 +680,13 @@ def main(argv=None) -> int:
     if args.save_rollout is not None:
         for k, line in enumerate(rollout["clip_lines"]):
             print(f"clip {k + 1}: {line}", flush=True)
-        # As VideoWriter: a temporary file moved into place, so Ctrl-C leaves no truncated file
-        # under the name and a file that appeared meanwhile is not replaced without --overwrite.
-        directory, name = os.path.split(os.path.abspath(args.save_rollout))
-        temporary = os.path.join(directory, f".{name}.{os.getpid()}.partial{ROLLOUT_SUFFIX}")
+        temporary = temporary_beside(args.save_rollout)
         try:
             with open(temporary, "wb") as handle:
                 np.savez_compressed(handle, task=np.array(task.name), iteration=np.array(iteration), **rollout)
-            if not args.overwrite and os.path.exists(args.save_rollout):
-                parser.fail(f"{args.save_rollout} appeared while simulating; not overwritten (pass --overwrite)")
-            os.replace(temporary, args.save_rollout)
+            move_into_place(temporary, args.save_rollout, args.overwrite, "simulating")
+        except FileExistsError as error:
+            parser.fail(str(error))
         finally:
             if os.path.exists(temporary):
                 os.remove(temporary)

@@ -12,7 +12,7 @@ initialisation and placement, and ``evaluate``.
 from __future__ import annotations
 
 import functools
-from typing import Optional
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +42,7 @@ def init_controllers(config: GPSConfig, dX: int, dU: int, K: Optional[jax.Array]
     return LinearGaussianController.from_cov(K, k, cov)
 
 
-def check_problem(problem: GPSProblem):
+def check_problem(problem: GPSProblem) -> Any:
     """Raises a one-line ValueError where the problem's pieces do not fit together: the
     conditions must be a float array [N, dC]; reset, step, state and observe must give
     the Environment's declared dX and dO; the cost must map (x [dX], u [dU]) to a scalar.
