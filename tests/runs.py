@@ -18,9 +18,8 @@ def metric_rows(directory):
 def optimised_env(**extra) -> dict:
     """os.environ for a child process that runs many iterations, with ``extra`` set: XLA's
     backend optimisations back on (conftest turns them off for the suite), the costly LLVM
-    passes still off. A compile-once test gains from the fast compile, a training child
-    loses: measured alone on the 2-core CPU, the cylinder child's program compiled in 59 s
-    against 43 s, but its iteration ran in 2.6 s against 9.4 s, and the child runs ten."""
+    passes still off. A compile-once test gains from the fast compile; a training child that
+    runs many iterations loses by it (the measurement: docs/performance.md, "The test suite")."""
     flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
     return dict(os.environ, XLA_FLAGS=" ".join(flags.split()), **extra)
 
