@@ -3,6 +3,7 @@ compile cache that lives for this test run only, and the compiled programs relea
 between test files once a worker nears Linux's limit on memory mappings."""
 
 import gc
+import importlib.metadata
 import json
 import os
 import shutil
@@ -21,6 +22,13 @@ os.environ["GPSJAX_TRACE_CACHE"] = "0"
 # to matter. The HLO passes are unchanged, so every test sees the same program; measured
 # here, one tiny pointmass GPS iteration compiles in 25 s against 39 s.
 FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# And XLA's newer CPU fusion emitters off: with them off, alone on this machine, a pointmass
+# GPS iteration compiled in 5.5 s against 11.5 s and the cuboid's test rollout in 25 s
+# against 34 s, with the same numbers (docs/performance.md, "The test suite"). An XLA that
+# does not know a flag in XLA_FLAGS aborts, so this one is set only for the jaxlib releases
+# it was measured on.
+if importlib.metadata.version("jaxlib").startswith("0.10."):
+    FAST_COMPILE_FLAGS += " --xla_cpu_use_fusion_emitters=false"
 if FAST_COMPILE_FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_COMPILE_FLAGS).strip()
 

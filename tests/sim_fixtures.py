@@ -63,7 +63,14 @@ def environment(name: str, solver_loop: str = "auto"):
 
 @functools.lru_cache(maxsize=None)
 def compiled_rollout(name: str, solver_loop: str = "auto"):
-    """The compiled program behind ``rollout`` (for its HLO)."""
+    """The compiled program behind ``rollout``."""
+    return lowered_rollout(name, solver_loop).compile(compiler_options=FAST_COMPILE)
+
+
+@functools.lru_cache(maxsize=None)
+def lowered_rollout(name: str, solver_loop: str = "auto"):
+    """The program behind ``rollout`` as JAX lowers it (StableHLO), before any XLA pass:
+    what its loops are does not depend on how XLA compiles it."""
     mj_model, mjx_model = scene(name)
     env = environment(name, solver_loop)
 
@@ -82,8 +89,7 @@ def compiled_rollout(name: str, solver_loop: str = "auto"):
 
     fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
     dc = mj_model.nq + 3 * mj_model.nmocap
-    lowered = fn.lower(mjx_model, jnp.zeros((B, dc)), jnp.zeros((B, T, mj_model.nu)))
-    return lowered.compile(compiler_options=FAST_COMPILE)
+    return fn.lower(mjx_model, jnp.zeros((B, dc)), jnp.zeros((B, T, mj_model.nu)))
 
 
 def rollout(name: str, solver_loop: str = "auto"):

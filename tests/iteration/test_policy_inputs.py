@@ -144,14 +144,25 @@ def _policy_actions(cost, conditions, iterations: int, seed: int = 0, **options)
 CUES = jnp.array([[1.0], [-1.0]])
 
 
-@pytest.mark.slow  # trains GPS (seconds each, but six runs)
+def _plain_observations(conditions):
+    """o [N, 2, T, 1] of the cue system's own rollouts under random actions: what a policy
+    without an input option sees. Where it is the same, any such policy's action is the
+    same, which is what each test's bound rests on (checked here instead of training a
+    policy without the option to show it)."""
+    noise = jax.random.normal(jax.random.PRNGKey(3), (conditions.shape[0], 2, CUE_T, 1))
+    return np.asarray(rollout(cue_system(), conditions, lambda _, t, x, o, eps: eps, noise).O)
+
+
+@pytest.mark.slow  # trains GPS (seconds each, but three runs)
 def test_memory_states_let_the_policy_recall_a_hidden_cue():
     """A memoryless policy sees o = 0 after the first step whatever c is, so on c = +-1 its
     later mean |u - c| is (|a - 1| + |a + 1|) / 2 >= 1 for any one action a. With one
     memory state the trajectory optimisation writes the cue into memory and the S-step
     teaches the policy to write and read it: its error falls far below the bound."""
     error = lambda U: float(np.abs(U[:, 1:] - np.asarray(CUES)).mean())
-    assert error(_policy_actions(recall_cost, CUES, 2)) >= 0.99
+    O = _plain_observations(CUES)
+    np.testing.assert_array_equal(O[:, :, 0, 0], np.broadcast_to(CUES, (2, 2)))  # the cue, once
+    np.testing.assert_array_equal(O[:, :, 1:], 0.0)  # then the same for both cues
     assert error(_policy_actions(recall_cost, CUES, 12, memory_states=1)) < 0.2
 
 
@@ -160,7 +171,9 @@ def test_history_shows_the_policy_the_observation_before():
     """At the second step o = 0 for both cues, so without history |u - c| >= 1 there; one
     step of history holds o_0 = c."""
     error = lambda U: float(np.abs(U[:, 1] - np.asarray(CUES[:, 0])).mean())
-    assert error(_policy_actions(recall_once_cost, CUES, 2)) >= 0.99
+    O = _plain_observations(CUES)
+    np.testing.assert_array_equal(O[:, :, 1], 0.0)  # the second step's o: the same for both cues
+    np.testing.assert_array_equal(O[:, :, 0, 0], np.broadcast_to(CUES, (2, 2)))  # one step back: the cue
     assert error(_policy_actions(recall_once_cost, CUES, 10, policy_history=1)) < 0.2
 
 
@@ -172,7 +185,7 @@ def test_time_input_lets_one_policy_follow_a_clock():
     clock = np.arange(1, CUE_T) / CUE_T
     error = lambda U: float(np.abs(U[:, 1:] - clock).mean())
     zero = jnp.zeros((2, 1))
-    assert error(_policy_actions(clock_cost, zero, 2)) >= 0.2 - 1e-3
+    np.testing.assert_array_equal(_plain_observations(zero), 0.0)  # o: the same at every step
     assert error(_policy_actions(clock_cost, zero, 10, policy_time_input=True)) < 0.07
 
 

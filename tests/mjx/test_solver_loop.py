@@ -33,7 +33,9 @@ def runs():
     out = {}
     for loop in ("auto", "unrolled"):
         out[loop] = sf.rollout("cuboid", loop)(conds, us)
-        out[loop]["while_ops"] = sf.compiled_rollout("cuboid", loop).as_text().count(" while(")
+        # Counted in the program JAX builds: XLA's CPU passes add loops of their own (90 with
+        # its older fusion emitters, which the suite's fast-compile flags select).
+        out[loop]["while_ops"] = sf.lowered_rollout("cuboid", loop).as_text().count("stablehlo.while")
     return mj_model, conds, us, out
 
 

@@ -70,11 +70,11 @@ def test_runs_take_a_task_object(tmp_path):
         experiment.load_run(run.directory, other)
 
 
-def test_wheel_ships_the_models_and_trains_finger(tmp_path):
+def test_wheel_ships_the_models_and_builds_a_finger_iteration(tmp_path):
     """A wheel built from the repo (pip, no build isolation, from a copy of the sources)
     holds the scenes, and gpsjax imported from it outside the source tree loads every
-    scene (gpsjax.mjx.sim reads them with importlib.resources) and runs a GPS iteration of
-    the finger task (tiny: T = 4, one condition, two samples)."""
+    scene (gpsjax.mjx.sim reads them with importlib.resources) and builds a GPS iteration
+    of the finger task (tiny: T = 4, one condition, two samples) down to its StableHLO."""
     import shutil
     import zipfile
 
@@ -118,10 +118,12 @@ def test_wheel_ships_the_models_and_trains_finger(tmp_path):
             "small = dict(T=4, conditions=1, samples=2, policy_steps=2, policy_batch=4, dynamics_buffer=4,\n"
             "             policy_buffer=4, dynamics_clusters=2, policy_clusters=2, em_iterations=1)\n"
             "run = experiment.build_run(str(site / 'run'), tasks.get('finger'), 0, small, test_conditions=1)\n"
-            "state, metrics = gps_iteration(run.problem, run.state, jax.random.PRNGKey(0))\n"
-            "cost = np.asarray(metrics['sample_cost'])\n"
-            "assert cost.shape == (1,) and np.isfinite(cost).all() and int(state.iteration) == 1, metrics\n"
-            "print('trained', float(cost[0]))\n"
+            # Lowered, not compiled: every file the program is built from is read from the wheel
+            # by then, and XLA's compile (most of a minute on a 2-core CPU) reads none.
+            "lowered = gps_iteration.lower(run.problem, run.state, jax.random.PRNGKey(0))\n"
+            "state, metrics = lowered.out_info\n"
+            "assert metrics['sample_cost'].shape == (1,) and state.iteration.shape == (), metrics\n"
+            "print('lowered', metrics['sample_cost'].shape)\n"
             "import contextlib, io, importlib\n"
             "for target in ('scripts.train:main', 'scripts.evaluate:main', 'scripts.render:main'):\n"
             "    module, function = target.split(':')\n"
@@ -137,7 +139,7 @@ def test_wheel_ships_the_models_and_trains_finger(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=900,
                          env=env)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert [line.split()[0] for line in out.stdout.split("\n") if line] == [*hand.scene_names(), "trained", *["command"] * 3]
+    assert [line.split()[0] for line in out.stdout.split("\n") if line] == [*hand.scene_names(), "lowered", *["command"] * 3]
 
 
 def test_public_api():

@@ -566,8 +566,19 @@ def test_the_thesis_preset_drops_the_position_and_takes_the_thesis_physics(tmp_p
     defaults, _ = run_config.make_config(tasks.get("cylinder"), {})
     assert (defaults.conditions, defaults.policy_time_input, defaults.policy_history, defaults.memory_states) \
         == (16, True, 3, 4)
-    # Its observation is the cylinder's own without the two position entries.
-    env = run.problem.env
-    state = jax.jit(env.reset)(env.params, run.problem.conditions[0])
-    o = jax.jit(env.observe)(env.params, state)
-    np.testing.assert_allclose(o, cylinder.observe_fn(mj_model)(env.params, state)[:58])
+    # Its observation is the cylinder's own without the two position entries, on a state
+    # whose every entry differs (the observations only select and rotate, so no settle is
+    # needed to compare them, and none is compiled).
+    from mujoco import mjx
+    from gpsjax.mjx.sim import SimState
+
+    env, rng = run.problem.env, np.random.default_rng(0)
+    data = mujoco.MjData(mj_model)
+    data.qpos[:], data.qvel[:] = rng.normal(size=mj_model.nq), rng.normal(size=mj_model.nv)
+    data.mocap_pos[:] = rng.normal(0.0, 0.05, (mj_model.nmocap, 3))
+    readings = rng.normal(size=len(hand.TIP_GEOMS) * tactile.TAXELS_PER_TIP)
+    state = SimState(data=mjx.put_data(mj_model, data), readings=jnp.asarray(readings, jnp.float32))
+    o = np.asarray(env.observe(env.params, state))
+    full = np.asarray(cylinder.observe_fn(mj_model)(env.params, state))
+    assert o.shape == (58,) and len(set(o.round(6))) == 58
+    np.testing.assert_array_equal(o, full[:58])

@@ -116,11 +116,12 @@ def test_zero_start_is_the_thesis_start_and_the_default(tmp_path):
     # start explores with its own: zero gains with 10 % of the torque range (the thesis'
     # relative noise), the PD law with 1e-3.
     del sizes["init_var"]
-    for start in ("task", "zero"):
-        run = experiment.build_run(str(tmp_path / start), tasks.get("finger"), 0, dict(sizes), 2, 0, start=start)
-        c = jax.device_get(run.state.controllers)
-        assert np.all(c.K == 0) and np.all(c.k == 0) and run.config.init_var == pytest.approx(5e-3)
-    assert experiment.build_run(str(tmp_path / "p2"), tasks.get("finger"), 0, dict(sizes), 2, 0,
-                                start="pd").config.init_var == pytest.approx(1e-3)
+    run = experiment.build_run(str(tmp_path / "task"), tasks.get("finger"), 0, dict(sizes), 2, 0, start="task")
+    c = jax.device_get(run.state.controllers)
+    assert np.all(c.K == 0) and np.all(c.k == 0) and run.config.init_var == pytest.approx(5e-3)
+    # The same choice of init_var for the named starts (make_config is where build_run makes it).
+    for start, init_var in (("zero", 5e-3), ("pd", 1e-3)):
+        config, _ = run_config.make_config(tasks.get("finger"), dict(sizes), start)
+        assert config.init_var == pytest.approx(init_var), start
     with pytest.raises(run_config.RunError, match="unknown start"):
         experiment.build_run(str(tmp_path / "x"), tasks.get("finger"), 0, dict(sizes), 2, 0, start="pd-ish")
