@@ -139,7 +139,7 @@ def main(argv=None) -> int:
 
     # The program as train.py wraps it, so a traced form it stored is read back here too.
     traced = experiment.make_trace_cache(cache_directory, [MODELS_DIR]) if trace_cache_default() else None
-    trace = touch_trace(run, condition, experiment.training_programs(traced)[2])
+    trace = touch_trace(run, condition, experiment.training_programs(traced).iteration_evaluating)
     dt = float(run.problem.env.params.opt.timestep) * cylinder.SUBSTEPS
     if not all(np.isfinite(np.asarray(v)).all() for v in trace.values()):
         parser.fail("the rollout went non-finite; nothing plotted")

@@ -86,6 +86,9 @@ def _main(argv, where: dict) -> int:
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --output with its stored settings (run.json); flags given "
                              "must agree with them, except --iterations, which may extend the run")
+    parser.add_argument("--keep-checkpoints", type=positive_int, metavar="N",
+                        help="keep only the N newest checkpoints and best/'s, to bound a long run's disk use "
+                             "(default: every iteration's); not stored in run.json: give it again with --resume")
     parser.add_argument("--no-progress", action="store_true", help="print one line per iteration instead")
     add_compile_cache_argument(parser)
     parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=DETERMINISTIC_DEFAULT,
@@ -207,8 +210,9 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
     # The first row holds the compile (minutes for a contact task): say how long it has been.
     heartbeat = Heartbeat("first iteration, compile included").start()
-    for row in _stopping(experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced),
-                         heartbeat):
+    rows_of_run = experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced,
+                                     keep_checkpoints=args.keep_checkpoints)
+    for row in _stopping(rows_of_run, heartbeat):
         rows.append(row)
         cached = ""
         if cache is not None:

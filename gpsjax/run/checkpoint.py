@@ -41,21 +41,40 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, unreadable, corrupt or from a different run."""
 
 
-def _manager(directory: str, keep: int | None = None) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+def _manager(directory: str) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False)
     return ocp.CheckpointManager(os.path.abspath(directory), options=options,
                                  item_handlers=ocp.StandardCheckpointHandler())
 
 
-def save(directory: str, step: int, state: Any, keep: int | None = None) -> None:
+def save(directory: str, step: int, state: Any) -> None:
     """Writes ``state`` as checkpoint ``step`` and seals it (atomically: orbax finalises a
     temporary directory, so an interrupted save leaves the previous checkpoints intact and
-    an unsealed or temporary step that ``restore`` will not trust); ``keep`` bounds how many
-    of the newest checkpoints stay (None: all)."""
-    with _manager(directory, keep) as manager:
+    an unsealed or temporary step that ``restore`` will not trust)."""
+    with _manager(directory) as manager:
         manager.save(step, args=ocp.args.StandardSave(state))
         manager.wait_until_finished()
     seal(os.path.join(directory, str(step)))
+
+
+def discard(directory: str, step: int, why: str) -> None:
+    """Deletes finished step ``step``, renamed first to an unfinished save
+    (``{step}{UNFINISHED}-{why}``): a kill inside the deletion leaves what the next resume
+    removes (``remove_unfinished``), never a half-deleted step that looks like a checkpoint."""
+    doomed = os.path.join(directory, f"{step}{UNFINISHED}-{why}")
+    os.rename(os.path.join(directory, str(step)), doomed)
+    shutil.rmtree(doomed)
+
+
+def prune(directory: str, keep: int, protect: Optional[int] = None) -> None:
+    """Discards the finished steps older than the newest ``keep``, all but ``protect`` (the
+    step best/ holds, which a resume may have to copy again). Called after a save is
+    sealed (not orbax's ``max_to_keep``, which deletes before the seal)."""
+    if keep < 1:
+        raise ValueError(f"keep must be at least 1, got {keep}")
+    for old in steps(directory)[:-keep]:
+        if old != protect:
+            discard(directory, old, "pruned")
 
 
 def _digests(step_directory: str) -> dict:

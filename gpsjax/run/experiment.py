@@ -27,7 +27,7 @@ import os
 import signal
 import threading
 import time
-from typing import Iterable, Optional
+from typing import Callable, Iterable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -312,18 +312,26 @@ def evaluation_summary(task, evaluation: dict, num_validation: int = 0) -> dict:
     return summary
 
 
-def training_programs(trace_cache=None):
-    """The loop's three compiled programs: gps_iteration, evaluate and
-    gps_iteration_evaluating, through ``trace_cache`` (a gpsjax.run.trace_cache.TraceCache)
-    when one is given, so a warm start reads their traced form back."""
+class TrainingPrograms(NamedTuple):
+    """The loop's three compiled programs (the same signatures as gpsjax.iteration.gps')."""
+    iteration: Callable  # gps_iteration
+    evaluate: Callable  # evaluate
+    iteration_evaluating: Callable  # gps_iteration_evaluating
+
+
+def training_programs(trace_cache=None) -> TrainingPrograms:
+    """The loop's three compiled programs, through ``trace_cache`` (a
+    gpsjax.run.trace_cache.TraceCache) when one is given, so a warm start reads their
+    traced form back."""
     if trace_cache is None:
-        return gps_iteration, evaluate, gps_iteration_evaluating
-    return (trace_cache.wrap("gps_iteration", gps._gps_iteration), trace_cache.wrap("evaluate", gps._evaluate),
-            trace_cache.wrap("gps_iteration_evaluating", gps._gps_iteration_evaluating))
+        return TrainingPrograms(gps_iteration, evaluate, gps_iteration_evaluating)
+    return TrainingPrograms(trace_cache.wrap("gps_iteration", gps._gps_iteration),
+                            trace_cache.wrap("evaluate", gps._evaluate),
+                            trace_cache.wrap("gps_iteration_evaluating", gps._gps_iteration_evaluating))
 
 
 def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bool] = None,
-            trace_cache=None) -> Iterable[dict]:
+            trace_cache=None, keep_checkpoints: Optional[int] = None) -> Iterable[dict]:
     """Runs iterations start..iterations-1, saving after each; yields each metrics row.
 
     On an accelerator the next iteration is dispatched (JAX runs it asynchronously) before
@@ -337,6 +345,8 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
     k + 1 is done, and the run ends with one iteration computed only for the evaluation
     of its last state. Same files and resume; numbers equal to the two-program loop's up
     to float rounding. ``overlap``: dispatch ahead of the file work (default: off the CPU).
+    ``keep_checkpoints``: how many of the newest checkpoints stay (default None: every
+    iteration's; best/ is a copy of its own and stays either way).
     ``trace_cache``: a gpsjax.run.trace_cache.TraceCache for the programs (default none: each
     start traces them; a program read back is the program traced, so its numbers equal
     a traced one's up to how XLA compiles it: identical in every run measured)."""
@@ -393,7 +403,7 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
         row["seconds"] = now - began
         began = now
         with interrupts_deferred():
-            best = record_iteration(run, iteration, state, row, best)
+            best = record_iteration(run, iteration, state, row, best, keep_checkpoints)
         if not overlap:
             dispatch(iteration + 1, state)
         yield row
@@ -420,8 +430,11 @@ def _metrics_row(run: Run, iteration: int, metrics: dict, evaluation: dict, num_
     return row
 
 
-def record_iteration(run: Run, iteration: int, state: GPSState, row: dict, best: float) -> float:
+def record_iteration(run: Run, iteration: int, state: GPSState, row: dict, best: float,
+                     keep_checkpoints: Optional[int] = None) -> float:
     """Writes a finished iteration's files; returns the best validation score so far.
+    ``keep_checkpoints``: the newest checkpoints that stay (None: all), and the one best/
+    holds; the older ones go last, once best/ and best.json are settled.
 
     Metrics line first, checkpoint second: a kill between them resumes from the previous
     checkpoint and drops this line, so every kept line has its checkpoint. best/ comes
@@ -435,6 +448,13 @@ def record_iteration(run: Run, iteration: int, state: GPSState, row: dict, best:
     if score < best:
         best = score
         save_best(run.directory, iteration + 1, score)
+    if keep_checkpoints is not None:
+        try:
+            record = read_best(run.directory)
+        except checkpoint.CheckpointError:  # damaged: best/'s own copy is what a resume serves
+            record = None
+        checkpoint.prune(os.path.join(run.directory, CHECKPOINTS), keep_checkpoints,
+                         protect=None if record is None else record["iteration"] + 1)
     run.state = state
     if plot_due(run.directory, iteration, run.iterations):
         plot_learning_curve(run.directory, run.task)

@@ -412,11 +412,7 @@ def repair_metrics(directory: str, step: int, iterations: Optional[int] = None,
     if back < step:
         for later in checkpoint.steps(checkpoints):
             if later > back:
-                # Renamed first: a kill inside the deletion leaves an unfinished save, which the
-                # next resume removes, never a half-deleted step that looks like a checkpoint.
-                doomed = os.path.join(checkpoints, f"{later}{checkpoint.UNFINISHED}-rollback")
-                os.rename(os.path.join(checkpoints, str(later)), doomed)
-                shutil.rmtree(doomed)
+                checkpoint.discard(checkpoints, later, "rollback")
         again = f"iteration {step} runs" if back + 1 == step else f"iterations {back + 1}..{step} run"
         warn(f"{path} lacks the row of iteration {have + 1}: went back to checkpoint {back}; {again} again")
     kept = [first[i] for i in range(back)]
@@ -502,7 +498,13 @@ def reconcile_best(directory: str, task, rows: list[dict]) -> Optional[str]:
     best = os.path.join(directory, BEST)
     record_path = os.path.join(directory, BEST_RECORD)
     removed = checkpoint.remove_unfinished(best)
-    choice = best_choice(task, rows)
+    finished = set(checkpoint.steps(os.path.join(directory, CHECKPOINTS)))
+    held = {s for s in checkpoint.steps(best) if checkpoint.check(best, s) is None}  # best/'s intact steps
+    # A run with --keep-checkpoints deleted its older steps (all but the one best/ holds): a
+    # row whose step is in neither place cannot be served, so the choice is among the rest.
+    kept = finished | held
+    servable = [row for row in rows if row["iteration"] + 1 in kept]
+    choice = best_choice(task, servable)
     if choice is None:
         stale = os.path.exists(record_path) or checkpoint.steps(best)
         if os.path.exists(record_path):
@@ -517,10 +519,15 @@ def reconcile_best(directory: str, task, rows: list[dict]) -> Optional[str]:
     except checkpoint.CheckpointError:
         record = None
     sealed = checkpoint.is_sealed(best) or checkpoint.is_sealed(os.path.join(directory, CHECKPOINTS))
-    intact = checkpoint.check(best, step) is None or (not sealed and os.path.isdir(os.path.join(best, str(step))))
+    intact = step in held or (not sealed and os.path.isdir(os.path.join(best, str(step))))
     if record == {"iteration": iteration, "score": score} and intact and checkpoint.steps(best) == [step]:
         return None
-    save_best(directory, step, score)
+    if step in finished:
+        save_best(directory, step, score)
+    else:  # pruned from checkpoints/: best/'s intact copy is the one left
+        checkpoint.write_sidecar(record_path, {"iteration": iteration, "score": score})
+        checkpoint.remove_steps(best, keep=step)
     why = "an unfinished save removed, " if removed else ""
+    among = (f" of the {len(servable)} iterations whose checkpoint is kept" if len(servable) < len(rows) else " so far")
     return (f"repaired {BEST}/ and {BEST_RECORD} of {directory} ({why}the run was stopped while writing them or "
-            f"best/ was damaged): they now hold iteration {step}, the best validation score so far")
+            f"best/ was damaged): they now hold iteration {step}, the best validation score{among}")

@@ -1,4 +1,8 @@
-"""Checkpoint restore across a GPSConfig that gained or lost a traced field (plain pytrees, no MJX)."""
+"""Checkpoint restore across a GPSConfig that gained or lost a traced field, pruning, and best/'s
+repair after pruning (plain pytrees, no MJX)."""
+
+import os
+import shutil
 
 import jax.numpy as jnp
 import numpy as np
@@ -68,3 +72,65 @@ def test_a_damaged_sidecar_is_named_for_what_it_records(tmp_path):
         checkpoint.read_sidecar(str(tmp_path / "run.json"))
     with pytest.raises(checkpoint.CheckpointError, match="^no run record at"):
         checkpoint.read_sidecar(str(tmp_path / "missing.json"))
+
+
+def test_prune_keeps_the_newest_and_the_protected_step_and_never_half_deletes(tmp_path, monkeypatch):
+    """prune(keep) leaves the newest ``keep`` steps and the protected one (best/'s), each
+    intact; a kill inside a deletion leaves an unfinished save (which steps() does not list
+    and remove_unfinished clears), never a half-deleted step that looks like a checkpoint."""
+    directory = str(tmp_path)
+    for step in (1, 2, 3, 4):
+        tree = _tree(policy_lr=1e-3)
+        tree["x"] = tree["x"] + step
+        checkpoint.save(directory, step, tree)
+    checkpoint.prune(directory, 2, protect=1)
+    assert checkpoint.steps(directory) == [1, 3, 4]
+    assert [checkpoint.check(directory, s) for s in (1, 3, 4)] == [None, None, None]
+    step, restored = checkpoint.restore(directory, _tree(policy_lr=0.0), 1)
+    assert step == 1 and np.asarray(restored["x"]).tolist() == [1.0, 2.0, 3.0]
+
+    def killed(path, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint.shutil, "rmtree", killed)
+    with pytest.raises(KeyboardInterrupt):
+        checkpoint.prune(directory, 1)
+    monkeypatch.undo()
+    assert checkpoint.steps(directory) == [3, 4]  # 1 renamed to an unfinished save, then "killed"
+    assert checkpoint.remove_unfinished(directory) == [f"1{checkpoint.UNFINISHED}-pruned"]
+    assert sorted(os.listdir(directory)) == ["3", "4"]
+    with pytest.raises(ValueError, match="keep must be at least 1"):
+        checkpoint.prune(directory, 0)
+
+
+def test_best_is_repaired_from_its_own_copy_once_its_checkpoint_is_pruned(tmp_path):
+    """After pruning, best/ may hold the only copy of the best iteration: a lost best.json
+    is rebuilt from that copy; with best/ gone too, the choice falls to the best iteration
+    whose checkpoint is kept, and the repair line says so."""
+    from types import SimpleNamespace
+
+    from gpsjax.run import run_files
+
+    task = SimpleNamespace(headline="final_distance")
+    directory, steps_dir = str(tmp_path), str(tmp_path / run_files.CHECKPOINTS)
+    for step in (1, 2, 3, 4):
+        tree = _tree(policy_lr=1e-3)
+        tree["x"] = tree["x"] + step
+        checkpoint.save(steps_dir, step, tree)
+    rows = [{"iteration": i, "policy_validation_final_distance": v} for i, v in enumerate([3.0, 1.0, 2.0, 2.5])]
+    run_files.save_best(directory, 2, 1.0)
+    checkpoint.prune(steps_dir, 1)  # unprotected: step 2 now lives in best/ only
+    assert checkpoint.steps(steps_dir) == [4]
+    os.remove(os.path.join(directory, run_files.BEST_RECORD))
+    line = run_files.reconcile_best(directory, task, rows)
+    assert "they now hold iteration 2, the best validation score of the 2 iterations whose checkpoint is kept" in line
+    assert run_files.read_best(directory) == {"iteration": 1, "score": 1.0}
+    assert checkpoint.steps(os.path.join(directory, run_files.BEST)) == [2]
+    _, restored = checkpoint.restore(os.path.join(directory, run_files.BEST), _tree(policy_lr=0.0), 2)
+    assert np.asarray(restored["x"]).tolist() == [2.0, 3.0, 4.0]
+    assert run_files.reconcile_best(directory, task, rows) is None  # now consistent
+    shutil.rmtree(os.path.join(directory, run_files.BEST))
+    line = run_files.reconcile_best(directory, task, rows)
+    assert "iteration 4, the best validation score of the 1 iterations whose checkpoint is kept" in line
+    assert run_files.read_best(directory) == {"iteration": 3, "score": 2.5}
+    assert checkpoint.steps(os.path.join(directory, run_files.BEST)) == [4]

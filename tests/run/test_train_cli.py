@@ -8,6 +8,7 @@ import csv
 import json
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -31,8 +32,9 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     straight, resumed = str(root / "straight"), str(root / "resumed")
     assert _train("--iterations", "4", "--output", straight) == 0
-    assert _train("--iterations", "2", "--output", resumed) == 0
-    assert _train("--iterations", "4", "--output", resumed, "--resume") == 0
+    # The resumed run keeps only its newest checkpoint: what it computes must not change.
+    assert _train("--iterations", "2", "--output", resumed, "--keep-checkpoints", "1") == 0
+    assert _train("--iterations", "4", "--output", resumed, "--resume", "--keep-checkpoints", "1") == 0
     return straight, resumed
 
 
@@ -48,6 +50,25 @@ def test_run_directory_holds_metrics_plot_config_and_checkpoints(runs):
     assert checkpoint.latest_step(os.path.join(straight, "checkpoints")) == 4
     with open(os.path.join(straight, "learning_curve.png"), "rb") as handle:
         assert handle.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_keep_checkpoints_leaves_the_newest_and_best_apart(runs):
+    """--keep-checkpoints 1: only the last iteration's checkpoint stays (the straight run
+    keeps every one), sealed and intact, and best/ still holds its iteration's state,
+    equal to the straight run's checkpoint of that iteration."""
+    from gpsjax.run import experiment
+
+    straight, resumed = runs
+    assert checkpoint.steps(os.path.join(straight, "checkpoints")) == [1, 2, 3, 4]
+    kept = os.path.join(resumed, "checkpoints")
+    assert checkpoint.steps(kept) == [4] and checkpoint.check(kept, 4) is None
+    assert sorted(os.listdir(kept)) == ["4"]
+    (best,) = os.listdir(os.path.join(resumed, "best"))
+    template = experiment.load_run(straight, tasks.get).state
+    _, from_best = checkpoint.restore(os.path.join(resumed, "best"), template, int(best))
+    _, from_straight = checkpoint.restore(os.path.join(straight, "checkpoints"), template, int(best))
+    for got, want in zip(jax.tree.leaves(from_best), jax.tree.leaves(from_straight)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
 
 def test_resume_reproduces_an_uninterrupted_run(runs):
@@ -165,11 +186,13 @@ def test_best_is_chosen_by_valid_validation_rollouts_and_survives_resume(tmp_pat
     straight, resumed = str(tmp_path / "straight"), str(tmp_path / "resumed")
     assert _train("--iterations", "4", "--output", straight) == 0
     calls.clear()
-    assert _train("--iterations", "2", "--output", resumed) == 0
-    assert _train("--iterations", "4", "--output", resumed, "--resume") == 0
+    # The resumed run keeps one checkpoint besides the one best/ holds (iteration 1's).
+    assert _train("--iterations", "2", "--output", resumed, "--keep-checkpoints", "1") == 0
+    assert _train("--iterations", "4", "--output", resumed, "--resume", "--keep-checkpoints", "1") == 0
     for directory in (straight, resumed):
         assert os.listdir(os.path.join(directory, "best")) == ["1"]
         assert json.load(open(os.path.join(directory, "best.json")))["iteration"] == 0
+    assert checkpoint.steps(os.path.join(resumed, "checkpoints")) == [1, 4]
     assert "best validation iteration 1 " in capsys.readouterr().out
     assert evaluate_script.main([resumed, "--best", "--conditions", "5"]) == 0
     assert "after 1 iterations" in capsys.readouterr().out
@@ -257,6 +280,7 @@ def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsy
     (["--set", "policy_hidden=[64]"], "comma-separated integers, e.g. 64,64"),
     (["--set", "policy_time_input=yes"], "(true, false, 1 or 0)"),
     (["--iterations", "0"], "positive"),
+    (["--keep-checkpoints", "0"], "positive"),
     (["--samples", "-3"], "positive"),
     (["--conditions", "two"], "not an integer"),
     (["--kl-step", "nan"], "positive"),
