@@ -622,6 +622,13 @@ def main(argv=None) -> int:
             select_gl_backend()
         except EnvironmentProblem as error:
             _environment_fail(parser, str(error))
+    if not rendering and "mujoco" not in sys.modules:
+        # Saving draws nothing, so no OpenGL is loaded: a MUJOCO_GL that names no backend working
+        # here (as on a GPU host without EGL) must not fail MuJoCo's import. Put back after it.
+        requested_gl = os.environ.pop("MUJOCO_GL", None)
+        import mujoco  # noqa: F401
+        if requested_gl is not None:
+            os.environ["MUJOCO_GL"] = requested_gl
 
     import tasks
     from gpsjax.run import checkpoint, experiment  # heavy imports after the cheap checks

@@ -45,7 +45,9 @@ def _one_line_exit(capsys, argv, code=2):
 @pytest.fixture(scope="module")
 def pointmass_run(tmp_path_factory):
     directory = str(tmp_path_factory.mktemp("render") / "pointmass")
-    assert train.main(["--task", "pointmass", "--iterations", "1", "--test-conditions", "2", "--no-progress",
+    # test_train_cli's and test_reliability's sizes, so that the suite's compile cache (conftest)
+    # usually holds the program: this run only has to exist.
+    assert train.main(["--task", "pointmass", "--iterations", "1", "--test-conditions", "8", "--no-progress",
                        "--output", directory]) == 0
     return directory
 
@@ -83,6 +85,29 @@ def test_task_without_scene_is_refused(pointmass_run, capsys):
     err = _one_line_exit(capsys, [pointmass_run, "--no-progress"])
     assert "pointmass" in err and "no MuJoCo scene" in err
     assert not any(name.startswith("policy.") for name in os.listdir(pointmass_run))
+
+
+def test_saving_a_rollout_ignores_a_mujoco_gl_that_cannot_work(finger_run, tmp_path):
+    """--save-rollout draws nothing, so a MUJOCO_GL naming no usable backend (MuJoCo's
+    import fails on one) does not stop it: in a fresh process a finger run without a
+    checkpoint gets past MuJoCo's import and is refused for its own reason, in one line."""
+    import subprocess
+    import sys
+
+    broken = tmp_path / "broken"
+    os.makedirs(broken)
+    (broken / "run.json").write_text(open(os.path.join(finger_run, "run.json")).read())
+    script = os.path.join(os.path.dirname(render.__file__), "render.py")
+    env = dict(os.environ, MUJOCO_GL="no-such-backend")
+    saving = subprocess.run([sys.executable, script, str(broken), "--save-rollout", str(tmp_path / "r.npz")],
+                            env=env, capture_output=True, text=True, timeout=300)
+    err = saving.stderr.strip()
+    assert saving.returncode == 2 and len(err.splitlines()) == 1 and "checkpoint" in err, err[-2000:]
+    # Rendering needs the backend, so there the same variable is the one-line environment error.
+    drawing = subprocess.run([sys.executable, script, str(broken), "--final-frame", str(tmp_path / "f.png")],
+                             env=env, capture_output=True, text=True, timeout=300)
+    err = drawing.stderr.strip()
+    assert drawing.returncode == 1 and len(err.splitlines()) == 1 and "MUJOCO_GL=no-such-backend" in err, err[-2000:]
 
 
 def test_existing_output_is_not_overwritten(pointmass_run, tmp_path, capsys):
