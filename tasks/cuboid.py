@@ -77,10 +77,15 @@ Differences from the thesis code, and why:
     contacts, Bullet's friction products (tip-box 1.2, link-box 0.75, floor-box 1.5),
     Newton 2 x 4 iterations, at most 24 MJX contact slots.
 
-GPS settings that differ from the thesis code (the finger task's, carried over untested
-on the cuboid, as for the cylinder): init_var = 1e-3 (thesis 1e-4), nu_min = 5e-3
-(thesis: no floor). ``--set init_var=1e-4 --set nu_min=1e-6`` restores the thesis values.
-Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I).
+GPS settings that differ from the thesis code: init_var = 1e-3 (thesis 1e-4) and nu_min =
+5e-3 (thesis: no floor), carried over from the finger task; obs_scale = "group" (one input
+scale per fingertip's taxels; the code's: one per input); and finger's three S-step
+regularisers: entropy_bonus = 5e-3, policy_steps = 1000 (thesis code 10 000, our former
+default 4000) and policy_weight_decay = 0.1. Without them the policy of two seeds in three
+fitted its four training boxes ever closer after about iteration 20 and lost the unseen
+ones (docs/results.md has both sets of runs). ``--set init_var=1e-4 --set nu_min=1e-6
+--set obs_scale=dim --set entropy_bonus=0 --set policy_weight_decay=0 --set
+policy_steps=10000`` restores the thesis values. Initial controllers: the thesis' zero start (K = 0, k = 0, Sigma = init_var I).
 """
 
 from __future__ import annotations
@@ -379,6 +384,8 @@ TASK = Task(
     defaults=dict(iterations=80, T=100, conditions=4, samples=30, algorithm="badmm",
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
                   init_var=1e-3, nu_min=5e-3, obs_scale="group",
+                  # finger's S-step regularisers (the module docstring has why)
+                  entropy_bonus=5e-3, policy_steps=1000, policy_weight_decay=0.1,
                   # The thesis' one eta per dual-search pass: every cuboid result in
                   # docs/results.md used it; eight at once is measured on finger only.
                   eta_candidates=1),
