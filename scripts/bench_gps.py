@@ -16,7 +16,8 @@ sampling, cost expansion, dynamics prior + fit, policy linearisation (with its p
 update), step size, C-step, S-step, relinearisation + dual update, the evaluation
 rollout, then the host side of the training loop: metrics transfer, metrics line +
 checkpoint + best/ + plot (``experiment.record_iteration``) and, inside it, the
-checkpoint and the plot alone. Beside each time: its compile seconds and the sequential
+checkpoint and the plot alone. Beside each time: its compile seconds (traced, lowered and
+compiled ahead of time, before its first run) and the sequential
 device work it contains (what bounds it from below however wide the device). Phases
 compiled apart lose the fusion across phase boundaries, so their sum is compared with
 the whole iteration's time."""
@@ -30,7 +31,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, positive_int  # noqa: E402
+from scripts.cli import Heartbeat, OneLineParser, positive_int  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -72,32 +73,39 @@ def main(argv=None) -> int:
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions)
         tests = jnp.asarray(experiment.evaluation_conditions(run))
         state = run.state
-        began = time.perf_counter()
-        state, metrics = gps_iteration(run.problem, state, jax.random.PRNGKey(0))
-        jax.block_until_ready(metrics)
-        first = time.perf_counter() - began
-        began = time.perf_counter()
-        jax.block_until_ready(evaluate(run.problem, state, tests))
-        first_eval = time.perf_counter() - began
-        times, eval_times = [], []
-        for i in range(args.repeat):
+        say(f"{args.task}, {n} conditions: gps_iteration, then evaluate, then both as one program; "
+            f"each first with its compile, then {args.repeat} runs")
+        with Heartbeat("gps_iteration, compile included"):
             began = time.perf_counter()
-            state, metrics = gps_iteration(run.problem, state, jax.random.PRNGKey(i + 1))
-            jax.block_until_ready(metrics)
-            times.append(time.perf_counter() - began)
+            state, metrics = jax.block_until_ready(gps_iteration(run.problem, state, jax.random.PRNGKey(0)))
+            first = time.perf_counter() - began
+        with Heartbeat("evaluate, compile included"):
             began = time.perf_counter()
             jax.block_until_ready(evaluate(run.problem, state, tests))
-            eval_times.append(time.perf_counter() - began)
+            first_eval = time.perf_counter() - began
+        say(f"  first calls, compile included: gps_iteration {first:.1f} s, evaluate {first_eval:.1f} s")
+        times, eval_times = [], []
+        with Heartbeat(f"{args.repeat} runs of each"):
+            for i in range(args.repeat):
+                began = time.perf_counter()
+                state, metrics = jax.block_until_ready(gps_iteration(run.problem, state, jax.random.PRNGKey(i + 1)))
+                times.append(time.perf_counter() - began)
+                began = time.perf_counter()
+                jax.block_until_ready(evaluate(run.problem, state, tests))
+                eval_times.append(time.perf_counter() - began)
+        say(f"  gps_iteration {sum(times) / len(times):.3f} s, evaluate {sum(eval_times) / len(eval_times):.3f} s")
         # The same iteration and evaluation as one program sharing one rollout (issue 16).
-        began = time.perf_counter()
-        jax.block_until_ready(gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(0), tests))
-        fused_first = time.perf_counter() - began
-        fused_times = []
-        for i in range(args.repeat):
+        with Heartbeat("gps_iteration_evaluating, compile included"):
             began = time.perf_counter()
-            fused_state, _, evaluation = gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(i + 1), tests)
-            jax.block_until_ready((fused_state, evaluation))
-            fused_times.append(time.perf_counter() - began)
+            jax.block_until_ready(gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(0), tests))
+            fused_first = time.perf_counter() - began
+        fused_times = []
+        with Heartbeat(f"{args.repeat} runs of gps_iteration_evaluating"):
+            for i in range(args.repeat):
+                began = time.perf_counter()
+                jax.block_until_ready(gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(i + 1), tests))
+                fused_times.append(time.perf_counter() - began)
+        say(f"  gps_iteration_evaluating: first {fused_first:.1f} s, then {sum(fused_times) / len(fused_times):.3f} s")
         row = {"task": args.task, "device": device, "conditions": n, "samples": args.samples,
                "T": run.config.T, "policy_steps": run.config.policy_steps,
                "first_iteration_s": first, "iteration_s": sum(times) / len(times),
@@ -123,6 +131,29 @@ def _overrides(args, conditions: int) -> dict:
     """--set's fields, then the explicit flags that were given."""
     flags = dict(conditions=conditions, samples=args.samples, T=args.horizon, policy_steps=args.policy_steps)
     return {**args.overrides, **{k: v for k, v in flags.items() if v is not None}}
+
+
+def say(text: str) -> None:
+    """Progress on stderr as each piece finishes: a contact task's compiles take minutes on
+    a CPU, and a silent bench cannot be told from a hung one (stdout keeps the results)."""
+    print(text, file=sys.stderr, flush=True)
+
+
+def compile_then_run(name: str, fn, repeat: int, *args):
+    """(output, compile seconds, mean run seconds) of ``fn`` (jitted here unless it is),
+    lowered and compiled ahead of time, then run once unmeasured and ``repeat`` times
+    measured: each stage said as it ends and under a heartbeat while it lasts."""
+    import jax
+
+    with Heartbeat(f"{name}: compiling"):
+        began = time.perf_counter()
+        compiled = (fn if hasattr(fn, "lower") else jax.jit(fn)).lower(*args).compile()
+        compile_seconds = time.perf_counter() - began
+    say(f"  {name}: compiled in {compile_seconds:.1f} s")
+    with Heartbeat(f"{name}: running"):
+        out, _, mean = _timed(compiled, repeat, *args)
+    say(f"  {name}: {mean:.4f} s a run (mean of {repeat})")
+    return out, compile_seconds, mean
 
 
 def _timed(fn, repeat: int, *args, **kwargs):
@@ -153,23 +184,21 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
     tests = jnp.asarray(experiment.evaluation_conditions(run))
     # One real iteration first: the priors' buffers, the previous iteration and the policy
     # then hold what they hold in a run, so each phase does its real work.
-    # Progress on stderr as each piece finishes: a contact task's compiles take minutes on
-    # a CPU, and a silent bench cannot be told from a hung one.
-    say = lambda text: print(text, file=sys.stderr, flush=True)
-    say("one whole iteration first (compile and run)...")
-    began = time.perf_counter()
-    state, _ = jax.block_until_ready(gps.gps_iteration(problem, run.state, jax.random.PRNGKey(0)))
-    whole_first = time.perf_counter() - began
-    say(f"  whole iteration, compile included: {whole_first:.1f} s")
+    say("the whole iteration first (one program), for the state every phase starts from...")
+    with Heartbeat("whole iteration: compiling"):
+        began = time.perf_counter()
+        whole_program = gps.gps_iteration.lower(problem, run.state, jax.random.PRNGKey(0)).compile()
+        whole_compile = time.perf_counter() - began
+    say(f"  whole iteration: compiled in {whole_compile:.1f} s")
+    with Heartbeat("whole iteration: running"):
+        state, _ = jax.block_until_ready(whole_program(problem, run.state, jax.random.PRNGKey(0)))
     keys = jax.random.split(jax.random.PRNGKey(1), 4)
     rows = []
 
     def phase(name, fn, *args, sequential=""):
-        say(f"{name}: compiling and timing...")
-        out, first, mean = _timed(jax.jit(fn), repeat, *args)
-        rows.append({"phase": name, "seconds": mean, "compile_seconds": max(first - mean, 0.0),
-                     "sequential": sequential})
-        say(f"  {name}: compile {max(first - mean, 0.0):.1f} s, run {mean:.4f} s")
+        say(f"{name}:")
+        out, compile_seconds, mean = compile_then_run(name, fn, repeat, *args)
+        rows.append({"phase": name, "seconds": mean, "compile_seconds": compile_seconds, "sequential": sequential})
         return out
 
     T = config.T
@@ -215,9 +244,11 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
           sequential=f"one {T}-step forward pass")
     evaluation = phase("evaluation (2N + P rollouts)", gps.evaluate, problem, state, tests,
                        sequential=f"{T} control steps")
-    whole, _, mean = _timed(gps.gps_iteration, repeat, problem, state, jax.random.PRNGKey(2))
-    rows.append({"phase": "whole iteration (one program)", "seconds": mean,
-                 "compile_seconds": max(whole_first - mean, 0.0), "sequential": ""})
+    with Heartbeat("whole iteration: running"):
+        whole, _, mean = _timed(whole_program, repeat, problem, state, jax.random.PRNGKey(2))
+    say(f"  whole iteration: {mean:.4f} s a run (mean of {repeat})")
+    rows.append({"phase": "whole iteration (one program)", "seconds": mean, "compile_seconds": whole_compile,
+                 "sequential": ""})
 
     # The host side of the loop, as experiment.iterate does it.
     metrics = whole[1]

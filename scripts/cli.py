@@ -6,7 +6,7 @@ import argparse
 import csv
 import os
 import sys
-from typing import Optional
+from typing import Callable, Optional
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -153,13 +153,16 @@ def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_ca
 class Heartbeat:
     """While the block runs, says on ``stream`` how long it has been at ``what``: in place
     every ``tty_every`` s on a terminal, as a line every ``log_every`` s elsewhere (a log),
-    so that a compile of minutes cannot be taken for a hang. Silent if the block ends
-    before the first beat."""
+    so that a compile of minutes cannot be taken for a hang and no phase of a run is silent
+    for more than 10 s. Silent if the block ends before the first beat. ``beat``, when
+    given, is called at each beat instead of printing (train.py redraws its progress bar,
+    whose elapsed time then moves during an iteration)."""
 
-    def __init__(self, what: str, stream=None, tty_every: float = 2.0, log_every: float = 30.0):
+    def __init__(self, what: str, stream=None, tty_every: float = 2.0, log_every: float = 10.0,
+                 beat: Optional[Callable[[], object]] = None):
         import threading
 
-        self.what, self.stream = what, stream or sys.stderr
+        self.what, self.stream, self.callback = what, stream or sys.stderr, beat
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.every = tty_every if self.tty else log_every
         self._stop = threading.Event()
@@ -172,6 +175,9 @@ class Heartbeat:
         began = time.perf_counter()
         while not self._stop.wait(self.every):
             self.beats += 1
+            if self.callback is not None:
+                self.callback()
+                continue
             text = f"  {self.what}: {time.perf_counter() - began:.0f} s so far"
             print(f"\r{text}" if self.tty else text, end="" if self.tty else "\n", file=self.stream, flush=True)
 
@@ -185,7 +191,7 @@ class Heartbeat:
             return
         self._stop.set()
         self._thread.join()
-        if self.tty and self.beats:
+        if self.tty and self.beats and self.callback is None:
             print(file=self.stream, flush=True)  # end the line the beats overwrote
 
     def __enter__(self) -> "Heartbeat":

@@ -24,7 +24,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import (OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
+from scripts.cli import (Heartbeat, OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
                          non_negative_int, positive_int, run_directory, unwritable_reason,
                          write_new_csv)
 
@@ -54,13 +54,15 @@ def main(argv=None) -> int:
     if reason:
         parser.fail(f"cannot write --per-condition {args.per_condition}: {reason}")
 
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
     from gpsjax.run import experiment, report
     from gpsjax.iteration.gps import evaluate
 
-    run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
+    with Heartbeat("loading the run"):  # its scene and conditions are built (compiled) again
+        run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
     # A stream no training or per-iteration test draw uses: fresh conditions.
     conditions = run.task.fresh_conditions(args.seed, args.conditions)
     state = run.state
@@ -69,7 +71,9 @@ def main(argv=None) -> int:
             parser.fail(f"{args.run_dir} keeps no moving average of its policy (policy_average_decay is 0): "
                         "its policy is the last fit already")
         state = state.replace(policy_average=None)
-    result = evaluate(run.problem, state, jnp.asarray(conditions))
+    # The evaluation compiles first: minutes for a contact task on a CPU.
+    with Heartbeat(f"evaluating on {args.conditions} unseen conditions, compile included"):
+        result = jax.block_until_ready(evaluate(run.problem, state, jnp.asarray(conditions)))
     summary = experiment.evaluation_summary(run.task, result)
     iteration = int(run.state.iteration)
     trained = int(run.config.conditions)

@@ -208,11 +208,17 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
 
     traced = experiment.make_trace_cache(cache_directory, [MODELS_DIR]) if args.trace_cache else None
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
-    # The first row holds the compile (minutes for a contact task): say how long it has been.
-    heartbeat = Heartbeat("first iteration, compile included").start()
+    # The first row holds the compile (minutes for a contact task), and a later iteration of
+    # a contact task takes a minute on a CPU: while one runs, say how long it has been (the
+    # bar's elapsed time moves, or a line every 10 s), so that no iteration is silent.
+    def next_heartbeat(row) -> Heartbeat:
+        following = row["iteration"] + 2
+        what = f"iteration {following}" if following <= run.iterations else "finishing (checkpoints, best policy)"
+        return Heartbeat(what) if bar is None else Heartbeat(what, tty_every=1.0, beat=bar.refresh)
+
     rows_of_run = experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced,
                                      keep_checkpoints=args.keep_checkpoints)
-    for row in _stopping(rows_of_run, heartbeat):
+    for row in _beating(rows_of_run, Heartbeat("first iteration, compile included"), next_heartbeat):
         rows.append(row)
         cached = ""
         if cache is not None:
@@ -245,13 +251,16 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     return 0
 
 
-def _stopping(rows, heartbeat):
-    """``rows``, with ``heartbeat`` stopped before the first one is handed on (or when the
-    loop ends or fails without one)."""
+def _beating(rows, first: Heartbeat, following):
+    """``rows``, each iteration under a heartbeat: ``first`` until the first row, then
+    ``following(row)`` from when the loop's body has handled a row until the next one (or
+    until the loop ends or fails)."""
+    heartbeat = first.start()
     try:
         for row in rows:
             heartbeat.stop()
             yield row
+            heartbeat = following(row).start()
     finally:
         heartbeat.stop()
 

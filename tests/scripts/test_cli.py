@@ -42,3 +42,55 @@ def test_a_terminal_line_is_rewritten_in_place_and_ended_once():
     # No beat after the stop: the thread has ended.
     time.sleep(0.12)
     assert terminal.getvalue() == text
+
+
+def test_a_beat_callback_replaces_the_printed_line():
+    # train.py redraws its progress bar at each beat: the callback, and nothing printed.
+    terminal, calls = _Terminal(), []
+    with Heartbeat("iteration 2", stream=terminal, tty_every=0.05, beat=lambda: calls.append(1)) as beat:
+        _until_beats(beat, 3)
+    assert len(calls) == beat.beats >= 3
+    assert terminal.getvalue() == ""
+
+
+def test_train_puts_every_iteration_under_a_heartbeat():
+    # The first row (the compile) under the first heartbeat, each later iteration under its
+    # own, started once the loop body has handled the row before it and stopped on the next.
+    from scripts.train import _beating
+
+    started, stopped = [], []
+
+    class Recording:
+        def __init__(self, what):
+            self.what = what
+
+        def start(self):
+            started.append(self.what)
+            return self
+
+        def stop(self):
+            stopped.append(self.what)
+
+    def rows():
+        for iteration in range(3):
+            assert started[-1] == ("first" if iteration == 0 else f"after {iteration - 1}")
+            assert stopped.count(started[-1]) == 0  # still beating while the iteration runs
+            yield {"iteration": iteration}
+
+    seen = [row["iteration"] for row in _beating(rows(), Recording("first"), lambda row: Recording(f"after {row['iteration']}"))]
+    assert seen == [0, 1, 2]
+    assert started == ["first", "after 0", "after 1", "after 2"]
+    assert all(what in stopped for what in started)  # none left beating once the loop ends
+
+
+def test_bench_says_the_compile_and_the_run_of_a_program(capsys):
+    import jax.numpy as jnp
+
+    from scripts.bench_gps import compile_then_run
+
+    x = jnp.arange(4.0)
+    out, compile_seconds, run_seconds = compile_then_run("square", lambda v: v * v, 2, x)
+    assert out.tolist() == [0.0, 1.0, 4.0, 9.0]
+    assert compile_seconds > 0 and run_seconds > 0
+    said = capsys.readouterr().err.splitlines()
+    assert said[0].startswith("  square: compiled in ") and said[1].startswith("  square: ") and "a run (mean of 2)" in said[1], said
