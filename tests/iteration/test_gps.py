@@ -493,17 +493,23 @@ def test_the_deployed_policy_is_the_moving_average_of_the_fits_and_training_neve
     deployed = evaluate(problem, averaged, unseen)
     by_hand = plain.replace(policy=plain.policy.replace(params=jax.tree.map(jnp.asarray, averaged.policy_average)))
     reference, last_fit = evaluate(problem, by_hand, unseen), evaluate(problem, plain, unseen)
-    np.testing.assert_allclose(deployed["policy_test"].U, reference["policy_test"].U, rtol=1e-5, atol=1e-7)
-    np.testing.assert_array_equal(deployed["local_cost"], last_fit["local_cost"])
-    assert np.abs(np.asarray(deployed["policy_test"].U) - np.asarray(last_fit["policy_test"].U)).max() > 1e-4
+    # The same parameters in another program: XLA may fuse (and round) differently, and 40
+    # steps of feedback carry that along (up to 3e-6 seen on one CPU), while the average and
+    # the last fit differ by about 5 here, so that a few 1e-5 still tells them apart.
+    rollout_tolerance = dict(rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(deployed["policy_test"].U, reference["policy_test"].U, **rollout_tolerance)
+    # The local controllers are the same (bit for bit, above); their cost, summed in another
+    # program, to a float32 rounding.
+    np.testing.assert_allclose(deployed["local_cost"], last_fit["local_cost"], rtol=1e-6)
+    assert np.abs(np.asarray(deployed["policy_test"].U) - np.asarray(last_fit["policy_test"].U)).max() > 1e-2
     # Beside the average, the same batch rolls out the last fit: the plain run's policy rows.
     assert "last_fit_test" not in last_fit
     for name in ("train", "test"):
-        np.testing.assert_allclose(deployed[f"last_fit_{name}"].U, last_fit[f"policy_{name}"].U, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(deployed[f"last_fit_{name}"].U, last_fit[f"policy_{name}"].U, **rollout_tolerance)
     # The fused program (samples and evaluation in one batch) evaluates the same rows.
     _, _, fused = gps_iteration_evaluating(problem, averaged, jax.random.PRNGKey(50), unseen)
     for name in ("policy_test", "last_fit_test", "last_fit_train"):
-        np.testing.assert_allclose(fused[name].U, deployed[name].U, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(fused[name].U, deployed[name].U, **rollout_tolerance)
 
 
 @pytest.mark.parametrize("changes, message", [
