@@ -48,6 +48,8 @@ def main(argv=None) -> int:
                              "to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
+    if args.per_condition == "":
+        parser.fail("--per-condition needs a file name")
     if args.per_condition and os.path.exists(args.per_condition):
         parser.fail(f"{args.per_condition} exists; choose another --per-condition file")
     reason = unwritable_reason(args.per_condition) if args.per_condition else None
@@ -63,6 +65,10 @@ def main(argv=None) -> int:
 
     with Heartbeat("loading the run"):  # its scene and conditions are built (compiled) again
         run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
+    try:  # a batch no device holds is refused before it is drawn or compiled
+        experiment.check_memory(run.config, run.problem.env, args.conditions, advice="use fewer --conditions")
+    except experiment.RunError as error:
+        parser.fail(str(error))
     # A stream no training or per-iteration test draw uses: fresh conditions.
     conditions = run.task.fresh_conditions(args.seed, args.conditions)
     state = run.state

@@ -41,20 +41,27 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, unreadable, corrupt or from a different run."""
 
 
+class IdentityError(CheckpointError):
+    """An intact checkpoint whose seal names another run than the record beside it: no
+    copy of the step (best/ from checkpoints/, say) mends that, the record must."""
+
+
 def _manager(directory: str) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False)
     return ocp.CheckpointManager(os.path.abspath(directory), options=options,
                                  item_handlers=ocp.StandardCheckpointHandler())
 
 
-def save(directory: str, step: int, state: Any) -> None:
+def save(directory: str, step: int, state: Any, identity: Optional[dict] = None) -> None:
     """Writes ``state`` as checkpoint ``step`` and seals it (atomically: orbax finalises a
     temporary directory, so an interrupted save leaves the previous checkpoints intact and
-    an unsealed or temporary step that ``restore`` will not trust)."""
+    an unsealed or temporary step that ``restore`` will not trust). ``identity``: what
+    made the state beside the arrays (the run's task, seed, ...), kept in the seal so that
+    ``restore`` can tell a run.json edited since from the run that wrote the step."""
     with _manager(directory) as manager:
         manager.save(step, args=ocp.args.StandardSave(state))
         manager.wait_until_finished()
-    seal(os.path.join(directory, str(step)))
+    seal(os.path.join(directory, str(step)), identity)
 
 
 def discard(directory: str, step: int, why: str) -> None:
@@ -94,13 +101,33 @@ def _digests(step_directory: str) -> dict:
     return digests
 
 
-def seal(step_directory: str) -> None:
-    """Records the SHA-256 of every file of a finished step (atomically: the seal exists
-    whole or not at all)."""
+def seal(step_directory: str, identity: Optional[dict] = None) -> None:
+    """Records the SHA-256 of every file of a finished step, and ``identity`` if given
+    (atomically: the seal exists whole or not at all)."""
     path = os.path.join(step_directory, SEAL)
+    record = {"sha256": _digests(step_directory)}
+    if identity is not None:
+        record["identity"] = identity
     with open(path + ".tmp", "w") as handle:
-        json.dump({"sha256": _digests(step_directory)}, handle, indent=1, sort_keys=True)
+        json.dump(record, handle, indent=1, sort_keys=True)
     os.replace(path + ".tmp", path)
+
+
+def identity_mismatch(directory: str, step: int, identity: dict) -> Optional[str]:
+    """The first field whose value in ``identity`` differs from what step ``step``'s seal
+    records, as "FIELD STORED, not GIVEN"; None where they agree or the seal records no
+    identity (a step written before identities were kept)."""
+    try:
+        with open(os.path.join(directory, str(step), SEAL)) as handle:
+            recorded = json.load(handle).get("identity")
+    except (OSError, ValueError, AttributeError):
+        return None  # check() reports an unreadable seal
+    if not isinstance(recorded, dict):
+        return None
+    for name in sorted(identity):
+        if name in recorded and recorded[name] != identity[name]:
+            return f"{name} {recorded[name]!r}, not {identity[name]!r}"
+    return None
 
 
 def steps(directory: str) -> list[int]:
@@ -294,12 +321,15 @@ def silence_orbax() -> None:
     sys.unraisablehook, threading.excepthook, sys.excepthook = quiet_unraisable, quiet_thread, quiet_except
 
 
-def restore(directory: str, template: Any, step: int | None = None) -> tuple[int, Any]:
+def restore(directory: str, template: Any, step: int | None = None,
+            identity: Optional[dict] = None) -> tuple[int, Any]:
     """Restores checkpoint ``step`` (default: the latest) into the structure of ``template``.
 
     Raises CheckpointError with a one-line reason when there is none, it fails its
-    checksums (naming the newest intact step), it is unreadable, or its arrays do not
-    match the template (a different task or config)."""
+    checksums (naming the newest intact step), it is unreadable, its arrays do not
+    match the template (a different task or config), or its seal records another
+    ``identity`` than the one given (the run's seed, say, edited in run.json since: the
+    arrays fit, but they were trained on other conditions)."""
     if not os.path.isdir(directory):
         raise CheckpointError(f"no checkpoint directory at {directory}")
     step = latest_step(directory) if step is None else step
@@ -311,6 +341,10 @@ def restore(directory: str, template: Any, step: int | None = None) -> tuple[int
             raise CheckpointError(corrupt_message(directory, step, reason))
     elif not os.path.isdir(os.path.join(directory, str(step))):
         raise CheckpointError(f"no checkpoint {step} in {directory}")
+    differs = identity_mismatch(directory, step, identity) if identity is not None else None
+    if differs is not None:
+        raise IdentityError(f"checkpoint {step} in {directory} was written by a run with {differs} as the "
+                              f"run record says (an edited run.json?): restore the record's value")
     abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype), template)
     try:
         with _manager(directory) as manager:

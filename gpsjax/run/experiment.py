@@ -35,14 +35,14 @@ import numpy as np
 
 from gpsjax.run import checkpoint
 from gpsjax.iteration import gps
-from gpsjax.iteration.config import GPSConfig, to_plain
+from gpsjax.iteration.config import to_plain
 from gpsjax.iteration.state import GPSProblem, GPSState, SCALED_OPTIONS
 from gpsjax.iteration.gps import evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state, place_state
 from gpsjax.run.report import plot_learning_curve
 from gpsjax.run.run_config import (Run, RunError, TaskSource, check_task, make_config, resolve_start,
                                    resolve_task, start_choices)
-from gpsjax.run.run_files import (BEST, BEST_RECORD, CHECKPOINTS, METRICS, RUN_RECORD, read_best, save_best,
-                                  validation_score, warn)
+from gpsjax.run.run_files import (BEST, BEST_RECORD, CHECKPOINTS, METRICS, RUN_RECORD, read_best, read_run_record,
+                                  save_best, validation_score, warn)
 from gpsjax.run.task import Task
 
 
@@ -203,18 +203,19 @@ def device_memory_bytes() -> Optional[int]:
         return None
 
 
-def check_memory(config, env, evaluated: int, available: Optional[int] = None) -> None:
+def check_memory(config, env, evaluated: int, available: Optional[int] = None,
+                 advice: str = "use fewer --conditions, --samples or --test-conditions, or a shorter --horizon") -> None:
     """RunError, before anything is sampled or compiled, where even ``batch_bytes``'s lower
     bound exceeds the device's memory (``available``: ``device_memory_bytes()``): such a
-    batch would end minutes later in an out-of-memory error, or compile for as long."""
+    batch would end minutes later in an out-of-memory error, or compile for as long.
+    ``advice`` ends the message: what the caller's user can change."""
     available = device_memory_bytes() if available is None else available
     needed = batch_bytes(config, env, evaluated)
     if available and needed > available:
         gib = lambda n: f"{n / 2 ** 30:,.1f} GiB"
         raise RunError(f"this batch needs more than {gib(needed)} ({config.conditions} conditions x "
                        f"{config.samples} samples, or {2 * config.conditions + evaluated} evaluation rollouts, "
-                       f"of T = {config.T}), the {jax.devices()[0].platform} has {gib(available)}; use fewer "
-                       f"--conditions, --samples or --test-conditions, or a shorter --horizon")
+                       f"of T = {config.T}), the {jax.devices()[0].platform} has {gib(available)}; {advice}")
 
 
 def build_run(directory: str, task: Task, seed: int, overrides: dict, test_conditions: int,
@@ -443,7 +444,7 @@ def record_iteration(run: Run, iteration: int, state: GPSState, row: dict, best:
     from the metrics whatever did not finish (reconcile_best)."""
     with open(os.path.join(run.directory, METRICS), "a") as handle:
         handle.write(json.dumps(row) + "\n")
-    checkpoint.save(os.path.join(run.directory, CHECKPOINTS), iteration + 1, state)
+    checkpoint.save(os.path.join(run.directory, CHECKPOINTS), iteration + 1, state, run.identity)
     score = validation_score(run.task, row)
     if score < best:
         best = score
@@ -512,29 +513,27 @@ def load_run(directory: str, tasks: TaskSource, best: bool = False) -> Run:
     """Rebuilds a saved run from its record and restores its latest checkpoint (with
     ``best``, the checkpoint of its best validation iteration). ``tasks``: the run's Task,
     or a resolver name -> Task for the name run.json stores (``tasks.get``)."""
-    record = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
-    try:
-        config = GPSConfig.from_dict(record["config"])
-        name = record["task"]
-        seed = int(record["seed"])
-    except (KeyError, TypeError, ValueError) as error:
-        raise RunError(f"run record in {directory} is malformed: {error}") from None
-    task = resolve_task(name, tasks, os.path.join(directory, RUN_RECORD))
-    overrides = config.to_dict()
-    overrides["iterations"] = record.get("iterations", 1)
-    run = build_run(directory, task, seed, overrides, int(record.get("test_conditions", 1)),
-                    int(record.get("validation_conditions", 0)), str(record.get("start", "task")))
+    path = os.path.join(directory, RUN_RECORD)
+    stored = read_run_record(path)
+    task = resolve_task(stored["task"], tasks, path)
+    overrides = stored["config"].to_dict()
+    overrides["iterations"] = stored["iterations"]
+    run = build_run(directory, task, stored["seed"], overrides, stored["test_conditions"],
+                    stored["validation_conditions"], stored["start"])
     if best:
         chosen = read_best(directory)
         if chosen is None:
             raise RunError(f"{directory} has no best iteration ({BEST_RECORD} is missing: no validation "
                            f"conditions, or none scored yet)")
         try:
-            _, restored = checkpoint.restore(os.path.join(directory, BEST), run.state, int(chosen["iteration"]) + 1)
+            _, restored = checkpoint.restore(os.path.join(directory, BEST), run.state, int(chosen["iteration"]) + 1,
+                                             run.identity)
+        except checkpoint.IdentityError:
+            raise
         except checkpoint.CheckpointError as error:
             raise checkpoint.CheckpointError(f"{error}; python scripts/train.py --resume --output {directory} "
                                              f"rebuilds {BEST}/ from checkpoints/") from None
     else:
-        _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state)
+        _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, identity=run.identity)
     run.state = place_state(restored)
     return run

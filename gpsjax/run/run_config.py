@@ -142,6 +142,11 @@ def make_config(task, overrides: dict, start: str = "task") -> tuple[GPSConfig, 
         raise RunError(str(error)) from None
 
 
+# The fields of a run record (run.json) besides its config and iteration count: each
+# chooses the conditions a run trains and is scored on, or its start.
+IDENTITY_FIELDS = ("task", "seed", "start", "test_conditions", "validation_conditions")
+
+
 @dataclasses.dataclass
 class Run:
     """A run in memory: the task, its problem, test conditions and the GPS state."""
@@ -156,6 +161,14 @@ class Run:
     state: GPSState
     validation_conditions: np.ndarray  # [V, dC], V may be 0
     start: str = "task"  # initial local controllers: see START_CHOICES
+
+    @property
+    def identity(self) -> dict:
+        """What made the run's states beside its config (whose arrays and shapes the
+        checkpoint holds itself): kept in every checkpoint's seal, so that a restore
+        refuses a run record that says otherwise."""
+        record = self.record
+        return {name: record[name] for name in IDENTITY_FIELDS}
 
     @property
     def record(self) -> dict:

@@ -183,6 +183,50 @@ def _plain(value):
     return json.loads(json.dumps(to_plain(value)))
 
 
+MAX_SEED = 2 ** 32 - 1  # as train.py's --seed: a JAX PRNG key holds 32 bits a word
+# A run record's fields besides its config: (default for a record from before the field
+# existed, smallest value). Each is an int.
+_COUNTS = {"iterations": (1, 1), "test_conditions": (1, 1), "validation_conditions": (0, 0)}
+
+
+def read_run_record(path: str) -> dict:
+    """A run record (run.json) read and checked: {"task", "start": str, "seed",
+    "iterations", "test_conditions", "validation_conditions": int, "config": GPSConfig}.
+    CheckpointError where the file is missing or unreadable, RunError naming the first
+    field that is missing or of the wrong type or range (an edited file: a seed of 1.5 or
+    "3" would otherwise be rounded or parsed into another run without a word)."""
+    record = checkpoint.read_sidecar(path)
+
+    def malformed(why: str) -> RunError:
+        return RunError(f"run record {path} is malformed: {why}")
+
+    if not isinstance(record, dict):
+        raise malformed("it holds no mapping")
+
+    def integer(name: str, default, smallest: int, largest: Optional[int] = None) -> int:
+        value = record.get(name, default)
+        if value is None or isinstance(value, bool) or not isinstance(value, int):
+            raise malformed(f"{name} is {value!r}, not an integer" if name in record else f"it has no {name}")
+        if value < smallest or (largest is not None and value > largest):
+            raise malformed(f"{name} is {value}, outside [{smallest}, {largest if largest is not None else 'inf'}]")
+        return value
+
+    stored = {"seed": integer("seed", None, 0, MAX_SEED)}
+    stored.update({name: integer(name, default, smallest) for name, (default, smallest) in _COUNTS.items()})
+    for name, default in (("task", None), ("start", "task")):
+        value = record.get(name, default)
+        if not isinstance(value, str):
+            raise malformed(f"{name} is {value!r}, not a name" if name in record else f"it has no {name}")
+        stored[name] = value
+    if "config" not in record:
+        raise malformed("it has no config")
+    try:
+        stored["config"] = GPSConfig.from_dict(record["config"])
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        raise malformed(f"config: {error}") from None
+    return stored
+
+
 def resume_settings(directory: str, tasks: TaskSource, task: Optional[str] = None, seed: Optional[int] = None,
                     overrides: Optional[dict] = None, test_conditions: Optional[int] = None,
                     validation_conditions: Optional[int] = None, flags: Optional[dict] = None,
@@ -197,16 +241,9 @@ def resume_settings(directory: str, tasks: TaskSource, task: Optional[str] = Non
     the task name given on the command line, if any, checked like the other values.
 
     Returns the stored settings, the task resolved to its Task."""
-    record = checkpoint.read_sidecar(os.path.join(directory, RUN_RECORD))
     flags = flags or {}
-    try:
-        stored_config = GPSConfig.from_dict(record["config"])
-        stored = {"task": record["task"], "seed": int(record["seed"]),
-                  "test_conditions": int(record.get("test_conditions", 1)),
-                  "validation_conditions": int(record.get("validation_conditions", 0)),
-                  "start": str(record.get("start", "task"))}
-    except (KeyError, TypeError, ValueError) as error:
-        raise RunError(f"run record {os.path.join(directory, RUN_RECORD)} is malformed: {error}") from None
+    stored = read_run_record(os.path.join(directory, RUN_RECORD))
+    stored_config, stored_iterations = stored.pop("config"), stored.pop("iterations")
     given = {"task": task, "seed": seed, "test_conditions": test_conditions,
              "validation_conditions": validation_conditions, "start": start}
     values = {f.name: getattr(stored_config, f.name) for f in dataclasses.fields(GPSConfig)}
@@ -223,7 +260,7 @@ def resume_settings(directory: str, tasks: TaskSource, task: Optional[str] = Non
                            f"{_plain(value)!r} from {flag}); drop {flag.split()[0]} to resume it as stored, "
                            f"or choose another --output")
     iterations = (overrides or {}).get("iterations")
-    values["iterations"] = int(record.get("iterations", 1)) if iterations is None else iterations
+    values["iterations"] = stored_iterations if iterations is None else iterations
     return RunSettings(task=resolve_task(stored["task"], tasks, os.path.join(directory, RUN_RECORD)),
                        seed=stored["seed"], overrides=values,
                        test_conditions=stored["test_conditions"],
@@ -277,7 +314,7 @@ def prepare_directory(run: Run, resume: bool) -> int:
                 raise RunError(f"{directory} holds a run with a different {key}; resume it with the same "
                                f"settings or choose another --output")
         def restore(step: int) -> None:
-            _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, step)
+            _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, step, run.identity)
             run.state = place_state(restored)
 
         step, rows = repair_metrics(directory, resume_step(directory), run.iterations, restore)

@@ -134,3 +134,22 @@ def test_best_is_repaired_from_its_own_copy_once_its_checkpoint_is_pruned(tmp_pa
     assert "iteration 4, the best validation score of the 1 iterations whose checkpoint is kept" in line
     assert run_files.read_best(directory) == {"iteration": 3, "score": 2.5}
     assert checkpoint.steps(os.path.join(directory, run_files.BEST)) == [4]
+
+
+def test_a_step_sealed_with_another_identity_is_refused_and_an_older_one_restores(tmp_path):
+    """The seal keeps what made the state (a run's task, seed, ...): a restore that says
+    otherwise is refused by name, arrays that fit notwithstanding; copies carry it along;
+    a step sealed without one (before identities were kept) restores as before."""
+    identity = {"task": "pointmass", "seed": 0, "test_conditions": 2}
+    checkpoint.save(str(tmp_path), 1, _tree(policy_lr=1e-3), identity)
+    step, _ = checkpoint.restore(str(tmp_path), _tree(policy_lr=0.0), identity=dict(identity))
+    assert step == 1
+    with pytest.raises(checkpoint.IdentityError, match=r"written by a run with seed 0, not 5"):
+        checkpoint.restore(str(tmp_path), _tree(policy_lr=0.0), identity={**identity, "seed": 5})
+    checkpoint.copy_step(str(tmp_path), 1, str(tmp_path / "best"))
+    with pytest.raises(checkpoint.IdentityError, match=r"test_conditions 2, not 3"):
+        checkpoint.restore(str(tmp_path / "best"), _tree(policy_lr=0.0), identity={**identity, "test_conditions": 3})
+    assert checkpoint.check(str(tmp_path), 1) is None  # the identity is no file: the checksums still hold
+    checkpoint.save(str(tmp_path / "old"), 1, _tree(policy_lr=1e-3))
+    step, _ = checkpoint.restore(str(tmp_path / "old"), _tree(policy_lr=0.0), identity={**identity, "seed": 5})
+    assert step == 1

@@ -252,6 +252,50 @@ def test_unsealed_truncated_checkpoint_and_edited_run_record_are_one_line(straig
         assert "of shape (64,) where this run expects (32,)" in err and "run.json" in err
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("seed", 5, "was written by a run with seed 0, not 5 as the run record says"),
+    ("test_conditions", 9, "written by a run with test_conditions 8, not 9"),
+    ("seed", 1.5, "seed is 1.5, not an integer"),
+    ("seed", 2 ** 40, "seed is 1099511627776, outside [0, 4294967295]"),
+    ("seed", -1, "seed is -1, outside"),
+    ("iterations", "x", "iterations is 'x', not an integer"),
+    ("iterations", None, "iterations is None, not an integer"),
+    ("test_conditions", "3", "test_conditions is '3', not an integer"),
+    ("start", 3, "start is 3, not a name"),
+])
+def test_an_edited_run_record_is_refused_before_anything_is_trained_or_scored(straight, copy, capsys, field, value,
+                                                                            message):
+    """A seed edited in run.json fits the checkpoint's arrays, so it used to train on (and
+    evaluate.py to score) other conditions than the run's: the checkpoint's seal names the
+    run that wrote it. A value of the wrong type used to be rounded or parsed (1.5 -> 1,
+    "3" -> 3) or to end in a traceback. Either way: one line, exit 2, nothing changed."""
+    edited = copy()
+    path = os.path.join(edited, "run.json")
+    record = json.load(open(path))
+    record[field] = value
+    json.dump(record, open(path, "w"))
+    before = {name: open(os.path.join(edited, name), "rb").read() for name in ("run.json", "metrics.jsonl", "best.json")}
+    for command in (lambda: evaluate_script.main([edited, "--conditions", "5"]),
+                    lambda: evaluate_script.main([edited, "--conditions", "5", "--best"]),
+                    lambda: train.main(["--resume", "--output", edited, "--iterations", "4", "--no-progress"])):
+        with pytest.raises(SystemExit) as exit_info:
+            command()
+        assert exit_info.value.code == 2
+        assert message in _one_line(capsys)
+    assert before == {name: open(os.path.join(edited, name), "rb").read() for name in before}
+    assert checkpoint.steps(_checkpoints(edited)) == [1, 2, 3]
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--per-condition", ""], "--per-condition needs a file name"),  # wrote nothing, exit 0
+    (["--conditions", str(10 ** 11)], "this batch needs more than"),  # numpy's 1.5 TiB MemoryError
+])
+def test_evaluate_refuses_what_it_cannot_write_or_hold_in_one_line(straight, capsys, flags, message):
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([straight, *flags])
+    assert exit_info.value.code == 2 and message in _one_line(capsys)
+
+
 # --- metrics that lost rows: back to the last checkpoint they cover, and run again --------
 
 def _lose_line(d, index, keep=0):
