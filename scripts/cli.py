@@ -82,6 +82,8 @@ def unwritable_reason(path: str) -> Optional[str]:
     import tempfile
 
     directory = os.path.dirname(os.path.abspath(path))
+    if os.path.exists(directory) and not os.path.isdir(directory):
+        return f"{directory} is a file, not a directory"
     if not os.path.isdir(directory):
         return f"its directory {directory} does not exist"
     try:

@@ -17,31 +17,66 @@ import collections
 import glob
 import gzip
 import json
+import math
+import numbers
 import os
 import re
 import shutil
 import sys
 import time
+import zlib
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from scripts.cli import OneLineParser, positive_int  # noqa: E402
+from scripts.cli import OneLineParser, positive_int, unwritable_reason  # noqa: E402
 
 LINALG = re.compile(r"potrf|trsm|MakeBatchPointers|Memcpy")
 SCATTER_GATHER = re.compile(r"scatter|gather")
 
 
+class MalformedTrace(ValueError):
+    """A trace that is not the perfetto JSON ``device_kernels`` reads (a file edited by hand,
+    another tool's JSON): its message says what is wrong with it."""
+
+
 def device_kernels(trace: dict) -> list[dict]:
-    """Complete ('X') events of the busiest stream of the first device process."""
+    """Complete ('X') events of the busiest stream of the first device process, each with a
+    name and a duration that is a finite number >= 0 (``summarise`` adds them up), or
+    ``MalformedTrace``."""
+    if not isinstance(trace, dict) or not isinstance(trace.get("traceEvents"), list):
+        raise MalformedTrace("it is not a JSON object with a traceEvents list")
     events = trace["traceEvents"]
-    processes = {e["pid"]: e["args"]["name"] for e in events
-                 if e.get("ph") == "M" and e.get("name") == "process_name"}
-    devices = [pid for pid, name in processes.items() if "/device:" in name]
-    spans = [e for e in events if e.get("ph") == "X" and e.get("pid") in devices]
+    if not all(isinstance(e, dict) for e in events):
+        raise MalformedTrace("a trace event is not a JSON object")
+    try:
+        processes = {e["pid"]: e["args"]["name"] for e in events
+                     if e.get("ph") == "M" and e.get("name") == "process_name"}
+        devices = [pid for pid, name in processes.items() if "/device:" in name]
+        spans = [e for e in events if e.get("ph") == "X" and e.get("pid") in devices]
+        streams = collections.Counter((e["pid"], e["tid"]) for e in spans)
+    except KeyError as error:
+        raise MalformedTrace(f"a process or device event has no {error.args[0]!r}") from None
+    except TypeError as error:  # args not an object, a list as a pid
+        raise MalformedTrace(f"a process or device event has a field of the wrong type ({error})") from None
     if not spans:
         return []
-    streams = collections.Counter((e["pid"], e["tid"]) for e in spans)
     busiest = streams.most_common(1)[0][0]
-    return [e for e in spans if (e["pid"], e["tid"]) == busiest]
+    kernels = [e for e in spans if (e["pid"], e["tid"]) == busiest]
+    for e in kernels:
+        dur = e.get("dur")
+        if not isinstance(e.get("name"), str):
+            raise MalformedTrace(f"a device kernel has no name (at ts {e.get('ts')!r})")
+        if isinstance(dur, bool) or not isinstance(dur, numbers.Real) or not math.isfinite(dur) or dur < 0:
+            raise MalformedTrace(f"kernel {e['name']!r} has duration {dur!r}, not a number >= 0")
+    return kernels
+
+
+def unsummarisable(kernels: list[dict]) -> str | None:
+    """Why ``summarise`` cannot divide by these kernels' count and total time, or None."""
+    if not kernels:
+        return "no device kernels in the trace"
+    if not sum(e["dur"] for e in kernels) > 0:
+        return "no timed kernels in the trace (every device kernel lasts 0 us)"
+    return None
 
 
 def family(name: str) -> str:
@@ -111,11 +146,32 @@ def profile(scene: str, N: int, M: int, T: int, substeps: int, out: str) -> None
     path = os.path.join(out, f"{scene}.perfetto.json.gz")
     shutil.copy(traces[0], path)
     kernels = read_kernels(path)
-    if not kernels:
-        print(f"{scene}: no device kernels in the trace ({jax.default_backend()} run); "
-              f"unprofiled {wall_us:.0f} us/step")
+    reason = unsummarisable(kernels)
+    if reason:
+        print(f"{scene}: {reason} ({jax.default_backend()} run); unprofiled {wall_us:.0f} us/step")
         return
     print_summary(scene, summarise(kernels, steps), wall_us)
+
+
+def out_problem(out: str, scenes: list[str]) -> str | None:
+    """Why --out cannot take the scenes' traces, or None: asked before the first compile. An
+    earlier run's trace is not overwritten, nor its trace directory added to (``profile``
+    would then summarise whichever of the two traces it found first)."""
+    if not out.strip():
+        return "--out is empty"
+    if os.path.exists(out) and not os.path.isdir(out):
+        return f"--out {out} exists and is not a directory"
+    for scene in scenes:
+        for name in (f"{scene}.perfetto.json.gz", f"{scene}-trace"):
+            if os.path.exists(os.path.join(out, name)):
+                return f"{os.path.join(out, name)} already exists (an earlier profile); choose another --out"
+    existing = os.path.abspath(out)  # os.makedirs makes a missing --out and its parents
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        return f"--out {out} cannot be made: {existing} is not a directory"
+    reason = unwritable_reason(os.path.join(existing, "trace"))
+    return None if reason is None else f"--out {out} cannot be written: {reason}"
 
 
 def main(argv=None) -> int:
@@ -132,15 +188,24 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     steps = a.T * a.substeps
     if a.summarise:
+        read = []  # every trace read before the first summary, so a bad one is refused up front
         for path in a.summarise:
             try:
                 kernels = read_kernels(path)
-            except (OSError, ValueError, KeyError) as err:
+            except MalformedTrace as err:
+                p.fail(f"trace {path} is malformed: {err}")
+            except (OSError, EOFError, zlib.error, ValueError) as err:  # not gzip, cut short, not JSON
                 p.fail(f"cannot read trace {path}: {err}")
-            if not kernels:
-                p.fail(f"{path}: no device kernels in the trace")
+            reason = unsummarisable(kernels)
+            if reason:
+                p.fail(f"{path}: {reason}")
+            read.append((path, kernels))
+        for path, kernels in read:
             print_summary(os.path.basename(path), summarise(kernels, steps))
         return 0
+    problem = out_problem(a.out, a.scenes)
+    if problem:
+        p.fail(problem)
     os.makedirs(a.out, exist_ok=True)
     for scene in a.scenes:
         profile(scene, a.N, a.M, a.T, a.substeps, a.out)

@@ -8,7 +8,8 @@ Runs ``scripts/train.py FLAGS`` three times into OUTPUT/{a,b,resumed} (the last 
 metrics value (wall-clock seconds aside) and every checkpoint leaf of the last iteration
 is bit-equal between a and b and between a and resumed, and the median seconds per
 iteration after the first (a's). Pass ``--no-deterministic`` among FLAGS to see what XLA's
-GPU reductions do without deterministic ops. Exit status 0 when both comparisons are equal.
+GPU reductions do without deterministic ops. Exit status 0 when both comparisons are equal;
+a train.py run that fails ends it with that run's last line of stderr and its exit status.
 """
 
 from __future__ import annotations
@@ -23,15 +24,54 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, positive_int  # noqa: E402
+from scripts.cli import OneLineParser, positive_int, unwritable_reason  # noqa: E402
 
 TRAIN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train.py")
+REPORT = "report.json"
 
 
-def _train(flags: list[str]) -> None:
-    result = subprocess.run([sys.executable, TRAIN, "--no-progress", *flags], capture_output=True, text=True)
+class TrainFailed(Exception):
+    """A train.py run ended with a non-zero status: the message names its --output and ends
+    with its last line of stderr (its one-line error for a bad flag); ``returncode`` is the
+    status to pass on."""
+
+    def __init__(self, message: str, returncode: int):
+        super().__init__(message)
+        self.returncode = returncode
+
+
+def _train(flags: list[str], output: str) -> None:
+    result = subprocess.run([sys.executable, TRAIN, "--no-progress", *flags, "--output", output],
+                            capture_output=True, text=True)
     if result.returncode != 0:
-        raise RuntimeError(f"train.py {' '.join(flags)} failed: {result.stderr.strip().splitlines()[-1:]}")
+        lines = result.stderr.strip().splitlines()
+        said = lines[-1].strip() if lines else f"exit status {result.returncode} and no message"
+        raise TrainFailed(f"train.py --output {output} failed: {said}", max(result.returncode, 1))
+
+
+def output_problem(output: str):
+    """Why OUTPUT cannot take the three runs and the report, or None: asked before the first
+    training, so a bad --output is not found minutes later. A missing OUTPUT is made by
+    train.py (parents too), so the nearest directory that exists must be writable."""
+    if not output.strip():
+        return "--output is empty"
+    if os.path.exists(output):
+        if not os.path.isdir(output):
+            return f"--output {output} exists and is not a directory"
+        try:
+            if os.listdir(output):
+                return f"--output {output} is not empty"
+        except OSError as error:
+            return f"--output {output} cannot be listed ({error.strerror or error})"
+        reason = unwritable_reason(os.path.join(output, REPORT))
+    else:
+        existing = os.path.dirname(os.path.abspath(output))
+        while not os.path.exists(existing):
+            existing = os.path.dirname(existing)
+        if not os.path.isdir(existing):
+            return f"--output {output} cannot be made: {existing} is not a directory"
+        reason = unwritable_reason(os.path.join(existing, REPORT))
+    return None if reason is None else f"--output {output} cannot be written: {reason}"
 
 
 def _rows(directory: str) -> list[dict]:
@@ -76,16 +116,26 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.split >= args.iterations:
         parser.fail("--split must be smaller than --iterations")
-    if os.path.exists(args.output) and os.listdir(args.output):
-        parser.fail(f"{args.output} is not empty")
+    problem = output_problem(args.output)
+    if problem:
+        parser.fail(problem)
+    try:
+        return _compare(args)
+    except TrainFailed as failure:
+        # train.py's own one line (a bad flag among FLAGS, say), not a traceback around it.
+        print(f"{parser.prog}: error: {failure}", file=sys.stderr)
+        return failure.returncode
+
+
+def _compare(args) -> int:
     a, b, resumed = (os.path.join(args.output, name) for name in ("a", "b", "resumed"))
     n = str(args.iterations)
-    _train([*args.flags, "--iterations", n, "--output", a])
-    _train([*args.flags, "--iterations", n, "--output", b])
-    _train([*args.flags, "--iterations", str(args.split), "--output", resumed])
+    _train([*args.flags, "--iterations", n], a)
+    _train([*args.flags, "--iterations", n], b)
+    _train([*args.flags, "--iterations", str(args.split)], resumed)
     # The ops choice is a process setting, not part of run.json: the resume must repeat it.
     ops = [flag for flag in args.flags if flag in ("--deterministic", "--no-deterministic")]
-    _train(["--resume", *ops, "--iterations", n, "--output", resumed])
+    _train(["--resume", *ops, "--iterations", n], resumed)
     rows_a = _rows(a)
     report = {
         "flags": args.flags,
@@ -97,7 +147,7 @@ def main(argv=None) -> int:
         if len(rows_a) > 1 else None,
         "first_iteration_seconds": rows_a[0]["seconds"],
     }
-    with open(os.path.join(args.output, "report.json"), "w") as handle:
+    with open(os.path.join(args.output, REPORT), "w") as handle:
         json.dump(report, handle, indent=1)
     print(json.dumps(report, indent=1))
     equal = not (report["rerun_differs"] or report["resume_differs"] or report["rerun_checkpoint_leaves_differing"]

@@ -15,7 +15,6 @@ and the deepest penetration seen.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -26,6 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from gpsjax.allegro import hand  # noqa: E402
 from gpsjax.mjx import model  # noqa: E402
 from scripts import bench_sim  # noqa: E402
+from scripts.cli import OneLineParser, positive_int  # noqa: E402
 
 REFERENCE = (100, 50)
 
@@ -57,24 +57,26 @@ def rollout(scene: str, iterations: int, ls_iterations: int, n: int, T: int, sub
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--scenes", nargs="+", default=["finger", "cylinder", "cuboid"])
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenes", nargs="+", default=["finger", "cylinder", "cuboid"],
+                   choices=sorted(bench_sim.POSES), metavar="SCENE",
+                   help=f"of {', '.join(sorted(bench_sim.POSES))} (the scenes bench_sim has starting poses for)")
     p.add_argument("--settings", nargs="+", default=["2x4", "1x4"],
                    help="solver iterations x line-search iterations, e.g. 2x4 1x4")
     p.add_argument("--solver", choices=["newton", "cg"], default="newton",
                    help="solver of the truncated settings (the reference is always Newton)")
     p.add_argument("--no-warmstart", action="store_true",
                    help="truncated settings start each solve cold (the reference keeps the warm start)")
-    p.add_argument("--rollouts", type=int, default=4)
-    p.add_argument("--T", type=int, default=100)
-    p.add_argument("--substeps", type=int, default=10)
+    p.add_argument("--rollouts", type=positive_int, default=4)
+    p.add_argument("--T", type=positive_int, default=100, help="control steps")
+    p.add_argument("--substeps", type=positive_int, default=10)
     a = p.parse_args(argv)
     try:
         settings = [tuple(int(v) for v in s.lower().split("x")) for s in a.settings]
         if any(len(s) != 2 or min(s) < 1 for s in settings):
             raise ValueError
     except ValueError:
-        p.error(f"--settings takes ITERATIONSxLS_ITERATIONS with positive integers, got {a.settings}")
+        p.fail(f"--settings takes ITERATIONSxLS_ITERATIONS with positive integers, got {a.settings}")
     steps_01 = max(1, round(0.1 / (0.001 * a.substeps)))  # control steps in 0.1 s (1 ms physics)
     print("| scene | iterations x ls | max dq after 0.1 s (rad) | max dq over the rollout (rad) "
           "| deepest penetration (mm) |")

@@ -94,3 +94,13 @@ def test_bench_says_the_compile_and_the_run_of_a_program(capsys):
     assert compile_seconds > 0 and run_seconds > 0
     said = capsys.readouterr().err.splitlines()
     assert said[0].startswith("  square: compiled in ") and said[1].startswith("  square: ") and "a run (mean of 2)" in said[1], said
+
+
+def test_unwritable_reason_says_why_a_new_file_cannot_be_written(tmp_path):
+    from scripts.cli import unwritable_reason
+
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert unwritable_reason(str(tmp_path / "new.json")) is None
+    assert unwritable_reason(str(afile / "new.json")) == f"{afile} is a file, not a directory"
+    assert unwritable_reason(str(tmp_path / "missing" / "new.json")).endswith("missing does not exist")

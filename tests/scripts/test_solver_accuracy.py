@@ -21,3 +21,16 @@ def test_bad_settings_exit_nonzero(capsys):
         solver_accuracy.main(["--settings", "2by4"])
     assert err.value.code != 0
     assert "ITERATIONSxLS_ITERATIONS" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["--substeps", "0"], ["--T", "0"], ["--T", "-1"], ["--rollouts", "0"],
+                                  ["--scenes", "nope"]])
+def test_bad_sizes_and_scenes_get_one_line_before_the_table(argv, capsys):
+    # Once a ZeroDivisionError, a zero-size or negative array, an unknown scene: all after
+    # the table's header was printed.
+    with pytest.raises(SystemExit) as err:
+        solver_accuracy.main(argv)
+    assert err.value.code == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert len(captured.err.strip().splitlines()) == 1 and ": error: argument " + argv[0] in captured.err

@@ -1,0 +1,60 @@
+"""scripts/repeatability.py's and scripts/bench_sim.py's refusals of bad input: one line,
+exit status 2, before the first training or benchmark (which the tests stop, should one start)."""
+
+import pytest
+
+from scripts import bench_sim, repeatability
+
+
+def _one_line(capsys) -> str:
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and ": error: " in lines[0], lines
+    return lines[0]
+
+
+def _refused(main, argv, capsys) -> str:
+    with pytest.raises(SystemExit) as err:
+        main(argv)
+    assert err.value.code == 2
+    return _one_line(capsys)
+
+
+@pytest.fixture
+def no_training(monkeypatch):
+    monkeypatch.setattr(repeatability, "_train", lambda *args: pytest.fail("trained into a refused --output"))
+
+
+def test_repeatability_refuses_an_output_it_cannot_fill(tmp_path, capsys, no_training):
+    # A file as OUTPUT was a NotADirectoryError from os.listdir; one under a file went on to train.
+    (tmp_path / "afile").write_text("")
+    assert "exists and is not a directory" in _refused(repeatability.main, ["--output", str(tmp_path / "afile")],
+                                                       capsys)
+    line = _refused(repeatability.main, ["--output", str(tmp_path / "afile" / "rep")], capsys)
+    assert f"{tmp_path / 'afile'} is not a directory" in line
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "a").mkdir()
+    assert "is not empty" in _refused(repeatability.main, ["--output", str(tmp_path / "used")], capsys)
+
+
+def test_repeatability_passes_on_trains_one_line_error(tmp_path, capsys):
+    # Was a RuntimeError traceback around it. train.py refuses the task before building anything.
+    output = tmp_path / "rep"
+    assert repeatability.main(["--output", str(output), "--", "--task", "nope"]) == 2
+    line = _one_line(capsys)
+    assert "Traceback" not in line and "train.py: error: unknown task 'nope'" in line
+    assert f"train.py --output {output / 'a'} failed" in line
+
+
+@pytest.fixture
+def no_benchmark(monkeypatch):
+    monkeypatch.setattr(bench_sim.hand, "load_hand", lambda *args, **kwargs: pytest.fail("benchmarked"))
+
+
+def test_bench_sim_refuses_a_json_it_would_lose_or_overwrite(tmp_path, capsys, no_benchmark):
+    # A missing directory failed only after the benchmark; an existing file was overwritten.
+    line = _refused(bench_sim.main, ["--quick", "--json", str(tmp_path / "missing" / "out.json")], capsys)
+    assert f"--json {tmp_path / 'missing' / 'out.json'} cannot be written" in line
+    earlier = tmp_path / "out.json"
+    earlier.write_text("{}")
+    assert "already exists" in _refused(bench_sim.main, ["--quick", "--json", str(earlier)], capsys)
+    assert earlier.read_text() == "{}"
