@@ -31,7 +31,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import Heartbeat, OneLineParser, positive_int  # noqa: E402
+from scripts.cli import Heartbeat, OneLineParser, positive_int, unwritable_reason  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -52,9 +52,19 @@ def main(argv=None) -> int:
 
     import tasks
 
+    if args.json is not None:  # checked before minutes of compiling, which it would end with a traceback
+        if not args.json:
+            parser.fail("--json needs a file name")
+        if os.path.exists(args.json):
+            parser.fail(f"{args.json} exists; choose another --json file")
+        reason = unwritable_reason(args.json)
+        if reason:
+            parser.fail(f"cannot write --json {args.json}: {reason}")
     try:
         args.overrides = run_config.parse_overrides(args.set)
-        run_config.resolve_task(args.task, tasks.get)  # an unknown name fails here, in one line
+        task = run_config.resolve_task(args.task, tasks.get)  # an unknown name fails here, in one line
+        for n in args.conditions:  # each config's values checked before the first compile
+            run_config.make_config(task, _overrides(args, n), "task")
     except run_config.RunError as error:
         parser.fail(str(error))
     if args.phases:
@@ -122,7 +132,7 @@ def main(argv=None) -> int:
               f"{r['first_iteration_s']:.1f} | {r['iteration_s']:.3f} | {r['evaluation_s']:.3f} | "
               f"{r['fused_first_s']:.1f} | {r['fused_s']:.3f} |")
     if args.json:
-        with open(args.json, "w") as handle:
+        with open(args.json, "x") as handle:
             json.dump(rows, handle, indent=2)
     return 0
 
@@ -308,7 +318,7 @@ def phases_main(args) -> int:
                      policy_steps=run.config.policy_steps, algorithm=run.config.algorithm)
         all_rows += rows
     if args.json:
-        with open(args.json, "w") as handle:
+        with open(args.json, "x") as handle:
             json.dump(all_rows, handle, indent=2)
     return 0
 

@@ -335,12 +335,14 @@ def restore(directory: str, template: Any, step: int | None = None,
     step = latest_step(directory) if step is None else step
     if step is None:
         raise CheckpointError(f"no checkpoint in {directory}")
+    if not os.path.isdir(os.path.join(directory, str(step))):
+        # Not "corrupt": a missing step has nothing to remove (best.json naming a step
+        # best/ lacks, say).
+        raise CheckpointError(f"no checkpoint {step} in {directory}")
     if is_sealed(directory) or os.path.exists(os.path.join(directory, str(step), SEAL)):
         reason = check(directory, step)
         if reason is not None:
             raise CheckpointError(corrupt_message(directory, step, reason))
-    elif not os.path.isdir(os.path.join(directory, str(step))):
-        raise CheckpointError(f"no checkpoint {step} in {directory}")
     differs = identity_mismatch(directory, step, identity) if identity is not None else None
     if differs is not None:
         raise IdentityError(f"checkpoint {step} in {directory} was written by a run with {differs} as the "

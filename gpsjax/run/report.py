@@ -167,16 +167,18 @@ def summary_table(task, rows: list[dict], directory: Optional[str] = None) -> st
     the best validation iteration when ``directory`` (the run's) has one."""
     if not rows:
         return "(no iterations)"
+    # A value a row lacks (a hand-edited file, a metric added since) prints as nan.
+    value = lambda row, key: row.get(key, float("nan"))
     last = rows[-1]
-    lines = [f"after iteration {last['iteration'] + 1}, {sum(r['seconds'] for r in rows):.1f} s in total",
+    lines = [f"after iteration {last['iteration'] + 1}, {sum(r.get('seconds', 0.0) for r in rows):.1f} s in total",
              f"{'':24s} {'cost':>12s} {task.headline:>22s}"]
     for key, label in CURVES:
-        lines.append(f"{label:24s} {last[f'{key}_cost']:12.4g} {last[f'{key}_{task.headline}']:22.4g}")
+        lines.append(f"{label:24s} {value(last, f'{key}_cost'):12.4g} {value(last, f'{key}_{task.headline}'):22.4g}")
     lines.extend(problem_summary(rows))
     best = best_row(rows, directory)
     if best is not None:
         lines.append(f"best validation iteration {best['iteration'] + 1} (saved in {BEST}/): "
-                     f"validation {best[f'policy_validation_{task.headline}']:.4g}, "
-                     f"unseen {best[f'policy_test_{task.headline}']:.4g}, "
-                     f"seen {best[f'policy_train_{task.headline}']:.4g}")
+                     f"validation {value(best, f'policy_validation_{task.headline}'):.4g}, "
+                     f"unseen {value(best, f'policy_test_{task.headline}'):.4g}, "
+                     f"seen {value(best, f'policy_train_{task.headline}'):.4g}")
     return "\n".join(lines)

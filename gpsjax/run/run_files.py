@@ -285,6 +285,9 @@ def prepare_directory(run: Run, resume: bool) -> int:
     directory = run.directory
     if os.path.exists(directory) and not os.path.isdir(directory):
         raise RunError(f"{directory} exists and is not a directory")
+    misplaced = _of_the_wrong_kind(directory)
+    if misplaced:
+        raise RunError(f"{misplaced}: the run writes it; move it away or choose another --output")
     if is_run_directory(directory) and not resume and finished_nothing(directory):
         warn(f"replacing the record of a run in {directory} that never finished an iteration")
         discard_unstarted(directory, created=False)
@@ -335,6 +338,20 @@ def prepare_directory(run: Run, resume: bool) -> int:
     return 0
 
 
+def _of_the_wrong_kind(directory: str) -> Optional[str]:
+    """"PATH is a directory, not a file" (or the reverse) for the first of the run's own
+    files and folders in ``directory`` that exists as the other kind, else None: found
+    before an iteration, not as a traceback when its files are written."""
+    for names, is_kind, kind, other in (((RUN_RECORD, METRICS, PLOT, BEST_RECORD), os.path.isfile, "a file",
+                                         "a directory"),
+                                        ((CHECKPOINTS, BEST), os.path.isdir, "a directory", "a file")):
+        for name in names:
+            path = os.path.join(directory, name)
+            if os.path.lexists(path) and not is_kind(path):
+                return f"{path} is {other}, not {kind}"
+    return None
+
+
 def _write_record(directory: str, record: dict) -> None:
     try:
         checkpoint.write_sidecar(os.path.join(directory, RUN_RECORD), record)
@@ -368,23 +385,37 @@ def resume_step(directory: str) -> int:
     return step
 
 
+def _numeric(value) -> bool:
+    """Whether a metrics value is what a row holds: a number (bool, int, float: NaN too,
+    counted apart) or a list of them, nested or not."""
+    if isinstance(value, list):
+        return all(_numeric(item) for item in value)
+    return isinstance(value, (bool, int, float))
+
+
 def _parse_metrics(path: str) -> tuple[list[dict], list[int], bool]:
     """The readable rows of a metrics file, the numbers of its unreadable lines but the
-    last, and whether the last line was unreadable (a process died while writing it)."""
+    last, and whether the last line was unreadable (a process died while writing it). A
+    line that is JSON but holds a value no iteration writes (a string, null, an object)
+    is unreadable too: the tables, the plot and the choice of best/ would fail on it."""
     with open(path) as handle:
         lines = handle.read().split("\n")
     numbered = [(number, line) for number, line in enumerate(lines, 1) if line.strip()]
-    rows, unreadable = [], []
+    rows, unreadable, cut = [], [], []
     for number, line in numbered:
         try:
             row = json.loads(line)
-            if not isinstance(row, dict) or not isinstance(row.get("iteration"), int):
-                raise ValueError("no iteration")
         except ValueError:
+            unreadable.append(number)
+            cut.append(number)
+            continue
+        if (not isinstance(row, dict) or not isinstance(row.get("iteration"), int)
+                or not all(_numeric(value) for value in row.values())):
             unreadable.append(number)
             continue
         rows.append(row)
-    partial = bool(numbered) and unreadable[-1:] == [numbered[-1][0]]
+    # Only a last line that is not even JSON is one a kill cut short.
+    partial = bool(numbered) and cut[-1:] == [numbered[-1][0]]
     return rows, unreadable[:-1] if partial else unreadable, partial
 
 

@@ -178,6 +178,58 @@ def test_resume_after_a_kill_repairs_and_equals_the_uninterrupted_run(kill, stra
     _assert_same_run(directory, straight)
 
 
+@pytest.mark.parametrize("row, field, value", [(2, "seconds", "a"), (2, "policy_validation_final_distance", "x"),
+                                              (1, "local_cost", None)])
+def test_a_metrics_row_holding_a_value_no_iteration_writes_is_dropped_and_run_again(straight, copy, capsys, row,
+                                                                                  field, value):
+    """A hand-edited value (a string, null) used to pass as a row and end the resume in a
+    TypeError (the choice of best/, the summary's sum of seconds): it is an unreadable line,
+    dropped with a warning, its iteration run again from the checkpoint before it."""
+    directory = copy()
+    path = os.path.join(directory, "metrics.jsonl")
+    rows = [json.loads(line) for line in open(path)]
+    rows[row][field] = value
+    open(path, "w").write("".join(json.dumps(r) + "\n" for r in rows))
+    capsys.readouterr()
+    assert train.main(["--resume", "--output", directory, "--no-progress"]) == 0
+    out, err = capsys.readouterr()
+    assert f"dropped unreadable line(s) {row + 1} of" in err and "stopped while writing it" not in err, err
+    assert f"resuming after iteration {row}, its last checkpoint" in out
+    _assert_same_run(directory, straight)
+
+
+@pytest.mark.parametrize("name, kind", [("metrics.jsonl", "dir"), ("learning_curve.png", "dir"), ("best", "file"),
+                                        ("checkpoints", "file")])
+def test_a_run_file_of_the_wrong_kind_is_refused_before_an_iteration(straight, copy, capsys, name, kind):
+    # Each was a traceback (IsADirectoryError, FileExistsError), two of them after an iteration ran.
+    directory = copy()
+    path = os.path.join(directory, name)
+    shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+    os.mkdir(path) if kind == "dir" else open(path, "w").close()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(["--resume", "--output", directory, "--iterations", "4", "--no-progress"])
+    assert exit_info.value.code == 2
+    other = "a directory, not a file" if kind == "dir" else "a file, not a directory"
+    assert f"{path} is {other}" in _one_line(capsys)
+    assert [r["iteration"] for r in metric_rows(directory)] == [0, 1, 2] if name != "metrics.jsonl" else True
+
+
+def test_best_record_naming_a_step_best_lacks_says_so_and_resume_rebuilds_it(straight, copy, capsys):
+    # Was "checkpoint 6 ... is corrupt (it is missing) ... remove best/6 to fall back": nothing to remove.
+    directory = copy()
+    record = json.load(open(os.path.join(directory, "best.json")))
+    json.dump({**record, "iteration": 5}, open(os.path.join(directory, "best.json"), "w"))
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([directory, "--best", "--conditions", "5"])
+    assert exit_info.value.code == 2
+    line = _one_line(capsys)
+    assert f"no checkpoint 6 in {os.path.join(directory, 'best')}" in line and "rebuilds best/" in line
+    assert train.main(["--resume", "--output", directory, "--no-progress"]) == 0
+    assert run_files.read_best(directory)["iteration"] == record["iteration"]
+    assert evaluate_script.main([directory, "--best", "--conditions", "5"]) == 0
+
+
 def test_kill_between_best_and_its_record_keeps_summary_and_evaluate_in_agreement(straight, copy, capsys):
     directory = copy()
     _kill_between_best_and_record(directory)  # best/ holds 2 steps, best.json names the older one
@@ -432,7 +484,7 @@ def test_places_nobody_may_write_are_one_line_before_any_work(straight, capsys):
          "cannot create the compile cache /proc/gpsjax-xla"),
         (lambda: evaluate_script.main([straight, "--per-condition", "/proc/rows.csv"]),
          "its directory /proc is not writable"),
-        (lambda: render.main([straight, "--final-frame", "/proc/final.png"]), "cannot write /proc/final-1.png"),
+        (lambda: render.main([straight, "--final-frame", "/proc/final.png"]), "cannot write /proc/final.png"),
         (lambda: render.main([straight, "--output", "/proc/policy.gif"]), "cannot write /proc/policy.gif"),
     ]:
         with pytest.raises(SystemExit) as exit_info:

@@ -1,9 +1,10 @@
-"""scripts/repeatability.py's and scripts/bench_sim.py's refusals of bad input: one line,
-exit status 2, before the first training or benchmark (which the tests stop, should one start)."""
+"""scripts/repeatability.py's, scripts/bench_sim.py's and scripts/bench_gps.py's refusals of bad
+input: one line, exit status 2, before the first training or benchmark (which the tests stop,
+should one start)."""
 
 import pytest
 
-from scripts import bench_sim, repeatability
+from scripts import bench_gps, bench_sim, repeatability
 
 
 def _one_line(capsys) -> str:
@@ -58,3 +59,21 @@ def test_bench_sim_refuses_a_json_it_would_lose_or_overwrite(tmp_path, capsys, n
     earlier.write_text("{}")
     assert "already exists" in _refused(bench_sim.main, ["--quick", "--json", str(earlier)], capsys)
     assert earlier.read_text() == "{}"
+
+
+@pytest.mark.parametrize("flags, message", [
+    # Each was a traceback at the end of the benchmark, or a RunError traceback before it.
+    (["--json", "{missing}/b.json"], "does not exist"),
+    (["--json", "{existing}"], "exists; choose another --json file"),  # was overwritten
+    (["--json="], "--json needs a file name"),  # wrote nothing, exit 0
+    (["--set", "init_var=inf"], "init_var must be a finite number > 0, got inf"),
+    (["--conditions", "2", "4", "--horizon", "1"], "T must be at least 2, got 1"),
+    (["--set", "policy_hidden=0"], "policy_hidden must be one or more positive layer widths"),
+])
+def test_bench_gps_refuses_an_output_or_a_config_before_it_compiles(tmp_path, capsys, monkeypatch, flags, message):
+    monkeypatch.setattr(bench_gps, "phases_main", lambda args: pytest.fail("benchmarked a refused input"))
+    existing = tmp_path / "old.json"
+    existing.write_text("[]")
+    argv = ["--task", "pointmass", "--phases"] + [f.format(missing=tmp_path / "missing", existing=existing) for f in flags]
+    assert message in _refused(bench_gps.main, argv, capsys)
+    assert existing.read_text() == "[]"
