@@ -13,59 +13,120 @@ OUTPUT/summary.json the same numbers, and OUTPUT/curves.png the runs' learning c
 by side (local / seen / unseen headline metric per iteration, one line per run). Runs keep
 their own files (metrics.jsonl, plot).
 
+A sweep stopped by --timeout (or any sweep) continues in place: the same --output with
+each run to go on given --resume (``--run "badmm-s0=--start zero --seed 0 --resume"``).
+The new summary holds every run of the sweep (those not given again keep their rows); the
+earlier one is kept as summary.1.md, summary.1.json and curves.1.png (then .2, ...).
+
     python scripts/sweep.py --output tables/finger --existing runs/a --existing runs/b
 
-tabulates and plots runs made earlier (each named by its directory) without starting any.
+tabulates and plots runs made earlier (each named by its directory) without starting any;
+a run whose files are damaged is refused, naming the file.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shlex
 import subprocess
 import sys
 import time
+from typing import Optional
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, positive_float  # noqa: E402
+from scripts.cli import OneLineParser, positive_float, unwritable_reason  # noqa: E402
+
+SUMMARY_FILES = ("summary.md", "summary.json", "curves.png")  # summary.md last written: "there is a summary"
+
 
 def parse_run(text: str) -> tuple[str, list[str]]:
     name, sep, flags = text.partition("=")
     name = name.strip()
     if not sep or not name or "/" in name or name.startswith("."):
         raise ValueError(f"--run expects NAME=FLAGS with a plain NAME, got {text!r}")
+    # OUTPUT/NAME and OUTPUT/NAME.log must not be the sweep's own files or another run's log.
+    if name.endswith(".log") or re.fullmatch(r"(summary|curves)(\.\d+)?\.(md|json|png)", name):
+        raise ValueError(f"--run name {name!r} would clash with the sweep's own files; choose another NAME")
     return name, shlex.split(flags)
 
 
-def read_run(directory: str):
-    """(task, run record, metrics rows) of a run directory, or None where it has no
-    readable record or no metrics row yet."""
-    import tasks
-    from gpsjax.run import run_files, run_config
+def gives_flag(flags: list[str], flag: str, shortest: str) -> bool:
+    """Whether train.py would read one of ``flags`` as ``flag``: itself, ``flag=VALUE``, or an
+    abbreviation argparse accepts (a prefix at least as long as ``shortest``)."""
+    names = (token.split("=", 1)[0] for token in flags if token.startswith("--"))
+    return any(len(name) >= len(shortest) and flag.startswith(name) for name in names)
+
+
+class UnreadableRun(Exception):
+    """What keeps a run directory out of the table, in words that name the file."""
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _counts(row: dict) -> bool:
+    """Whether report.problems can count ``row``'s problem counters (all numbers)."""
+    from gpsjax.run import report
 
     try:
-        record = json.load(open(os.path.join(directory, run_files.RUN_RECORD)))
-        task = run_config.resolve_task(record["task"], tasks.get)
+        report.problems(row)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def read_run(directory: str):
+    """(task, run record as run_files.read_run_record gives it, metrics rows, best.json's
+    record or None) of a run directory, with every value the table and the curves use
+    checked, so that a damaged run is found before any summary file is written.
+    UnreadableRun where it has no readable record, no iteration yet, or a damaged file."""
+    import tasks
+    from gpsjax.run import checkpoint, report, run_config, run_files
+
+    record_path = os.path.join(directory, run_files.RUN_RECORD)
+    metrics_path = os.path.join(directory, run_files.METRICS)
+    try:
+        # The reader every load of a run uses: what it refuses, train.py would not resume.
+        record = run_files.read_run_record(record_path)
+        task = run_config.resolve_task(record["task"], tasks.get, record_path)
         rows = run_files.read_metrics(directory)
-    except (OSError, ValueError, KeyError, run_config.RunError):
-        return None
-    return (task, record, rows) if rows else None
+        best = run_files.read_best(directory)
+    except (OSError, checkpoint.CheckpointError, run_config.RunError) as error:
+        raise UnreadableRun(str(error)) from None
+    if not rows:
+        raise UnreadableRun(f"{metrics_path} holds no iteration yet")
+    needed = ["seconds", *(f"{key}_{task.headline}" for key, _ in report.CURVES)]
+    for row in rows:
+        where = f"{metrics_path}: iteration {row['iteration'] + 1}"
+        missing = [key for key in needed if row.get(key) is None]
+        if missing:
+            raise UnreadableRun(f"{where} has no {missing[0]}")
+        wrong = [key for key in (*needed, "policy_test_cost") if row.get(key) is not None and not _is_number(row[key])]
+        if wrong:
+            raise UnreadableRun(f"{where}'s {wrong[0]} is not a number: {row[wrong[0]]!r}"[:300])
+        if not _counts(row):
+            bad = next(key for key in row if not _counts({key: row[key]}))
+            raise UnreadableRun(f"{where}'s problem counter {bad} is not a number: {row[bad]!r}"[:300])
+    return task, record, rows, best
 
 
-def summarise(directory: str, name: str, returncode: int, seconds: float) -> dict:
-    """First and last metrics row of one run, reduced to what a results table shows."""
-    from gpsjax.run import report, run_files
+def summarise(directory: str, name: str, returncode, seconds: Optional[float]) -> dict:
+    """First and last metrics row of one run, reduced to what a results table shows; only
+    name, exit status and wall clock where the run cannot be read (see read_run)."""
+    from gpsjax.run import report
 
-    row = {"run": name, "returncode": returncode, "wall_seconds": None if seconds is None else round(seconds, 1)}
-    loaded = read_run(directory)
-    if loaded is None:
+    row = {"run": name, "returncode": returncode, "wall_seconds": round(seconds, 1) if _is_number(seconds) else None}
+    try:
+        task, record, rows, best = read_run(directory)
+    except UnreadableRun:
         return row
-    task, record, rows = loaded
     headline = task.headline
-    row.update(task=record["task"], seed=record["seed"], start=record.get("start", "task"),
-               algorithm=record["config"]["algorithm"], conditions=record["config"]["conditions"],
+    row.update(task=record["task"], seed=record["seed"], start=record["start"],
+               algorithm=record["config"].algorithm, conditions=record["config"].conditions,
                iterations=len(rows), headline=headline)
     for label, r in (("first", rows[0]), ("last", rows[-1])):
         for key, _ in report.CURVES:
@@ -77,7 +138,6 @@ def summarise(directory: str, name: str, returncode: int, seconds: float) -> dic
         for key, count in report.problems(r).items():
             failures[key] = failures.get(key, 0) + count
     row["failures"] = failures
-    best = run_files.read_best(directory) if os.path.exists(os.path.join(directory, run_files.BEST_RECORD)) else None
     if best is not None:
         matching = [r for r in rows if r["iteration"] == best["iteration"]]
         if matching:
@@ -105,6 +165,16 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _readable_runs(directories: dict[str, str]) -> dict:
+    runs = {}
+    for name, directory in directories.items():
+        try:
+            runs[name] = read_run(directory)
+        except UnreadableRun:
+            pass
+    return runs
+
+
 def curves_figure(directories: dict[str, str]):
     """One panel per table column (local, seen, unseen), one line per run: the headline
     metric per iteration, log scale (the finger's errors span 20 deg to 0.05)."""
@@ -116,30 +186,50 @@ def curves_figure(directories: dict[str, str]):
     from gpsjax.run import report
 
     figure, axes = plt.subplots(1, len(report.CURVES), figsize=(15, 4.2), sharey=True)
-    runs = {name: loaded for name, directory in directories.items() if (loaded := read_run(directory)) is not None}
+    runs = _readable_runs(directories)
     for axis, (key, label) in zip(axes, report.CURVES):
-        for name, (task, _, rows) in runs.items():
+        for name, (task, _, rows, _) in runs.items():
             axis.plot([r["iteration"] + 1 for r in rows], [r[f"{key}_{task.headline}"] for r in rows], label=name)
         axis.set_title(label)
         axis.set_xlabel("iteration")
         axis.set_yscale("log")
         axis.grid(alpha=0.3, which="both")
-    axes[0].set_ylabel(" / ".join(sorted({task.headline for task, _, _ in runs.values()})))
+    axes[0].set_ylabel(" / ".join(sorted({task.headline for task, _, _, _ in runs.values()})))
     if runs:  # a sweep whose runs all failed before their first iteration has no lines
         axes[-1].legend(fontsize=7)
     figure.tight_layout()
     return figure
 
 
+def _numbered(file_name: str, number: int) -> str:
+    root, extension = os.path.splitext(file_name)
+    return f"{root}.{number}{extension}"
+
+
+def set_aside_summary(output: str) -> None:
+    """Renames an earlier summary in ``output`` (a sweep continued in place) to
+    summary.N.md, summary.N.json and curves.N.png, N the first number free: kept, not
+    overwritten."""
+    number = 1
+    while any(os.path.exists(os.path.join(output, _numbered(f, number))) for f in SUMMARY_FILES):
+        number += 1
+    for file_name in SUMMARY_FILES:
+        if os.path.exists(os.path.join(output, file_name)):
+            os.rename(os.path.join(output, file_name), os.path.join(output, _numbered(file_name, number)))
+
+
 def write_summary(output: str, rows: list[dict], directories: dict[str, str]) -> str:
-    """summary.json, summary.md and curves.png in ``output``; returns the table's text."""
+    """summary.json, summary.md and curves.png in ``output``; returns the table's text.
+    Everything is made before anything is written, and summary.md (which makes a later
+    sweep refuse the folder) comes last, so a failure leaves no summary blocking a rerun."""
+    text = table(rows)
+    figure = curves_figure(directories)
+    set_aside_summary(output)
+    figure.savefig(os.path.join(output, "curves.png"), dpi=110)
     with open(os.path.join(output, "summary.json"), "w") as handle:
         json.dump(rows, handle, indent=1)
-    text = table(rows)
     with open(os.path.join(output, "summary.md"), "w") as handle:
         handle.write(text + "\n")
-    figure = curves_figure(directories)
-    figure.savefig(os.path.join(output, "curves.png"), dpi=110)
     return text
 
 
@@ -147,8 +237,6 @@ def _last_error(log_path: str) -> str:
     """': <the log's last line>' where a failed run's log ends in an error (train.py's
     one-line "error: ..." or a traceback's last line, "SomeError: ..."), so its reason is
     on the console and not only in its log; else ''."""
-    import re
-
     try:
         lines = [line.strip() for line in open(log_path, errors="replace") if line.strip()]
     except OSError:
@@ -157,14 +245,42 @@ def _last_error(log_path: str) -> str:
     return f": {last}" if re.search(r"(^|\s)error: |^\w*(Error|Exception)\b", last) else ""
 
 
+def output_problem(output: str) -> Optional[str]:
+    """Why the sweep could not make ``output`` and write its summary there (a file on
+    the way, no permission, a read-only disk), or None: asked before any run starts, so
+    hours of training do not end in a traceback."""
+    existing = os.path.abspath(output)
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        return f"{existing} is a file, not a directory"
+    try:
+        os.makedirs(output, exist_ok=True)
+    except OSError as error:
+        return f"cannot be made ({error.strerror or error})"
+    return unwritable_reason(os.path.join(output, "summary.md"))
+
+
+def earlier_rows(output: str) -> list[dict]:
+    """The rows of the summary.json a sweep in ``output`` wrote; ValueError if unreadable."""
+    try:
+        rows = json.load(open(os.path.join(output, "summary.json")))
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{os.path.join(output, 'summary.json')} is unreadable ({error})") from None
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and isinstance(r.get("run"), str) for r in rows):
+        raise ValueError(f"{os.path.join(output, 'summary.json')} holds no list of runs")
+    return rows
+
+
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", required=True, help="directory for the runs and the summary")
-    parser.add_argument("--run", action="append", default=[], metavar="NAME=FLAGS", help="repeatable")
+    parser.add_argument("--run", action="append", default=[], metavar="NAME=FLAGS",
+                        help="repeatable; FLAGS with --resume continue OUTPUT/NAME in place")
     parser.add_argument("--existing", action="append", default=[], metavar="RUN_DIR",
                         help="tabulate and plot a run made earlier (repeatable; instead of --run)")
     parser.add_argument("--timeout", type=positive_float, default=None,
-                        help="seconds before every run still going is stopped")
+                        help="seconds before every run still going is stopped (continue it with --resume)")
     args = parser.parse_args(argv)
     if not args.output.strip():
         parser.fail("--output is empty")
@@ -172,23 +288,32 @@ def main(argv=None) -> int:
         parser.fail(f"--output {args.output} exists and is not a directory")
     # A sweep writes summary.*, curves.png and (with --run) its runs' logs: an earlier
     # sweep's are never overwritten.
-    if os.path.exists(os.path.join(args.output, "summary.md")):
-        parser.fail(f"{args.output} already holds a summary; choose another --output")
+    has_summary = os.path.exists(os.path.join(args.output, "summary.md"))
     if args.existing:
         from gpsjax.run import run_files
 
         if args.run:
             parser.fail("give either --run or --existing, not both")
+        if args.timeout is not None:
+            parser.fail("--timeout stops runs that --run starts; --existing starts none")
+        if has_summary:
+            parser.fail(f"{args.output} already holds a summary; choose another --output")
         directories = {os.path.basename(os.path.normpath(d)): d for d in args.existing}
         if len(directories) != len(args.existing):
             parser.fail("--existing run directories must have distinct names")
         missing = [d for d in args.existing if not os.path.isfile(os.path.join(d, run_files.METRICS))]
         if missing:
             parser.fail(f"{missing[0]} is not a run directory (no metrics.jsonl)")
-        unreadable = [d for d in args.existing if read_run(d) is None]
-        if unreadable:
-            parser.fail(f"{unreadable[0]} has no readable run record or no iteration in its metrics.jsonl yet")
-        os.makedirs(args.output, exist_ok=True)
+        # A damaged run is refused before anything is written: a table missing a run the
+        # command named would pass for the whole comparison.
+        for directory in args.existing:
+            try:
+                read_run(directory)
+            except UnreadableRun as error:
+                parser.fail(f"--existing {directory} cannot be tabulated: {error}")
+        problem = output_problem(args.output)
+        if problem:
+            parser.fail(f"--output {args.output}: {problem}")
         # The exit status of an earlier run is not known here: "-" in the table.
         rows = [summarise(d, name, "-", None) for name, d in directories.items()]
         print(write_summary(args.output, rows, directories))
@@ -202,15 +327,36 @@ def main(argv=None) -> int:
     names = [name for name, _ in runs]
     if len(set(names)) != len(names):
         parser.fail("run names must be distinct")
-    # A run given --resume continues its own directory and appends to its log (a sweep
-    # stopped by --timeout resumes in place); any other run there would replace them.
-    resumed = {name for name, flags in runs if "--resume" in flags}
+    for name, flags in runs:
+        if gives_flag(flags, "--output", "--ou"):
+            parser.fail(f"--run {name}: the sweep sets train.py's --output (to {os.path.join(args.output, name)}); "
+                        f"drop it from FLAGS")
+    # A run given --resume continues its own directory and appends to its log; any other
+    # run there would replace them. A sweep with a summary (one stopped by --timeout, or
+    # one to extend) continues in place when every run given resumes one of its runs; the
+    # others keep their rows, and the earlier summary is set aside (set_aside_summary).
+    resumed = {name for name, flags in runs if gives_flag(flags, "--resume", "--r")}
+    earlier = []
+    if has_summary:
+        if len(resumed) < len(names):
+            parser.fail(f"{args.output} already holds a summary; choose another --output, or give every --run "
+                        f"--resume to continue that sweep's runs in place")
+        strangers = [name for name in names if not os.path.exists(os.path.join(args.output, f"{name}.log"))]
+        if strangers:
+            parser.fail(f"{args.output} already holds a summary and {strangers[0]} is not one of its runs "
+                        f"(no {strangers[0]}.log); choose another --output")
+        try:
+            earlier = earlier_rows(args.output)
+        except ValueError as error:
+            parser.fail(f"{args.output} holds a summary that cannot be continued: {error}; choose another --output")
     taken = [name for name in names if name not in resumed and (
         os.path.exists(os.path.join(args.output, f"{name}.log")) or os.path.exists(os.path.join(args.output, name)))]
     if taken:
         parser.fail(f"{os.path.join(args.output, taken[0])} already exists (an earlier sweep's run or log); "
                     f"choose another --output or run name")
-    os.makedirs(args.output, exist_ok=True)
+    problem = output_problem(args.output)
+    if problem:
+        parser.fail(f"--output {args.output}: {problem}")
     env = dict(os.environ)
     # Without this every JAX process would reserve 75% of the GPU's memory at start.
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.9 / len(runs), 0.75):.3f}")
@@ -226,22 +372,41 @@ def main(argv=None) -> int:
         processes[name] = (subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), time.time(), log)
     print(f"{len(runs)} runs started; logs in {args.output}/<name>.log", flush=True)
     deadline = None if args.timeout is None else time.time() + args.timeout
-    ended = {}
+    ended, stopped = {}, set()
     while len(ended) < len(processes):
         for name, (process, began, log) in processes.items():
             if name in ended:
                 continue
             if deadline is not None and time.time() > deadline and process.poll() is None:
                 process.terminate()
+                stopped.add(name)
             if process.poll() is not None:
                 ended[name] = (process.returncode, time.time() - began)
                 log.close()
                 reason = _last_error(log.name) if process.returncode else ""
                 print(f"{name}: exit {process.returncode} after {ended[name][1]:.0f} s{reason}", flush=True)
         time.sleep(1.0)
-    rows = [summarise(os.path.join(args.output, name), name, *ended[name]) for name in names]
-    print(write_summary(args.output, rows, {name: os.path.join(args.output, name) for name in names}))
-    return 0 if all(r["returncode"] == 0 for r in rows) else 1
+    # The earlier sweep's order, its runs not given again with their own exit status and wall clock.
+    ending = {r["run"]: (r.get("returncode"), r.get("wall_seconds")) for r in earlier}
+    ending.update(ended)
+    order = list(dict.fromkeys([r["run"] for r in earlier] + names))
+    rows = [summarise(os.path.join(args.output, name), name, *ending[name]) for name in order]
+    for name in names:
+        directory = os.path.join(args.output, name)
+        if ended[name][0] == 0 or os.path.exists(os.path.join(directory, "run.json")):
+            try:
+                read_run(directory)
+            except UnreadableRun as error:
+                print(f"{name}: only its exit status is in the table: {error}", flush=True)
+    directories = {row["run"]: os.path.join(args.output, row["run"]) for row in rows}
+    print(write_summary(args.output, rows, directories))
+    stopped = [name for name in names if name in stopped and ended[name][0] != 0]
+    if stopped:
+        resuming = {name: flags if name in resumed else [*flags, "--resume"] for name, flags in runs}
+        again = " ".join(f"--run {shlex.quote(name + '=' + shlex.join(resuming[name]))}" for name in stopped)
+        print(f"stopped by --timeout: {', '.join(stopped)}; continue in place with: "
+              f"python scripts/sweep.py --output {shlex.quote(args.output)} {again}", flush=True)
+    return 0 if all(returncode == 0 for returncode, _ in ended.values()) else 1
 
 
 if __name__ == "__main__":

@@ -160,3 +160,140 @@ def test_a_run_given_resume_continues_in_place_and_appends_to_its_log(tmp_path, 
     log = (output / "a.log").read_text()
     assert log.startswith("the first part's log\n") and "--resume" in log.splitlines()[1]
     assert started[0][-3:] == ["--task", "pointmass", "--resume"]
+
+
+class _NoTraining:  # stands in for train.py's process where a sweep must not start one
+    def __init__(self, command, **_):
+        raise AssertionError(f"a run was started: {command}")
+
+
+@pytest.mark.parametrize("flags", ["--task pointmass --output elsewhere", "--task pointmass --output=elsewhere",
+                                   "--task pointmass --outp elsewhere"])
+def test_a_run_given_its_own_output_is_refused(flags, tmp_path, monkeypatch, capsys):
+    """The sweep sets each run's --output; a second one in FLAGS would win in train.py, so
+    the run would train elsewhere and the table row would be empty with exit status 0."""
+    monkeypatch.setattr(sweep.subprocess, "Popen", _NoTraining)
+    err = _refused(["--output", str(tmp_path / "sweep"), "--run", f"a={flags}"], capsys)
+    assert "--run a" in err and "--output" in err and not (tmp_path / "sweep").exists()
+
+
+def test_an_output_under_a_file_or_a_name_clashing_with_the_sweeps_files_is_refused(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sweep.subprocess, "Popen", _NoTraining)
+    a_file = tmp_path / "afile"
+    a_file.write_text("x")
+    assert f"{a_file} is a file" in _refused(["--output", str(a_file / "sub"), "--run", "a=--task pointmass"], capsys)
+    run = str(tmp_path / "run")
+    _fake_run(run, [_row(0, 1.0, 0)], best_iteration=0)
+    assert f"{a_file} is a file" in _refused(["--output", str(a_file / "sub"), "--existing", run], capsys)
+    assert a_file.read_text() == "x"
+    for name in ("summary.md", "curves.png", "summary.1.json", "a.log"):
+        assert "clash" in _refused(["--output", str(tmp_path / "s"), "--run", f"{name}=--task pointmass"], capsys)
+    assert "--existing starts none" in _refused(["--output", str(tmp_path / "s"), "--timeout", "5",
+                                                 "--existing", run], capsys)
+    assert not (tmp_path / "s").exists()
+
+
+def _rewrite_json(path, change):
+    json.dump(change(json.load(open(path))), open(path, "w"))
+
+
+def _damage_metrics(directory, change):
+    rows = [json.loads(line) for line in open(os.path.join(directory, "metrics.jsonl"))]
+    change(rows[-1])
+    with open(os.path.join(directory, "metrics.jsonl"), "w") as handle:
+        handle.writelines(json.dumps(row) + "\n" for row in rows)
+
+
+DAMAGES = {
+    "a list for a record": (lambda d: _rewrite_json(os.path.join(d, "run.json"), lambda r: [r]), "malformed"),
+    "no seed": (lambda d: _rewrite_json(os.path.join(d, "run.json"), lambda r: {k: v for k, v in r.items()
+                                                                               if k != "seed"}), "no seed"),
+    "a seed '3'": (lambda d: _rewrite_json(os.path.join(d, "run.json"), lambda r: dict(r, seed="3")),
+                   "seed is '3', not an integer"),
+    "an algorithm 'mdgpss'": (lambda d: _rewrite_json(os.path.join(d, "run.json"),
+                                                      lambda r: dict(r, config={"algorithm": "mdgpss"})), "mdgpss"),
+    "garbage best.json": (lambda d: open(os.path.join(d, "best.json"), "w").write("garbage"), "best.json"),
+    # A value no iteration writes makes the line unreadable to every reader (run_files).
+    "seconds a string": (lambda d: _damage_metrics(d, lambda r: r.update(seconds="2")), "line 2 is unreadable"),
+    "no local metric": (lambda d: _damage_metrics(d, lambda r: r.pop("local_final_distance")),
+                        "iteration 2 has no local_final_distance"),
+    "a counter a string": (lambda d: _damage_metrics(d, lambda r: r.update(trajopt_fallbacks="x")),
+                           "line 2 is unreadable"),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGES)
+def test_a_damaged_existing_run_is_refused_naming_it_and_writes_nothing(damage, tmp_path, capsys):
+    """Refused before anything is written: a table silently missing a run named on the
+    command line would pass for the whole comparison, and a half-written one (summary.md
+    without curves.png) blocked the rerun into the same --output."""
+    good, bad = str(tmp_path / "good"), str(tmp_path / "bad")
+    for directory in (good, bad):
+        _fake_run(directory, [_row(0, 1.0, 0), _row(1, 0.5, 1)], best_iteration=1)
+    damage_files, what = DAMAGES[damage]
+    damage_files(bad)
+    output = tmp_path / "table"
+    err = _refused(["--output", str(output), "--existing", good, "--existing", bad], capsys)
+    assert f"--existing {bad} cannot be tabulated" in err and what in err, err
+    assert not output.exists()
+    # The same run, once its files are damaged after a --run sweep trained it, still gets its row.
+    assert sweep.summarise(bad, "bad", 0, 1.0) == {"run": "bad", "returncode": 0, "wall_seconds": 1.0}
+    sweep.curves_figure({"good": good, "bad": bad})
+
+
+def test_a_summary_that_fails_halfway_leaves_nothing_blocking_a_rerun(tmp_path, monkeypatch, capsys):
+    run = str(tmp_path / "run")
+    _fake_run(run, [_row(0, 1.0, 0)], best_iteration=0)
+
+    def broken(_):
+        raise RuntimeError("no figure")
+
+    monkeypatch.setattr(sweep, "curves_figure", broken)
+    with pytest.raises(RuntimeError):
+        sweep.main(["--output", str(tmp_path / "table"), "--existing", run])
+    assert not (tmp_path / "table" / "summary.md").exists()
+    monkeypatch.undo()
+    assert sweep.main(["--output", str(tmp_path / "table"), "--existing", run]) == 0
+
+
+class _Process:  # stands in for train.py's process: records its command; with `runs`, ends only when stopped
+    started = []
+
+    def __init__(self, command, stdout, **_):
+        _Process.started.append(command)
+        self.returncode = None if self.runs else 0
+
+    runs = False
+
+    def poll(self):
+        return self.returncode
+
+    def terminate(self):
+        self.returncode = -15
+
+
+def test_a_sweep_stopped_by_timeout_continues_in_place_and_keeps_the_earlier_summary(tmp_path, monkeypatch, capsys):
+    output = tmp_path / "sweep"
+    monkeypatch.setattr(sweep.subprocess, "Popen", _Process)
+    monkeypatch.setattr(_Process, "runs", True)
+    monkeypatch.setattr(_Process, "started", [])
+    assert sweep.main(["--output", str(output), "--timeout", "0.01", "--run", "a=--task pointmass",
+                       "--run", "b=--task pointmass --seed 1"]) == 1
+    out = capsys.readouterr().out
+    assert "stopped by --timeout: a, b" in out and "--run 'a=--task pointmass --resume'" in out
+    earlier = (output / "summary.md").read_text()
+    assert "| a |" in earlier and "| -15 |" in earlier
+    # b's run wrote one iteration before it was stopped; a continues alone and b keeps its row.
+    _fake_run(str(output / "b"), [_row(0, 1.0, 0)], best_iteration=0)
+    monkeypatch.setattr(_Process, "runs", False)
+    assert sweep.main(["--output", str(output), "--run", "a=--task pointmass --resume"]) == 0
+    assert _Process.started[-1][-3:] == ["--task", "pointmass", "--resume"]
+    assert (output / "summary.1.md").read_text() == earlier and (output / "summary.1.json").exists()
+    assert (output / "curves.1.png").exists() and (output / "curves.png").exists()
+    rows = json.load(open(output / "summary.json"))
+    assert [(r["run"], r["returncode"]) for r in rows] == [("a", 0), ("b", -15)]
+    assert rows[1]["iterations"] == 1
+    assert len((output / "a.log").read_text().splitlines()) == 2  # appended, not rewritten
+    # A run not resumed, or not of that sweep, would still replace what is there: refused.
+    assert "give every --run --resume" in _refused(["--output", str(output), "--run", "a=--task pointmass"], capsys)
+    assert "c is not one of its runs" in _refused(["--output", str(output), "--run", "c=--resume"], capsys)
