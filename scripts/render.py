@@ -36,7 +36,19 @@ from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative
 GL_CANDIDATES = ("egl", "osmesa")
 GL_HINT = ("install an offscreen OpenGL library: EGL (apt-get install libegl1, with a GPU driver or Mesa) "
            "or OSMesa (apt-get install libosmesa6), or set MUJOCO_GL to a backend that works here")
-MAX_DEFAULT_FPS = 50.0  # GIF delays are in 10 ms units and viewers clamp very short ones
+# A GIF holds each frame's delay as a whole number of hundredths of a second (cs), 16 bits
+# of them; browsers and most viewers play a delay of 0 or 1 cs as 10 cs (10 fps), so 2 cs
+# (50 fps) is the fastest a GIF plays as written. Pillow writes the delay as int(ms / 10)
+# and fails on one over 65535 cs (OverflowError, after the whole render).
+GIF_MIN_DELAY_CS, GIF_MAX_DELAY_CS = 2, 65535
+GIF_MAX_FPS = 100.0 / GIF_MIN_DELAY_CS
+GIF_MIN_FPS = 100.0 / GIF_MAX_DELAY_CS  # 655.35 s a frame
+GIF_MIN_FPS_SHOWN = "0.00153"  # GIF_MIN_FPS (0.0015259) rounded up: a rate in the range
+# imageio-ffmpeg hands ffmpeg the rate as "-r %.02f": below 0.005 that is 0.00, which ffmpeg
+# refuses (and below 0.01 it is off by a third or more); ffmpeg reads a rate as a ratio of
+# integers up to 1001000, so a larger one is cut to that.
+MP4_MIN_FPS, MP4_MAX_FPS = 0.01, 1e6
+MAX_DEFAULT_FPS = GIF_MAX_FPS  # real time unless a GIF could not play it
 VIDEO_SUFFIXES = (".mp4", ".gif")
 _PROBE = ("import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
           "r = mujoco.Renderer(m, 16, 16); r.render(); r.close()")
@@ -136,33 +148,69 @@ def move_into_place(temporary: str, path: str, overwrite: bool, doing: str) -> s
     return path
 
 
+def fps_problem(suffix: str, fps: float) -> str | None:
+    """Why a video of type ``suffix`` (.mp4, .gif) cannot play at ``fps``, or None."""
+    if suffix == ".gif" and not GIF_MIN_FPS <= fps <= GIF_MAX_FPS:
+        return (f"a .gif plays at {GIF_MIN_FPS_SHOWN} to {GIF_MAX_FPS:g} fps, got {fps:g} (a frame lasts "
+                f"{GIF_MIN_DELAY_CS} to {GIF_MAX_DELAY_CS} hundredths of a second; viewers slow shorter ones "
+                f"down); write .mp4 for another rate")
+    if suffix == ".mp4" and not MP4_MIN_FPS <= fps <= MP4_MAX_FPS:
+        return f"an .mp4 is written at {MP4_MIN_FPS:g} to {MP4_MAX_FPS:g} fps (ffmpeg's rate), got {fps:g}"
+    return None
+
+
+def gif_delay_cs(fps: float) -> int:
+    """The GIF frame delay, in hundredths of a second, nearest to 1 / fps."""
+    return int(round(100.0 / fps))
+
+
+def written_fps(suffix: str, fps: float) -> float:
+    """The rate a video of type ``suffix`` holds when asked for ``fps``: a GIF's nearest whole
+    delay, an .mp4's rate to two decimals (as imageio-ffmpeg passes it to ffmpeg)."""
+    if suffix == ".gif":
+        return 100.0 / gif_delay_cs(fps)
+    return float(f"{fps:.2f}")
+
+
 class VideoWriter:
     """Appends uint8 frames [H, W, 3] to an .mp4 (imageio-ffmpeg) or .gif (pillow) file.
 
     Writes to a temporary file beside ``path`` and moves it into place on ``close``, so an
-    interrupted render never leaves a truncated video under the final name."""
+    interrupted render never leaves a truncated video under the final name; ``abort``
+    removes the temporary file (write_video calls it on any failure). ValueError for a
+    rate the file type cannot hold (``fps_problem``)."""
 
     def __init__(self, path: str, fps: float, overwrite: bool = False):
         self.path, self.fps, self.overwrite = path, float(fps), overwrite
         self.suffix = os.path.splitext(path)[1].lower()
         self.temporary = temporary_beside(path)
         self.frames = 0
+        self._writer = None
+        if self.suffix in VIDEO_SUFFIXES:
+            problem = fps_problem(self.suffix, self.fps)
+            if problem:
+                raise ValueError(problem)
         if self.suffix == ".mp4":
             if not mp4_available():
                 raise EnvironmentProblem("writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
                                          "or write a .gif")
             import imageio.v2 as imageio
 
-            self._writer = imageio.get_writer(self.temporary, format="FFMPEG", mode="I", fps=self.fps,
-                                              codec="libx264", quality=7, pixelformat="yuv420p")
+            try:
+                self._writer = imageio.get_writer(self.temporary, format="FFMPEG", mode="I", fps=self.fps,
+                                                  codec="libx264", quality=7, pixelformat="yuv420p")
+            except BaseException:
+                self.abort()
+                raise
         elif self.suffix == ".gif":
             try:
-                import imageio.v3 as iio
-                import PIL  # noqa: F401
+                from PIL import Image  # noqa: F401
             except ImportError as error:
-                raise EnvironmentProblem(f"writing .gif needs imageio and pillow (pip install imageio pillow): "
-                                         f"{error}") from None
-            self._writer = iio.imopen(self.temporary, "w", plugin="pillow", extension=".gif")
+                raise EnvironmentProblem(f"writing .gif needs pillow (pip install pillow): {error}") from None
+            # Pillow itself, not imageio's pillow plugin: that one writes at close and, where
+            # the write fails, writes again when it is garbage collected, with a traceback.
+            self._images, self._previous, self._repeats = [], None, 0
+            self._delay_cs = gif_delay_cs(self.fps)
         else:
             raise ValueError(f"unsupported video type {self.suffix!r}; use .mp4 or .gif")
 
@@ -170,19 +218,49 @@ class VideoWriter:
         if self.suffix == ".mp4":
             self._writer.append_data(frame)
         else:
-            # GIF delays are whole 10 ms units; loop=0 repeats forever.
-            self._writer.write(frame, is_batch=False, duration=1000.0 / self.fps, loop=0)
+            import numpy as np
+            from PIL import Image
+
+            frame = np.asarray(frame)
+            # Pillow merges identical consecutive frames into one of their summed delay,
+            # which must fit a GIF's 16 bits as well (a held clip at a very low rate).
+            same = self._previous is not None and np.array_equal(frame, self._previous)
+            self._repeats = self._repeats + 1 if same else 1
+            if self._repeats * self._delay_cs > GIF_MAX_DELAY_CS:
+                raise ValueError(f"{self._repeats} identical frames in a row at {self.fps:g} fps would be one GIF "
+                                 f"frame of {self._repeats * self._delay_cs / 100:g} s, longer than a GIF holds "
+                                 f"({GIF_MAX_DELAY_CS / 100:g} s); raise --fps or write .mp4")
+            self._previous = frame
+            self._images.append(Image.fromarray(frame))
         self.frames += 1
 
     def close(self) -> str:
-        self._writer.close()
+        """Finishes the file and moves it onto ``path``; on failure the temporary file is
+        left for ``abort`` (write_video calls it)."""
+        if self.suffix == ".mp4":
+            self._writer.close()
+        else:
+            if not self._images:
+                raise ValueError("no frames to write")
+            first, *rest = self._images
+            try:  # loop=0 repeats forever; the delay in ms, a whole number of cs
+                first.save(self.temporary, format="GIF", save_all=True, append_images=rest,
+                           duration=self._delay_cs * 10, loop=0)
+            except OverflowError:  # a delay over 16 bits that append did not foresee
+                raise ValueError(f"a frame at {self.fps:g} fps lasts longer than a GIF holds "
+                                 f"({GIF_MAX_DELAY_CS / 100:g} s); raise --fps or write .mp4") from None
+            self._images = []
         return move_into_place(self.temporary, self.path, self.overwrite, "rendering")
 
     def abort(self) -> None:
-        try:
-            self._writer.close()
-        except Exception:  # noqa: BLE001 - best effort cleanup of a failed write
-            pass
+        """Drops what was written: closes the encoder (best effort) and removes the
+        temporary file."""
+        if self._writer is not None:
+            try:
+                self._writer.close()
+            except Exception:  # noqa: BLE001 - best effort cleanup of a failed write
+                pass
+        self._images = []
         if os.path.exists(self.temporary):
             os.remove(self.temporary)
 
@@ -363,15 +441,17 @@ def render_frames(mj_model, qpos, mocap_pos=None, mocap_quat=None, *, width: int
 
 
 def write_video(path: str, frames, fps: float, overwrite: bool = False) -> int:
-    """Writes an iterable of frames to path (.mp4 or .gif); returns the frame count."""
+    """Writes an iterable of frames to path (.mp4 or .gif); returns the frame count. On any
+    failure (of a frame, of the encoder, of the move into place) no file is left behind
+    but what was at ``path`` before."""
     writer = VideoWriter(path, fps, overwrite)
     try:
         for frame in frames:
             writer.append(frame)
+        writer.close()
     except BaseException:
         writer.abort()
         raise
-    writer.close()
     return writer.frames
 
 
@@ -537,7 +617,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=non_negative_int, help="seed of the fresh conditions (default 0)")
     parser.add_argument("--output", help="video path, .mp4 or .gif (default RUN_DIR/policy.mp4, or .gif "
                                          "without imageio-ffmpeg)")
-    parser.add_argument("--fps", type=positive_float, help="frames per second (default: real time, at most 50)")
+    parser.add_argument("--fps", type=positive_float,
+                        help=f"frames per second (default: real time, at most 50); a .gif holds "
+                             f"{GIF_MIN_FPS_SHOWN} to {GIF_MAX_FPS:g}, rounded to whole hundredths of a second a frame")
     parser.add_argument("--width", type=positive_int, help="picture width (default 640)")
     parser.add_argument("--height", type=positive_int, help="picture height (default 480)")
     parser.add_argument("--camera", help="a named camera of the scene (default: MuJoCo's free camera)")
@@ -589,8 +671,9 @@ def main(argv=None) -> int:
             parser.fail("--final-frame writes PNGs instead of the video: pass it or --output, not both")
         if os.path.splitext(args.final_frame)[1].lower() != ".png":
             parser.fail(f"--final-frame {args.final_frame!r} must end in .png")
-        if not os.path.isdir(os.path.dirname(os.path.abspath(args.final_frame))):
-            parser.fail(f"the directory of --final-frame {args.final_frame!r} does not exist")
+        reason = unwritable_reason(args.final_frame)  # each clip's file is checked once their count is known
+        if reason:
+            parser.fail(f"cannot write {args.final_frame}: {reason}")
     else:
         if args.output is None:
             if saved:
@@ -600,9 +683,10 @@ def main(argv=None) -> int:
             output = args.output
             if os.path.splitext(output)[1].lower() not in VIDEO_SUFFIXES:
                 parser.fail(f"--output {output!r} must end in .mp4 or .gif")
-            if not os.path.isdir(os.path.dirname(os.path.abspath(output))):
-                parser.fail(f"the directory of --output {output!r} does not exist")
-        _refuse_existing(parser, output, args.overwrite, "--output")
+        _refuse_existing(parser, output, args.overwrite, "--output")  # also a missing or read-only directory
+        problem = None if args.fps is None else fps_problem(os.path.splitext(output)[1].lower(), args.fps)
+        if problem:
+            parser.fail(f"--fps {args.fps:g}: {problem}")
         if os.path.splitext(output)[1].lower() == ".mp4" and not mp4_available():
             _environment_fail(parser, "writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
                                       "or pass --output with a .gif name")
@@ -710,6 +794,10 @@ def main(argv=None) -> int:
     dt = float(times[0, 1] - times[0, 0]) if T >= 1 else 0.0
     real_fps = 1.0 / dt if dt > 0 else MAX_DEFAULT_FPS
     fps = args.fps or min(real_fps, MAX_DEFAULT_FPS)
+    if output is not None:
+        problem = fps_problem(os.path.splitext(output)[1].lower(), fps)
+        if problem:  # the default from a saved rollout's own times (an explicit --fps was checked above)
+            parser.fail(f"the clips' real-time rate {fps:g} fps does not fit: {problem}; pass --fps")
     for k in range(clips):
         note = f" (non-finite from step {diverged[k]}: last finite frame held)" if diverged[k] is not None else ""
         print(f"clip {k + 1}: {rollout['clip_lines'][k]}{note}", flush=True)
@@ -734,6 +822,12 @@ def main(argv=None) -> int:
         last = np.arange(clips) * (T + 1) + T
         qpos, mocap_pos, mocap_quat = qpos[last], mocap_pos[last], mocap_quat[last]
         taxels = None if taxels is None else taxels[last]
+    if output is not None:
+        written = written_fps(os.path.splitext(output)[1].lower(), fps)
+        if abs(written - fps) > 1e-9 * fps:
+            why = ("a GIF's frame delays are whole hundredths of a second" if output.lower().endswith(".gif")
+                   else "imageio-ffmpeg passes ffmpeg the rate to two decimals")
+            print(f"note: {fps:g} fps is written as {written:.4g} fps ({why})", flush=True)
     frames = render_frames(mj_model, qpos, mocap_pos, mocap_quat,
                            width=args.width, height=args.height, camera=args.camera,
                            progress=not args.no_progress, target=task.render.target, taxels=taxels)
@@ -753,13 +847,15 @@ def main(argv=None) -> int:
         count = write_video(output, frames, fps, args.overwrite)
     except EnvironmentProblem as error:
         _environment_fail(parser, str(error))
-    except FileExistsError as error:
+    except (FileExistsError, ValueError) as error:
         parser.fail(str(error))
+    except OSError as error:  # a full disk, a directory gone meanwhile: no partial file is left
+        _environment_fail(parser, f"writing {output} failed: {error}")
     if taxels is not None:
         ghost += (f"; taxels reading >= {TAXEL_MIN_N:g} N are dots on the fingertips, yellow to red at "
                   f"{TAXEL_FULL_N:g} N")
     print(f"wrote {output}: {clips} clips x {T + 1} frames = {count} frames, {args.width}x{args.height}, "
-          f"{fps:g} fps ({fps / real_fps:.2g}x real time), OpenGL {backend}{ghost}")
+          f"{written:.4g} fps ({written / real_fps:.2g}x real time), OpenGL {backend}{ghost}")
     return 0
 
 

@@ -18,22 +18,27 @@ no smooth solution to interpolate between them.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
-                         non_negative_int, run_directory, write_new_csv)
+                         non_negative_int, run_directory, unwritable_reason, write_new_csv)
 
 
 def float_list(text: str) -> list[float]:
+    parts = [part.strip() for part in text.split(",") if part.strip()]
     try:
-        values = [float(part) for part in text.split(",") if part.strip()]
+        values = [float(part) for part in parts]
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
     if not values:
         raise argparse.ArgumentTypeError("give at least one offset")
+    bad = [part for part, value in zip(parts, values) if not math.isfinite(value)]
+    if bad:  # a start shifted by nan or inf diverges, which the table would blame on the controller
+        raise argparse.ArgumentTypeError(f"offsets must be finite numbers, got {', '.join(bad)}")
     return values
 
 
@@ -59,8 +64,14 @@ def main(argv=None) -> int:
     parser.add_argument("--csv", metavar="FILE", help="also write every rollout's metrics to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
-    if args.csv and os.path.exists(args.csv):
-        parser.fail(f"{args.csv} exists; choose another --csv file")
+    if args.csv is not None:  # checked before the rollouts, which the file would be lost after
+        if not args.csv:
+            parser.fail("--csv needs a file name")
+        if os.path.exists(args.csv):
+            parser.fail(f"{args.csv} exists; choose another --csv file")
+        reason = unwritable_reason(args.csv)
+        if reason:
+            parser.fail(f"--csv {args.csv} cannot be written: {reason}")
 
     import jax
     import jax.numpy as jnp

@@ -6,6 +6,7 @@ which is enough to exercise loading, the recorded MJX rollout and the renderer o
 """
 
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -79,6 +80,88 @@ def test_missing_or_corrupt_run_directory(tmp_path, capsys):
 ])
 def test_bad_arguments(args, message, tmp_path, capsys):
     assert message in _one_line_exit(capsys, [str(tmp_path), *args])
+
+
+@pytest.mark.parametrize("suffix, fps, message", [
+    # 0.001 and 1e-9 were an OverflowError from pillow after the whole render (and a
+    # .partial.gif left behind); 1e9 and 60 wrote GIFs that viewers play at 10 fps.
+    (".gif", "0.001", "a .gif plays at 0.00153 to 50 fps, got 0.001"),
+    (".gif", "1e-9", "a .gif plays at 0.00153 to 50 fps, got 1e-09"),
+    (".gif", "1e9", "a .gif plays at 0.00153 to 50 fps, got 1e+09"),
+    (".gif", "60", "got 60"),
+    # imageio-ffmpeg passes the rate to two decimals: 0.00, which ffmpeg refuses.
+    (".mp4", "0.001", "an .mp4 is written at 0.01 to 1e+06 fps"),
+    (".mp4", "2e6", "an .mp4 is written at 0.01 to 1e+06 fps"),
+])
+def test_a_frame_rate_the_video_cannot_hold_is_refused_first(suffix, fps, message, tmp_path, capsys):
+    # The run directory is empty: the rate is refused before it is read.
+    err = _one_line_exit(capsys, [str(tmp_path), "--output", str(tmp_path / f"clip{suffix}"), "--fps", fps])
+    assert message in err
+    assert os.listdir(tmp_path) == []
+    assert render.fps_problem(".gif", 50) is None and render.fps_problem(".gif", render.GIF_MIN_FPS) is None
+    assert render.fps_problem(".gif", float(render.GIF_MIN_FPS_SHOWN)) is None  # the range the message gives
+
+
+def test_an_output_that_cannot_be_written_is_refused_first(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    # A file as the directory was "the directory ... does not exist".
+    for flag, name in (("--output", "clip.gif"), ("--final-frame", "still.png")):
+        err = _one_line_exit(capsys, [str(tmp_path), flag, str(afile / name)])
+        assert f"cannot write {afile / name}: {afile} is a file, not a directory" in err
+        err = _one_line_exit(capsys, [str(tmp_path), flag, str(tmp_path / "nodir" / name)])
+        assert f"its directory {tmp_path / 'nodir'} does not exist" in err
+        if sys.platform.startswith("linux"):  # read-only for root too, unlike a chmod
+            assert "its directory /proc is not writable" in _one_line_exit(capsys, [str(tmp_path), flag,
+                                                                                    f"/proc/{name}"])
+    assert sorted(os.listdir(tmp_path)) == ["afile"] and afile.read_text() == "keep"
+
+
+def _frames(count, same=False):
+    rng = np.random.default_rng(0)
+    first = rng.integers(0, 255, (12, 16, 3), dtype=np.uint8)
+    return [first if same else rng.integers(0, 255, (12, 16, 3), dtype=np.uint8) for _ in range(count)]
+
+
+def test_a_failed_gif_write_leaves_no_file(tmp_path, monkeypatch):
+    path = str(tmp_path / "clip.gif")
+    # The probe's rate: pillow's OverflowError at close left .clip.gif.<pid>.partial.gif.
+    with pytest.raises(ValueError, match="a .gif plays at"):
+        render.write_video(path, iter(_frames(3)), fps=0.001)
+    assert os.listdir(tmp_path) == []
+    # A rate a GIF holds, but pillow merges identical frames into one of their summed delay.
+    # (200 s a frame: three in a row fit 16 bits of hundredths, four do not).
+    with pytest.raises(ValueError, match="4 identical frames in a row at 0.005 fps"):
+        render.write_video(path, iter(_frames(5, same=True)), fps=0.005)
+    assert os.listdir(tmp_path) == []
+
+    def failing():
+        yield from _frames(2)
+        raise RuntimeError("renderer died")
+
+    with pytest.raises(RuntimeError, match="renderer died"):
+        render.write_video(path, failing(), fps=10)
+    assert os.listdir(tmp_path) == []
+
+    def no_room(source, destination):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(render.os, "replace", no_room)  # the move into place fails
+    with pytest.raises(OSError, match="No space left"):
+        render.write_video(path, iter(_frames(2)), fps=10)
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_gif_holds_whole_hundredths_of_a_second(tmp_path):
+    from PIL import Image
+
+    path = str(tmp_path / "clip.gif")
+    assert render.write_video(path, iter(_frames(3)), fps=30) == 3
+    with Image.open(path) as gif:
+        assert gif.n_frames == 3 and gif.info["duration"] == 30  # ms: 3 cs, 33.3 fps
+    assert render.written_fps(".gif", 30) == pytest.approx(100 / 3)  # what the summary line says
+    assert render.written_fps(".gif", 50) == 50 and render.written_fps(".gif", 0.01) == 0.01
+    assert render.written_fps(".mp4", 1 / 3) == 0.33 and render.written_fps(".mp4", 29.97) == 29.97
 
 
 def test_task_without_scene_is_refused(pointmass_run, capsys):
