@@ -31,7 +31,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import Heartbeat, OneLineParser, positive_int, unwritable_reason  # noqa: E402
+from scripts.cli import Heartbeat, OneLineParser, new_file_problem, positive_int  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -52,14 +52,9 @@ def main(argv=None) -> int:
 
     import tasks
 
-    if args.json is not None:  # checked before minutes of compiling, which it would end with a traceback
-        if not args.json:
-            parser.fail("--json needs a file name")
-        if os.path.exists(args.json):
-            parser.fail(f"{args.json} exists; choose another --json file")
-        reason = unwritable_reason(args.json)
-        if reason:
-            parser.fail(f"cannot write --json {args.json}: {reason}")
+    problem = new_file_problem("--json", args.json)  # before minutes of compiling, not after
+    if problem:
+        parser.fail(problem)
     try:
         args.overrides = run_config.parse_overrides(args.set)
         task = run_config.resolve_task(args.task, tasks.get)  # an unknown name fails here, in one line

@@ -37,7 +37,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from gpsjax.mjx import model, sim  # noqa: E402
 from gpsjax.allegro import hand  # noqa: E402
 from gpsjax.core.rollout import rollout  # noqa: E402
-from scripts.cli import OneLineParser, positive_int, unwritable_reason  # noqa: E402
+from scripts.cli import OneLineParser, new_file_problem, positive_int  # noqa: E402
 
 # Starting hand poses (actuator order), near the thesis's initial means; the PD gains of
 # the controller pull toward its targets.
@@ -221,14 +221,9 @@ def main(argv=None) -> int:
     p.add_argument("--fast-compile", action="store_true", help="XLA backend optimisations off")
     p.add_argument("--json", default=None, metavar="FILE", help="the rows as JSON, to a file that does not exist yet")
     a = p.parse_args(argv)
-    if a.json is not None:  # refused now, not once the benchmark's minutes are spent
-        if not a.json.strip():
-            p.fail("--json is empty")
-        if os.path.exists(a.json):
-            p.fail(f"{a.json} already exists; choose another --json file")
-        reason = unwritable_reason(a.json)
-        if reason:
-            p.fail(f"--json {a.json} cannot be written: {reason}")
+    problem = new_file_problem("--json", a.json)  # refused now, not once the benchmark's minutes are spent
+    if problem:
+        p.fail(problem)
 
     sizes = a.sizes or (["1x2", "2x2"] if a.quick else ["4x30", "64x30"])
     try:

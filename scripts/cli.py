@@ -94,6 +94,20 @@ def unwritable_reason(path: str) -> Optional[str]:
     return None
 
 
+def new_file_problem(flag: str, path: Optional[str]) -> Optional[str]:
+    """Why ``flag``'s ``path`` cannot become a new file (empty, already there, or
+    ``unwritable_reason``), or None (also where the flag was not given): asked before the
+    work whose result the file holds, never after."""
+    if path is None:
+        return None
+    if not path.strip():
+        return f"{flag} needs a file name"
+    if os.path.exists(path):
+        return f"{path} already exists; choose another {flag} file"
+    reason = unwritable_reason(path)
+    return None if reason is None else f"{flag} {path} cannot be written: {reason}"
+
+
 def add_compile_cache_argument(parser: argparse.ArgumentParser) -> None:
     """--compile-cache, the same for every script that compiles a GPS program: the first
     compile of a finger program takes a minute or more on a CPU, a cached one seconds.

@@ -25,7 +25,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (Heartbeat, OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
-                         non_negative_int, positive_int, run_directory, unwritable_reason,
+                         new_file_problem, non_negative_int, positive_int, run_directory,
                          write_new_csv)
 
 
@@ -48,13 +48,9 @@ def main(argv=None) -> int:
                              "to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
-    if args.per_condition == "":
-        parser.fail("--per-condition needs a file name")
-    if args.per_condition and os.path.exists(args.per_condition):
-        parser.fail(f"{args.per_condition} exists; choose another --per-condition file")
-    reason = unwritable_reason(args.per_condition) if args.per_condition else None
-    if reason:
-        parser.fail(f"cannot write --per-condition {args.per_condition}: {reason}")
+    problem = new_file_problem("--per-condition", args.per_condition)
+    if problem:
+        parser.fail(problem)
 
     import jax
     import jax.numpy as jnp

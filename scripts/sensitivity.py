@@ -25,7 +25,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
-                         non_negative_int, run_directory, unwritable_reason, write_new_csv)
+                         new_file_problem, non_negative_int, run_directory, write_new_csv)
 
 
 def float_list(text: str) -> list[float]:
@@ -64,14 +64,9 @@ def main(argv=None) -> int:
     parser.add_argument("--csv", metavar="FILE", help="also write every rollout's metrics to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
-    if args.csv is not None:  # checked before the rollouts, which the file would be lost after
-        if not args.csv:
-            parser.fail("--csv needs a file name")
-        if os.path.exists(args.csv):
-            parser.fail(f"{args.csv} exists; choose another --csv file")
-        reason = unwritable_reason(args.csv)
-        if reason:
-            parser.fail(f"--csv {args.csv} cannot be written: {reason}")
+    problem = new_file_problem("--csv", args.csv)  # before the rollouts, which the file would be lost after
+    if problem:
+        parser.fail(problem)
 
     import jax
     import jax.numpy as jnp

@@ -468,7 +468,7 @@ def test_unwritable_outputs_are_one_line_before_any_work(straight, tmp_path, cap
     assert not (tmp_path / "r").exists()
     with pytest.raises(SystemExit) as exit_info:
         evaluate_script.main([straight, "--per-condition", str(blocker / "rows.csv")])
-    assert exit_info.value.code == 2 and "cannot write --per-condition" in _one_line(capsys)
+    assert exit_info.value.code == 2 and "cannot be written" in _one_line(capsys)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc stands in for a read-only place")
