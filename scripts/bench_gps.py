@@ -217,7 +217,7 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
         samples = phase("sampling (N x M rollouts)", phases.sample, problem, config, state.controllers, keys[0],
                         sequential=f"{T} control steps")
         training_samples = samples
-    cost = phase("cost expansion", phases.expand_cost, problem, samples, sequential="autodiff per step, vmapped")[1]
+    cost = phase("cost expansion", phases.expand_cost, problem, samples, sequential="autodiff per step, vmapped")[2]
     _, dynamics, _, _ = phase("dynamics prior (EM) + fit", phases.fit_dynamics, config, state.dynamics_prior, samples,
                               keys[1], sequential=f"{config.em_iterations} EM iterations")
     linearization = phase("policy linearisation + its prior", lambda *a: phases.linearize_policy(*a, key=keys[2]),

@@ -51,8 +51,19 @@ def check_problem(problem: GPSProblem) -> Any:
     so a caller asking more of it need not trace the reset again (an MJX settle takes
     seconds to trace)."""
     env, conditions = problem.env, problem.conditions
+    if not callable(problem.cost_fn):
+        raise ValueError(f"cost_fn must be a function (x [dX], u [dU]) -> scalar, got {problem.cost_fn!r}"[:200])
+    if not hasattr(conditions, "ndim"):
+        raise ValueError(f"conditions must be a float array [N, dC] (jnp.asarray it), got a {type(conditions).__name__}")
     if conditions.ndim != 2 or not jnp.issubdtype(conditions.dtype, jnp.floating):
         raise ValueError(f"conditions must be a float array [N, dC], got {conditions.dtype} {tuple(conditions.shape)}")
+    if conditions.shape[0] == 0:
+        raise ValueError("conditions must hold at least one condition, got [0, dC]")
+    if not isinstance(conditions, jax.core.Tracer):
+        # A NaN start makes every sample of its condition invalid: a run that never learns.
+        bad = np.flatnonzero(~np.all(np.isfinite(np.asarray(conditions)), axis=1))
+        if bad.size:
+            raise ValueError(f"conditions must be finite; row(s) {', '.join(map(str, bad[:5]))} hold NaN or inf")
     for name, shape in (("condition_jitter_scale", tuple(conditions.shape[1:])),
                         ("policy_input_noise_scale", (env.dO,))):
         scale = getattr(problem, name)
@@ -68,8 +79,9 @@ def check_problem(problem: GPSProblem) -> Any:
                             ("observation", o.shape, (env.dO,))):
         if tuple(got) != want:
             raise ValueError(f"the environment's {name} has shape {tuple(got)}, but it declares {want}")
-    if tuple(cost.shape) != ():
-        raise ValueError(f"cost_fn(x, u) must return a scalar, got shape {tuple(cost.shape)}")
+    if not isinstance(cost, jax.ShapeDtypeStruct) or tuple(cost.shape) != ():
+        got = f"shape {tuple(cost.shape)}" if isinstance(cost, jax.ShapeDtypeStruct) else f"a {type(cost).__name__}"
+        raise ValueError(f"cost_fn(x, u) must return a scalar, got {got}")
     return reset_state
 
 
@@ -80,6 +92,8 @@ def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
     if problem.conditions.shape[0] != config.conditions:
         raise ValueError(f"config.conditions={config.conditions} but the problem has "
                          f"{problem.conditions.shape[0]} training conditions")
+    if controllers is not None:
+        check_controllers(controllers, config, problem.env.dX, problem.env.dU)
     # A config asking for policy inputs the environment does not give would run without them.
     if policy_inputs.requested(config) and not isinstance(reset_state, policy_inputs.AugmentedState):
         raise ValueError("the config asks for policy inputs (time, history, memory or state input) but the "
@@ -93,6 +107,35 @@ def init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
     # One compiled program: built op by op, the state cost about a hundred small
     # compilations, several seconds of start-up on a GPU.
     return place_state(_init_gps_state(problem, config, key, controllers))
+
+
+def check_controllers(controllers: LinearGaussianController, config: GPSConfig, dX: int, dU: int,
+                      what: str = "controllers") -> None:
+    """A one-line ValueError where ``controllers`` are not [N, T, ...] for this config and
+    environment (a shape error deep in the first iteration otherwise)."""
+    N, T = config.conditions, config.T
+    for name, want in (("K", (N, T, dU, dX)), ("k", (N, T, dU)), ("chol", (N, T, dU, dU))):
+        got = tuple(jnp.shape(getattr(controllers, name)))
+        if got != want:
+            raise ValueError(f"{what}.{name} has shape {got}, but this config and environment need {want} "
+                             f"([N, T, dU{', dX' if name == 'K' else ', dU' if name == 'chol' else ''}])")
+
+
+def check_fits(problem: GPSProblem, state: GPSState, test_conditions: Optional[jax.Array] = None) -> None:
+    """A one-line ValueError where ``state`` was not made for ``problem`` (another number
+    of conditions, another system's dimensions) or ``test_conditions`` are not [P, dC] of
+    the training conditions' width. Shapes only, so it runs while the program is traced:
+    an iteration, an evaluation or their one program refuses before anything is computed
+    (e.g. evaluate would cut another problem's rows out of its batch without a word)."""
+    conditions, config = problem.conditions, state.config
+    if conditions.ndim != 2 or conditions.shape[0] != config.conditions:
+        raise ValueError(f"the problem has training conditions of shape {tuple(conditions.shape)}, but the state "
+                         f"was made for config.conditions={config.conditions}")
+    check_controllers(state.controllers, config, problem.env.dX, problem.env.dU, what="state.controllers")
+    if test_conditions is not None and (jnp.ndim(test_conditions) != 2
+                                        or jnp.shape(test_conditions)[1] != conditions.shape[1]):
+        raise ValueError(f"test_conditions must be [P, dC={conditions.shape[1]}], the training conditions' width, "
+                         f"got {tuple(jnp.shape(test_conditions))}")
 
 
 @jax.jit
@@ -193,6 +236,7 @@ def _full_float32_products(fn):
 def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditions: Optional[jax.Array] = None):
     """One iteration (Figure 2); with ``test_conditions`` [P, dC] also the evaluation of
     the state it starts from, simulated in the same batch as its samples."""
+    check_fits(problem, state, test_conditions)
     config = state.config
     algorithm = algorithms.ALGORITHMS[config.algorithm]
     sample_key, dynamics_key, policy_prior_key, train_key = jax.random.split(key, 4)
@@ -203,10 +247,13 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
         samples, policy_samples, evaluation = phases.sample(problem, config, state.controllers, sample_key), None, None
     else:
         samples, policy_samples, evaluation = phases.sample_and_evaluate(problem, state, sample_key, test_conditions)
-    training = phases.training_samples(samples, policy_samples)
+    if policy_samples is not None:
+        policy_samples, _ = phases.with_finite_costs(problem, policy_samples)
 
-    # 2. Quadratic cost expansion along the samples (autodiff).
-    sample_costs, cost = phases.expand_cost(problem, samples)
+    # 2. Quadratic cost expansion along the samples (autodiff); a sample whose cost is
+    # not finite is invalid from here on, as one whose states are not.
+    samples, sample_costs, cost = phases.expand_cost(problem, samples)
+    training = phases.training_samples(samples, policy_samples)
 
     # 3. Dynamics with a GMM prior.
     dynamics_prior, dynamics, dynamics_prior_info, dynamics_info = phases.fit_dynamics(
@@ -257,8 +304,13 @@ condition where it applies) for the caller to log."""
 
 
 
+def _checked_evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
+    check_fits(problem, state, test_conditions)
+    return phases.evaluate(problem, state, test_conditions)
+
+
 # Noise-free rollouts of the local controllers and the policy (``phases.evaluate``).
-_evaluate = _full_float32_products(phases.evaluate)
+_evaluate = _full_float32_products(functools.wraps(phases.evaluate)(_checked_evaluate))
 
 
 evaluate = jax.jit(_evaluate)

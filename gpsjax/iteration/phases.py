@@ -273,26 +273,31 @@ def dual_update(config: GPSConfig, policy_kl, gap, nu, lagrange):
     return jnp.clip(nu, config.nu_min, config.nu_max), lagrange
 
 
+def _mean_of_valid(costs: jax.Array, valid: jax.Array) -> jax.Array:
+    """[N]: the mean of each condition's valid costs [N, M], NaN where none is valid."""
+    total = jnp.sum(jnp.where(valid, costs, 0.0), axis=1)
+    return jnp.where(valid.any(1), total / jnp.maximum(valid.sum(1), 1), jnp.nan)
+
+
 def iteration_metrics(problem: GPSProblem, state: GPSState, samples: Samples, sample_costs, c_step: CStep,
                        s_step: SStep, step_mult, policy_kl, nu, dynamics_prior_info, dynamics_info,
                        linearization: PolicyLinearization, policy_samples: Optional[Samples] = None) -> dict:
     """What one iteration reports: arrays, [N] per condition where it applies, every
     failure counter included (docs/reliability.md lists them). With the policy's own
     samples [N, Mp, ...] also their count of diverged ones and their mean cost [N] (0 where
-    all of a condition's diverged, as ``sample_cost``)."""
+    all of a condition's diverged, as ``sample_cost``: not a cost of 0, which would read as
+    solved)."""
     valid = samples.valid
     search, train = c_step.search, s_step.metrics
     controllers = c_step.controllers
     extra = {}
     if policy_samples is not None:
-        policy_valid = policy_samples.valid
-        policy_costs = trajectory_costs(problem.cost_fn, policy_samples.X, policy_samples.U).sum(-1)  # [N, Mp]
-        extra = {"invalid_policy_samples": jnp.sum(~policy_valid),
-                 "policy_sample_cost": (jnp.sum(jnp.where(policy_valid, policy_costs, 0.0), axis=1)
-                                        / jnp.maximum(policy_valid.sum(1), 1))}
+        policy_samples, policy_costs = with_finite_costs(problem, policy_samples)  # [N, Mp]
+        extra = {"invalid_policy_samples": jnp.sum(~policy_samples.valid),
+                 "policy_sample_cost": _mean_of_valid(policy_costs, policy_samples.valid)}
     return extra | {
         "iteration": state.iteration,
-        "sample_cost": jnp.sum(jnp.where(valid, sample_costs, 0.0), axis=1) / jnp.maximum(valid.sum(1), 1),
+        "sample_cost": _mean_of_valid(sample_costs, valid),
         "invalid_samples": jnp.sum(~valid),
         "eta": c_step.eta,
         "kl": c_step.kl,
@@ -322,13 +327,26 @@ def iteration_metrics(problem: GPSProblem, state: GPSState, samples: Samples, sa
 
 
 
-def expand_cost(problem: GPSProblem, samples: Samples) -> tuple[jax.Array, QuadraticCost]:
-    """Each sample's total cost [N, M] and the quadratic expansion of l(x, u) along the
-    samples (autodiff), [N, T, ...]."""
-    sample_costs = trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)  # [N, M]
+def with_finite_costs(problem: GPSProblem, samples: Samples) -> tuple[Samples, jax.Array]:
+    """(samples, each one's total cost [N, M]), a sample whose cost is not finite made
+    invalid (and zeroed) like one whose states are not: a rollout can stay finite (states
+    of 1e26 under a huge gear) while its cost overflows, and would otherwise be fitted and
+    trained on. An invalid sample's cost is NaN."""
+    costs = trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)
+    valid = samples.valid & jnp.isfinite(costs)
+    zero = lambda a: jnp.where(valid[..., None, None], a, jnp.zeros_like(a))
+    return (Samples(X=zero(samples.X), U=zero(samples.U), O=zero(samples.O), valid=valid),
+            jnp.where(valid, costs, jnp.nan))
+
+
+def expand_cost(problem: GPSProblem, samples: Samples) -> tuple[Samples, jax.Array, QuadraticCost]:
+    """(the samples, those whose cost is not finite made invalid (``with_finite_costs``),
+    each sample's total cost [N, M], the quadratic expansion of l(x, u) along the valid
+    samples (autodiff) [N, T, ...])."""
+    samples, sample_costs = with_finite_costs(problem, samples)
     cost = jax.vmap(functools.partial(quadratic_expansion, problem.cost_fn))(samples.X, samples.U,
                                                                             samples.valid)
-    return sample_costs, cost
+    return samples, sample_costs, cost
 
 
 def average_policy(config: GPSConfig, average, params, first: jax.Array):
@@ -415,8 +433,9 @@ def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.
 
 def _evaluation_result(problem: GPSProblem, samples: Samples, N: int, P: int) -> dict:
     """Samples [2N + P (+ N + P), 1, ...] of the evaluation rows -> evaluate's dict."""
-    costs = jnp.where(samples.valid[:, 0], trajectory_costs(problem.cost_fn, samples.X, samples.U).sum(-1)[:, 0],
-                      jnp.inf)
+    # A rollout whose cost is not finite counts as diverged, as in training (with_finite_costs).
+    samples, costs = with_finite_costs(problem, samples)
+    costs = jnp.where(samples.valid, costs, jnp.inf)[:, 0]
     parts = {"local": slice(0, N), "policy_train": slice(N, 2 * N), "policy_test": slice(2 * N, 2 * N + P)}
     if samples.valid.shape[0] > 2 * N + P:
         parts.update(last_fit_train=slice(2 * N + P, 3 * N + P), last_fit_test=slice(3 * N + P, 3 * N + 2 * P))

@@ -269,6 +269,77 @@ def test_diverged_condition_is_counted_not_propagated(badmm_run):
             assert bool(jnp.all(jnp.isfinite(leaf))), "a NaN sample leaked into the GPS state"
 
 
+def test_a_sample_whose_cost_overflows_is_invalid_like_a_diverged_one(badmm_run):
+    """States of 1e20 stay finite, their squared distance (1e40) does not in float32: such
+    samples used to be fitted and trained on with a cost of inf, counted nowhere. Now they
+    are invalid, counted, weighted 0, reported NaN (no valid sample: not a cost of 0), and
+    the evaluation counts the condition's rollouts as diverged."""
+    (problem, state, _), _ = badmm_run
+    conditions = np.array(problem.conditions)
+    conditions[1] = 1e20
+    far = problem.replace(conditions=jnp.asarray(conditions))
+    _, costs = phases.with_finite_costs(far, phases.sample(far, state.config, state.controllers,
+                                                           jax.random.PRNGKey(98)))
+    assert not np.isfinite(np.asarray(costs)[1]).any()  # the premise: finite states, infinite costs
+    new_state, metrics = gps_iteration(far, state, jax.random.PRNGKey(98))
+    assert int(metrics["invalid_samples"]) == state.config.samples
+    sample_cost = np.asarray(metrics["sample_cost"])
+    assert np.isnan(sample_cost[1]) and np.isfinite(np.delete(sample_cost, 1)).all()
+    for leaf in jax.tree.leaves(new_state):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf))), "an infinite-cost sample leaked into the GPS state"
+    result = evaluate(far, state, far.conditions[:1])
+    assert not bool(result["local"].valid[1, 0]) and bool(result["local"].valid[0, 0])
+    assert np.isinf(np.asarray(result["local_cost"])[1])
+
+
+def test_a_state_or_conditions_that_do_not_fit_the_problem_are_refused_by_name(badmm_run):
+    """Checked on shapes while the program is traced, before anything runs. evaluate with a
+    problem of more conditions than the state used to cut the wrong rows out of its batch
+    (the unseen rows were a training condition's) and return them without a word."""
+    (problem, state, _), _ = badmm_run
+    N = state.config.conditions
+    more = problem.replace(conditions=jnp.concatenate([problem.conditions, problem.conditions[:1]]))
+    for call in (lambda: evaluate(more, state, problem.conditions),
+                 lambda: gps_iteration(more, state, jax.random.PRNGKey(0))):
+        with pytest.raises(ValueError, match=re.escape(f"the problem has training conditions of shape ({N + 1}, 2), "
+                                                       f"but the state was made for config.conditions={N}")):
+            call()
+    for tests in (jnp.zeros((2, 3)), jnp.zeros((2,))):
+        with pytest.raises(ValueError, match=re.escape("test_conditions must be [P, dC=2]")):
+            evaluate(problem, state, tests)
+    K = state.controllers.K
+    wrong = state.replace(controllers=state.controllers.replace(K=jnp.zeros(K.shape[:-1] + (K.shape[-1] + 1,))))
+    with pytest.raises(ValueError, match=r"state.controllers.K has shape .* but this config and environment need"):
+        evaluate(problem, wrong, problem.conditions)
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(cost_fn=None), "cost_fn must be a function"),
+    (dict(conditions=[[0.0, 0.0], [0.1, 0.0]]), "conditions must be a float array [N, dC] (jnp.asarray it), got a list"),
+    (dict(conditions=jnp.zeros((0, 2))), "conditions must hold at least one condition"),
+    (dict(conditions=jnp.array([[0.0, 0.0], [jnp.nan, 0.0]])), "conditions must be finite; row(s) 1 hold NaN or inf"),
+    (dict(cost_fn=lambda x, u: (point_mass_cost(x, u), 0.0)), "cost_fn(x, u) must return a scalar, got a tuple"),
+])
+def test_a_problem_that_cannot_work_is_refused_in_one_line(change, message):
+    # Were: "not enough values to unpack", AttributeError on a list or a tuple, an
+    # IndexError deep in JAX, and a NaN start accepted (its condition reported a cost of 0).
+    fields = dict(env=point_mass(), conditions=jnp.zeros((2, 2)), cost_fn=point_mass_cost) | change
+    with pytest.raises(ValueError, match=re.escape(message)):
+        init_gps_state(GPSProblem(**fields), _config("badmm", conditions=2), jax.random.PRNGKey(0))
+
+
+def test_initial_controllers_of_another_shape_are_refused():
+    # Were a dot_general or scan shape error in the first iteration.
+    from gpsjax.iteration.gps import init_controllers
+
+    config = _config("badmm", conditions=2)
+    problem = GPSProblem(env=point_mass(), conditions=jnp.zeros((2, 2)), cost_fn=point_mass_cost)
+    for controllers in (init_controllers(config, 5, 2), init_controllers(config.replace(T=config.T + 2), 4, 2)):
+        with pytest.raises(ValueError, match=r"controllers\.K has shape .* need \(2, \d+, 2, 4\)"):
+            init_gps_state(problem, config, jax.random.PRNGKey(0), controllers)
+
+
 def test_dual_update_keeps_duals_where_the_policy_kl_or_gap_is_nan():
     from gpsjax.iteration.phases import dual_update as _dual_update
 

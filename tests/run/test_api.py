@@ -197,6 +197,7 @@ def test_algorithm_defaults_apply_only_to_their_algorithm_and_overrides_win():
 def test_start_defaults_apply_only_to_their_start_over_the_algorithm_ones_and_overrides_win(tmp_path):
     import dataclasses
 
+    from gpsjax.iteration.config import GPSConfig
     from gpsjax.run import experiment, run_config
     from tasks import pointmass
 
@@ -213,7 +214,7 @@ def test_start_defaults_apply_only_to_their_start_over_the_algorithm_ones_and_ov
     assert run_config.make_config(task, {})[0].init_var == 0.25
     own = dataclasses.replace(task, initial_controllers=lambda config, env, conditions: None)
     assert run_config.make_config(own, {})[0].init_var == pointmass.TASK.defaults.get(
-        "init_var", experiment.GPSConfig.init_var)
+        "init_var", GPSConfig.init_var)
     # build_run applies them: the run's config (and so run.json) holds the start's value.
     sizes = dict(T=3, samples=2, conditions=2, policy_hidden=(4,), dynamics_buffer=4, policy_buffer=4,
                  dynamics_clusters=2, policy_clusters=2)
