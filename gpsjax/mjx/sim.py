@@ -21,7 +21,7 @@ from flax import struct
 from gpsjax.mjx._quiet import mjx  # MJX without its Warp probe messages
 
 from gpsjax.core.env import Environment, normalize_obs_groups
-from gpsjax.mjx.model import ctrl_bounds, torque_limit
+from gpsjax.mjx.model import check_positive_int, ctrl_bounds
 from gpsjax.mjx.solver_patch import unrolled_solver
 
 # sense(mjx_model, data) -> readings [dS]: what a system reads once per control step
@@ -197,28 +197,45 @@ def make_environment(
     sense(mjx_model, data) -> [dS]: readings taken after every reset and control step,
     in ``SimState.readings`` (the hand's taxels: ``gpsjax.allegro.hand.read_taxels``).
     action_to_ctrl(params, s, u [dU]) -> ctrl [nu] maps a task's action to all motors
-    (default: u is ctrl, dU = nu); give dU with it. clip_action clips an action to the
-    actuators' ctrlrange (unlimited ones: not at all), or with action_to_ctrl every entry
-    to +-the model's torque limit; step applies ``control_step`` with ``substeps``,
-    ``solver_loop`` and ``unroll_substeps``. obs_groups: ranges of the observation that
-    share one input scale (``Environment``; ``gpsjax.allegro.hand.taxel_obs_groups`` gives
-    the taxels' ranges).
+    (default: u is ctrl, dU = nu); give dU (an int >= 1) with it. clip_action clips an
+    action to the actuators' ``ctrl_bounds`` (ctrlrange; unlimited ones: not at all), or
+    with action_to_ctrl, which may send any entry to any actuator, every entry to the
+    widest of them, [min lo, max hi] (the hand's: +-its torque limit; no clip at all if an
+    actuator is unlimited); step applies ``control_step`` with ``substeps`` (physics steps
+    per control step, an int >= 1), ``solver_loop`` and ``unroll_substeps`` (an int >= 1).
+    obs_groups: ranges of the observation that share one input scale (``Environment``;
+    ``gpsjax.allegro.hand.taxel_obs_groups`` gives the taxels' ranges).
+    Raises a one-line ValueError, naming the argument, for a bad one, and for a model with
+    no actuators or no degrees of freedom.
     """
     resolve_solver_loop(solver_loop)  # a bad name fails here, not at trace time
+    substeps = check_positive_int("make_environment: substeps", substeps)
+    unroll_substeps = check_positive_int("make_environment: unroll_substeps", unroll_substeps)
+    for name, fn in (("reset", reset), ("state", state), ("observe", observe), ("action_to_ctrl", action_to_ctrl),
+                     ("pre_substep", pre_substep), ("sense", sense)):
+        if fn is not None and not callable(fn):
+            raise ValueError(f"make_environment: {name} must be a function or None, got {fn!r}")
     own_reset = reset or joint_reset_fn(mj_model)
     state = state or joint_state_fn(mj_model)
     observe = observe or state
     if mj_model.nu == 0:  # an action reaches the model only through its actuators' ctrl
         raise ValueError("make_environment: the model has no actuators, so nothing for GPS to control "
                          "(add <actuator> elements to the MJCF)")
+    if mj_model.nv == 0:  # MJX cannot step it, and its state would be empty
+        raise ValueError("make_environment: the model has no degrees of freedom (no joints), so nothing for "
+                         "its actuators to move (give a body a <joint> or <freejoint> in the MJCF)")
+    lo, hi = (np.asarray(b, np.float32) for b in ctrl_bounds(mj_model))
     if action_to_ctrl is None:
+        if dU is not None and dU != mj_model.nu:
+            raise ValueError(f"make_environment: without action_to_ctrl an action is ctrl, so dU is the model's "
+                             f"{mj_model.nu} actuators (or None), got {dU!r}")
         dU = mj_model.nu
-        lo, hi = (np.asarray(b, np.float32) for b in ctrl_bounds(mj_model))
     else:
         if dU is None:
             raise ValueError("make_environment: give dU with action_to_ctrl")
-        hi = np.float32(torque_limit(mj_model))
-        lo = -hi
+        dU = check_positive_int("make_environment: dU", dU)
+        # u's entries may drive any actuator: the widest bounds (as ctrl_bounds: inf if unlimited).
+        lo, hi = lo.min(), hi.max()
 
     def reset(params, condition):
         s = own_reset(params, condition)
