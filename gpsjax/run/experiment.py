@@ -218,6 +218,31 @@ def check_memory(config, env, evaluated: int, available: Optional[int] = None,
                        f"of T = {config.T}), the {jax.devices()[0].platform} has {gib(available)}; {advice}")
 
 
+def _check_task_outputs(task: Task, env, config, drawn: dict) -> None:
+    """RunError naming the task's function where what it returned cannot work: a draw of
+    conditions of another count or width than asked ({what: (conditions, n)}), or metrics
+    without the headline or not one number per rollout (found at the first evaluation's
+    report otherwise, minutes later, as a KeyError)."""
+    width = np.shape(drawn["training"][0])[1:]
+    for what, (conditions, n) in drawn.items():
+        shape = np.shape(conditions)
+        if len(shape) != 2 or shape[0] != n or shape[1:] != width:
+            sampler = "sample_conditions" if what == "training" or task.sample_unseen_conditions is None \
+                else "sample_unseen_conditions"
+            raise RunError(f"task {task.name!r}: {sampler}(rng, {n}) returned {what} conditions of shape {shape}, "
+                           f"not [{n}, dC]" + (f" with the training ones' dC = {width[0]}"
+                                               if what != "training" and width else ""))
+    with np.errstate(all="ignore"):  # the numbers of zero states mean nothing; their shapes do
+        metrics = task.metrics(np.zeros((2, config.T, env.dX), np.float32), np.zeros((2, config.T, env.dU), np.float32))
+    if not isinstance(metrics, dict) or task.headline not in metrics:
+        raise RunError(f"task {task.name!r}: metrics(X, U) returned no {task.headline!r} (its headline): "
+                       f"{sorted(metrics) if isinstance(metrics, dict) else type(metrics).__name__}"[:300])
+    wrong = [name for name, value in metrics.items() if np.shape(value) != (2,)]
+    if wrong:
+        raise RunError(f"task {task.name!r}: metrics(X [B, T, dX], U) must give one number per rollout ([B]); "
+                       f"{wrong[0]!r} has shape {np.shape(metrics[wrong[0]])} for B = 2")
+
+
 def build_run(directory: str, task: Task, seed: int, overrides: dict, test_conditions: int,
               validation_conditions: int = 0, start: str = "task") -> Run:
     """A run of ``task`` (a ``gpsjax.run.task.Task``: one of tasks/ via ``tasks.get``, or your
@@ -228,6 +253,9 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
         raise RunError(f"unknown start {start!r} for task {task.name}; choose one of "
                        f"{', '.join(start_choices(task))}")
     config, iterations = make_config(task, overrides, start)
+    if not callable(task.make_env):
+        raise RunError(f"task {task.name!r}: make_env must be a function returning the Environment "
+                       f"(make_env=lambda: env), got {type(task.make_env).__name__}")
     if test_conditions < 1:
         raise RunError(f"test conditions must be positive, got {test_conditions}")
     if validation_conditions < 0:
@@ -243,6 +271,11 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     check_memory(config, env, test_conditions + validation_conditions)
     # The memory check first: a batch no machine holds is refused before it is sampled.
     conditions = jnp.asarray(task.training_conditions(seed, config.conditions, config.condition_sampling))
+    tests = task.test_conditions(seed, test_conditions)
+    validation = task.validation_conditions(seed, validation_conditions)
+    _check_task_outputs(task, env, config, {"training": (conditions, config.conditions),
+                                                 "unseen": (tests, test_conditions),
+                                                 "validation": (validation, validation_conditions)})
     # An option at 0 gives the problem no scale, so the problem (and so the program) stays
     # as without the option.
     scales = {}
@@ -255,8 +288,6 @@ def build_run(directory: str, task: Task, seed: int, overrides: dict, test_condi
     if "policy_input_noise_scale" in scales:
         scales["policy_input_noise_scale"] = policy_inputs.pad_observation_scale(
             scales["policy_input_noise_scale"], task_env, env)
-    tests = task.test_conditions(seed, test_conditions)
-    validation = task.validation_conditions(seed, validation_conditions)
     problem = GPSProblem(env=env, conditions=conditions, cost_fn=cost, **scales)
     controllers = None  # init_gps_state's default is the zero start
     built = resolve_start(task, start)

@@ -4,9 +4,11 @@ it), and tasks are looked up by name in tasks/ alone."""
 import ast
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 # MJX compiles or whole training processes: `pytest -m "not slow"` skips them.
@@ -219,3 +221,29 @@ def test_start_defaults_apply_only_to_their_start_over_the_algorithm_ones_and_ov
     sizes = dict(T=3, samples=2, conditions=2, policy_hidden=(4,), dynamics_buffer=4, policy_buffer=4,
                  dynamics_clusters=2, policy_clusters=2)
     assert experiment.build_run(str(tmp_path), task, 0, sizes, 2, start="zero").config.init_var == 0.25
+
+
+def test_a_task_whose_functions_return_what_cannot_work_is_refused_naming_the_function(tmp_path):
+    """Each was found late and deep: an Environment for make_env as an unhashable-array
+    TypeError, a headline the metrics lack or a metric that is no [B] at the first report,
+    a sampler's extra row blamed on config.conditions."""
+    import dataclasses
+
+    from gpsjax.run import experiment
+    from tasks import pointmass
+
+    task, sizes = pointmass.TASK, dict(T=3, samples=2, conditions=2, policy_hidden=(4,))
+    cases = [
+        (dict(make_env=experiment.environment(task)), "make_env must be a function returning the Environment"),
+        (dict(headline="nope"), "metrics(X, U) returned no 'nope' (its headline): ['final_distance']"),
+        (dict(metrics=lambda X, U: {"final_distance": np.float32(0.0)}),
+         "'final_distance' has shape () for B = 2"),
+        (dict(sample_conditions=lambda rng, n: task.sample_conditions(rng, n + 1)),
+         "sample_conditions(rng, 2) returned training conditions of shape (3, 2), not [2, dC]"),
+        (dict(sample_unseen_conditions=lambda rng, n: task.sample_conditions(rng, n)[:, :1]),
+         "sample_unseen_conditions(rng, 2) returned unseen conditions of shape (2, 1), not [2, dC] with the "
+         "training ones' dC = 2"),
+    ]
+    for change, message in cases:
+        with pytest.raises(experiment.RunError, match=re.escape(message)):
+            experiment.build_run(str(tmp_path), dataclasses.replace(task, **change), 0, sizes, 2)
