@@ -209,12 +209,16 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
     traced = experiment.make_trace_cache(cache_directory, [MODELS_DIR]) if args.trace_cache else None
     cache = experiment.CompileCacheCounter().start()  # until the first row, which holds the compile
     # The first row holds the compile (minutes for a contact task), and a later iteration of
-    # a contact task takes a minute on a CPU: while one runs, say how long it has been (the
-    # bar's elapsed time moves, or a line every 10 s), so that no iteration is silent.
+    # a contact task takes a minute on a CPU: while one runs, say how long it has been, so
+    # that no iteration is silent: on a terminal the bar's elapsed time moves (or, without
+    # the bar, a line redrawn in place), in a log a line comes every 10 s (a redrawn bar
+    # would be a run of carriage returns there).
     def next_heartbeat(row) -> Heartbeat:
         following = row["iteration"] + 2
         what = f"iteration {following}" if following <= run.iterations else "finishing (checkpoints, best policy)"
-        return Heartbeat(what) if bar is None else Heartbeat(what, tty_every=1.0, beat=bar.refresh)
+        if bar is not None and sys.stderr.isatty():
+            return Heartbeat(what, tty_every=1.0, beat=bar.refresh)
+        return Heartbeat(what)
 
     rows_of_run = experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced,
                                      keep_checkpoints=args.keep_checkpoints)

@@ -284,7 +284,7 @@ def iteration_metrics(problem: GPSProblem, state: GPSState, samples: Samples, sa
                        linearization: PolicyLinearization, policy_samples: Optional[Samples] = None) -> dict:
     """What one iteration reports: arrays, [N] per condition where it applies, every
     failure counter included (docs/reliability.md lists them). With the policy's own
-    samples [N, Mp, ...] also their count of diverged ones and their mean cost [N] (0 where
+    samples [N, Mp, ...] also their count of diverged ones and their mean cost [N] (NaN where
     all of a condition's diverged, as ``sample_cost``: not a cost of 0, which would read as
     solved)."""
     valid = samples.valid

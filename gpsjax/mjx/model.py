@@ -111,10 +111,11 @@ def load_model(
         'implicitfast'): MjOption overrides; None keeps the file's value (docs/model.md
         explains the defaults).
     max_contact_points: MJX-only cap on contact slots, an int >= 1 (keeps the closest;
-        MuJoCo C ignores it); None keeps the file's (the scenes use 16, 16, 24).
-    max_geom_pairs: MJX-only broad phase, an int >= 1: per collision-function group,
-        only this many pairs whose bounding spheres are closest are tested; None keeps
-        the file's.
+        MuJoCo C ignores it), or -1 for no cap (MJX's own value when a file sets none);
+        None keeps the file's (the scenes use 16, 16, 24).
+    max_geom_pairs: MJX-only broad phase, an int >= 1 or -1 (no cap): per
+        collision-function group, only this many pairs whose bounding spheres are closest
+        are tested; None keeps the file's.
     Raises ValueError (one line) for a missing or malformed file or a bad parameter,
     naming the parameter and what it allows (every option is checked before parsing).
     """
@@ -139,8 +140,11 @@ def load_model(
     if timestep is not None:
         timestep = check_positive_number("timestep", timestep)
     counts = {name: check_positive_int(name, value) for name, value in (
-        ("iterations", iterations), ("ls_iterations", ls_iterations),
-        ("max_contact_points", max_contact_points), ("max_geom_pairs", max_geom_pairs)) if value is not None}
+        ("iterations", iterations), ("ls_iterations", ls_iterations)) if value is not None}
+    for name, value in (("max_contact_points", max_contact_points), ("max_geom_pairs", max_geom_pairs)):
+        if value is not None:  # -1: no cap, which lifts a cap the file sets
+            counts[name] = -1 if (isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+                                  and value == -1) else check_positive_int(f"{name} (or -1: no cap)", value)
     solver = None if solver is None else _choice("solver", solver, _SOLVERS)
     cone = None if cone is None else _choice("cone", cone, _CONES)
     integrator = None if integrator is None else _choice("integrator", integrator, _INTEGRATORS)

@@ -168,7 +168,12 @@ class Run:
         checkpoint holds itself): kept in every checkpoint's seal, so that a restore
         refuses a run record that says otherwise."""
         record = self.record
-        return {name: record[name] for name in IDENTITY_FIELDS}
+        identity = {name: record[name] for name in IDENTITY_FIELDS}
+        # The static config fields have no array in the checkpoint, and some change no
+        # shape either (condition_sampling: other training conditions of the same shape).
+        static = {f.name for f in dataclasses.fields(GPSConfig) if not f.metadata.get("pytree_node", True)}
+        identity.update({f"config.{name}": value for name, value in record["config"].items() if name in static})
+        return json.loads(json.dumps({name: to_plain(value) for name, value in identity.items()}))  # as the seal holds it
 
     @property
     def record(self) -> dict:

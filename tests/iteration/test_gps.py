@@ -270,17 +270,20 @@ def test_diverged_condition_is_counted_not_propagated(badmm_run):
 
 
 def test_a_sample_whose_cost_overflows_is_invalid_like_a_diverged_one(badmm_run):
-    """States of 1e20 stay finite, their squared distance (1e40) does not in float32: such
-    samples used to be fitted and trained on with a cost of inf, counted nowhere. Now they
-    are invalid, counted, weighted 0, reported NaN (no valid sample: not a cost of 0), and
-    the evaluation counts the condition's rollouts as diverged."""
+    """Finite states whose cost is not (a cost scaled by 1e30, a start 1e5 away: float32's
+    3.4e38 exceeded on one condition only) used to be fitted and trained on with a cost of
+    inf, counted nowhere. Now they are invalid, counted, weighted 0, reported NaN (no valid
+    sample: not a cost of 0), and the evaluation counts the condition's rollouts as
+    diverged."""
     (problem, state, _), _ = badmm_run
     conditions = np.array(problem.conditions)
-    conditions[1] = 1e20
-    far = problem.replace(conditions=jnp.asarray(conditions))
-    _, costs = phases.with_finite_costs(far, phases.sample(far, state.config, state.controllers,
-                                                           jax.random.PRNGKey(98)))
-    assert not np.isfinite(np.asarray(costs)[1]).any()  # the premise: finite states, infinite costs
+    conditions[1] = 1e5
+    far = problem.replace(conditions=jnp.asarray(conditions), cost_fn=lambda x, u: 1e30 * point_mass_cost(x, u))
+    sampled = phases.sample(far, state.config, state.controllers, jax.random.PRNGKey(98))
+    _, costs = phases.with_finite_costs(far, sampled)
+    # The premise: finite rollouts (valid as such) everywhere, infinite costs on condition 1 only.
+    assert bool(sampled.valid.all()) and not np.isfinite(np.asarray(costs)[1]).any()
+    assert np.isfinite(np.delete(np.asarray(costs), 1, axis=0)).all()
     new_state, metrics = gps_iteration(far, state, jax.random.PRNGKey(98))
     assert int(metrics["invalid_samples"]) == state.config.samples
     sample_cost = np.asarray(metrics["sample_cost"])

@@ -107,8 +107,8 @@ def test_a_model_without_degrees_of_freedom_is_refused_by_make_environment():
     (dict(torque_limit="1"), r"^torque_limit must be a positive finite number, got '1'$"),
     (dict(iterations=0), r"^iterations must be a positive int, got 0$"),
     (dict(ls_iterations=2.5), r"^ls_iterations must be a positive int, got 2\.5$"),
-    (dict(max_contact_points=-1), r"^max_contact_points must be a positive int, got -1$"),
-    (dict(max_geom_pairs=0), r"^max_geom_pairs must be a positive int, got 0$"),
+    (dict(max_contact_points=-2), r"^max_contact_points \(or -1: no cap\) must be a positive int, got -2$"),
+    (dict(max_geom_pairs=0), r"^max_geom_pairs \(or -1: no cap\) must be a positive int, got 0$"),
     (dict(eulerdamp="yes"), r"^eulerdamp must be True, False or None, got 'yes'$"),
     (dict(joints=("s",), damping=[1.0, 2.0]),
      r"^damping must be a scalar or one value per joints entry \(1\), got shape \(2,\)$"),
@@ -123,3 +123,11 @@ def test_a_model_without_degrees_of_freedom_is_refused_by_make_environment():
 def test_load_model_refuses_bad_options(options, match):
     _one_line_error(lambda: model.load_model(_slide(), **options), match)
 
+
+
+def test_minus_one_lifts_a_contact_cap_the_file_sets():
+    # -1 is MJX's "no cap" (its value where a file sets none): the one way to lift a cap.
+    capped = _slide().replace("<mujoco>", '<mujoco><custom><numeric name="max_contact_points" data="4"/></custom>', 1)
+    numeric = lambda m: m.numeric_data[m.numeric_adr[0]] if m.nnumeric else None
+    assert numeric(model.load_model(capped)[0]) == 4
+    assert numeric(model.load_model(capped, max_contact_points=-1)[0]) == -1

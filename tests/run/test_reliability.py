@@ -301,12 +301,16 @@ def test_unsealed_truncated_checkpoint_and_edited_run_record_are_one_line(straig
             command()
         assert exit_info.value.code == 2
         err = _one_line(capsys)
-        assert "of shape (64,) where this run expects (32,)" in err and "run.json" in err
+        # The seal names the static field (a checkpoint sealed before identities: the shape).
+        assert "config.policy_hidden [64, 64], not [32, 64]" in err and "run.json" in err
 
 
 @pytest.mark.parametrize("field, value, message", [
     ("seed", 5, "was written by a run with seed 0, not 5 as the run record says"),
     ("test_conditions", 9, "written by a run with test_conditions 8, not 9"),
+    # A static config field: no array in the checkpoint, and no shape it changes.
+    ("config.condition_sampling", "stratified",
+     "written by a run with config.condition_sampling 'random', not 'stratified'"),
     ("seed", 1.5, "seed is 1.5, not an integer"),
     ("seed", 2 ** 40, "seed is 1099511627776, outside [0, 4294967295]"),
     ("seed", -1, "seed is -1, outside"),
@@ -324,7 +328,8 @@ def test_an_edited_run_record_is_refused_before_anything_is_trained_or_scored(st
     edited = copy()
     path = os.path.join(edited, "run.json")
     record = json.load(open(path))
-    record[field] = value
+    *parents, name = field.split(".")
+    (record[parents[0]] if parents else record)[name] = value
     json.dump(record, open(path, "w"))
     before = {name: open(os.path.join(edited, name), "rb").read() for name in ("run.json", "metrics.jsonl", "best.json")}
     for command in (lambda: evaluate_script.main([edited, "--conditions", "5"]),

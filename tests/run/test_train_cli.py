@@ -242,7 +242,7 @@ def test_evaluate_per_condition_rows_are_the_table_rollouts_and_average_to_the_t
     with pytest.raises(SystemExit) as exit_info:
         evaluate_script.main([straight, "--per-condition", path])
     assert exit_info.value.code == 2
-    assert f"{path} exists" in capsys.readouterr().err
+    assert f"{path} already exists" in capsys.readouterr().err
     assert open(path).read() == before
 
 
