@@ -247,8 +247,9 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
         samples, policy_samples, evaluation = phases.sample(problem, config, state.controllers, sample_key), None, None
     else:
         samples, policy_samples, evaluation = phases.sample_and_evaluate(problem, state, sample_key, test_conditions)
+    policy_sample_costs = None
     if policy_samples is not None:
-        policy_samples, _ = phases.with_finite_costs(problem, policy_samples)
+        policy_samples, policy_sample_costs = phases.with_finite_costs(problem, policy_samples)
 
     # 2. Quadratic cost expansion along the samples (autodiff); a sample whose cost is
     # not finite is invalid from here on, as one whose states are not.
@@ -276,7 +277,7 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
 
     metrics = phases.iteration_metrics(problem, state, samples, sample_costs, update.c_step, update.s_step,
                                        step_mult, update.policy_kl, update.nu, dynamics_prior_info, dynamics_info,
-                                       linearization, policy_samples)
+                                       linearization, policy_samples, policy_sample_costs)
     new_state = state.replace(
         iteration=state.iteration + 1,
         controllers=update.c_step.controllers,

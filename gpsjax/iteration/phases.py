@@ -281,20 +281,20 @@ def _mean_of_valid(costs: jax.Array, valid: jax.Array) -> jax.Array:
 
 def iteration_metrics(problem: GPSProblem, state: GPSState, samples: Samples, sample_costs, c_step: CStep,
                        s_step: SStep, step_mult, policy_kl, nu, dynamics_prior_info, dynamics_info,
-                       linearization: PolicyLinearization, policy_samples: Optional[Samples] = None) -> dict:
+                       linearization: PolicyLinearization, policy_samples: Optional[Samples] = None,
+                       policy_sample_costs: Optional[jax.Array] = None) -> dict:
     """What one iteration reports: arrays, [N] per condition where it applies, every
     failure counter included (docs/reliability.md lists them). With the policy's own
-    samples [N, Mp, ...] also their count of diverged ones and their mean cost [N] (NaN where
-    all of a condition's diverged, as ``sample_cost``: not a cost of 0, which would read as
-    solved)."""
+    samples [N, Mp, ...] and their costs [N, Mp] (both from ``with_finite_costs``) also
+    their count of diverged ones and their mean cost [N] (NaN where all of a condition's
+    diverged, as ``sample_cost``: not a cost of 0, which would read as solved)."""
     valid = samples.valid
     search, train = c_step.search, s_step.metrics
     controllers = c_step.controllers
     extra = {}
     if policy_samples is not None:
-        policy_samples, policy_costs = with_finite_costs(problem, policy_samples)  # [N, Mp]
         extra = {"invalid_policy_samples": jnp.sum(~policy_samples.valid),
-                 "policy_sample_cost": _mean_of_valid(policy_costs, policy_samples.valid)}
+                 "policy_sample_cost": _mean_of_valid(policy_sample_costs, policy_samples.valid)}
     return extra | {
         "iteration": state.iteration,
         "sample_cost": _mean_of_valid(sample_costs, valid),
