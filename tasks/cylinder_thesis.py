@@ -60,5 +60,6 @@ TASK = dataclasses.replace(
     # defaults add the time step, history and memory and train on 16.
     defaults={**cylinder.TASK.defaults, "init_var": 1e-4, "nu_min": 1e-6, "obs_scale": "dim",
               "condition_sampling": "thesis", "policy_steps": 10000, "conditions": 4,
+              "entropy_bonus": 0.0, "policy_weight_decay": 0.0,
               "policy_time_input": False, "policy_history": 0, "memory_states": 0},
 )

@@ -560,12 +560,15 @@ def test_the_thesis_preset_drops_the_position_and_takes_the_thesis_physics(tmp_p
     joints = [mj_model.joint(name) for name in hand.HAND_JOINTS]
     np.testing.assert_allclose([mj_model.dof_armature[j.dofadr[0]] for j in joints], hand.THESIS_ARMATURE)
     assert run.config.init_var == pytest.approx(1e-4) and run.config.policy_steps == 10000
+    # The thesis' S-step: no entropy bonus nor weight decay, which the cylinder's defaults add.
+    assert (float(run.config.entropy_bonus), float(run.config.policy_weight_decay)) == (0.0, 0.0)
     # The thesis' policy input and its 4 conditions, not the cylinder's time, history and memory.
     assert (run.config.conditions, run.config.policy_time_input, run.config.policy_history,
             run.config.memory_states) == (4, False, 0, 0)
     defaults, _ = run_config.make_config(tasks.get("cylinder"), {})
     assert (defaults.conditions, defaults.policy_time_input, defaults.policy_history, defaults.memory_states) \
         == (16, True, 3, 4)
+    assert (defaults.policy_steps, defaults.entropy_bonus, defaults.policy_weight_decay) == (1000, 5e-3, 0.1)
     # Its observation is the cylinder's own without the two position entries, on a state
     # whose every entry differs (the observations only select and rotate, so no settle is
     # needed to compare them, and none is compiled).
