@@ -62,16 +62,14 @@ def run_directory(text: str) -> str:
     return text
 
 
-def read_run_record(run_dir: str) -> dict:
-    """RUN_DIR/run.json as a dict, read before the (slow) rebuild of a run so that a script
-    can refuse a run of the wrong task early: ``CheckpointError`` where the file is missing
-    or unreadable, ``RunError`` where it holds no mapping."""
-    from gpsjax.run import checkpoint, run_config, run_files
+def run_task_name(run_dir: str) -> str:
+    """The task RUN_DIR's run.json names, read before the (slow) rebuild of a run so that a
+    script can refuse a run of the wrong task early. The record is checked as every load
+    checks it (``run_files.read_run_record``): ``CheckpointError`` where the file is missing
+    or unreadable, ``RunError`` where it is malformed."""
+    from gpsjax.run import run_files
 
-    record = checkpoint.read_sidecar(os.path.join(run_dir, run_files.RUN_RECORD))
-    if not isinstance(record, dict):
-        raise run_config.RunError(f"run record in {run_dir} is malformed")
-    return record
+    return run_files.read_run_record(os.path.join(run_dir, run_files.RUN_RECORD))["task"]
 
 
 def unwritable_reason(path: str) -> Optional[str]:
@@ -92,6 +90,28 @@ def unwritable_reason(path: str) -> Optional[str]:
     except OSError as error:
         return f"its directory {directory} is not writable ({error.strerror or error})"
     return None
+
+
+def directory_problem(flag: str, path: str, probe: str) -> Optional[str]:
+    """Why ``flag``'s directory ``path`` could not be made (with its parents, as
+    ``os.makedirs`` makes them) or take a new file ``probe``, or None: asked before the work
+    that fills it, so that hours of training or profiling do not end in a traceback. Where
+    ``path`` is missing, the nearest directory above it that exists is probed. Whether an
+    existing directory's contents are in the way is the caller's to say."""
+    if not path.strip():
+        return f"{flag} is empty"
+    if os.path.exists(path):
+        if not os.path.isdir(path):
+            return f"{flag} {path} exists and is not a directory"
+        nearest = path
+    else:
+        nearest = os.path.dirname(os.path.abspath(path))
+        while not os.path.exists(nearest):
+            nearest = os.path.dirname(nearest)
+        if not os.path.isdir(nearest):
+            return f"{flag} {path} cannot be made: {nearest} is not a directory"
+    reason = unwritable_reason(os.path.join(nearest, probe))
+    return None if reason is None else f"{flag} {path} cannot be written: {reason}"
 
 
 def new_file_problem(flag: str, path: Optional[str]) -> Optional[str]:

@@ -18,7 +18,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
-                         read_run_record, run_directory, trace_cache_default)
+                         run_directory, run_task_name, trace_cache_default)
 
 TIPS = ("thumb", "index")  # the first two tips of hand.TIP_GEOMS, the ones the policy reads
 CONTACT = 1e-3  # N summed over a tip's taxels: "in contact" for the printed summary
@@ -123,9 +123,9 @@ def main(argv=None) -> int:
     except run_config.RunError as error:
         parser.fail(str(error))
     try:
-        record = read_run_record(args.run_dir)
-        if record.get("task") != "cylinder":
-            raise run_config.RunError(f"{args.run_dir} is a {record.get('task')!r} run; the touch plot is "
+        task_name = run_task_name(args.run_dir)
+        if task_name != "cylinder":
+            raise run_config.RunError(f"{args.run_dir} is a {task_name!r} run; the touch plot is "
                                       f"for cylinder runs")
         run = experiment.load_run(args.run_dir, tasks.get, best=args.best)
     except (run_config.RunError, checkpoint.CheckpointError, ValueError) as error:

@@ -27,7 +27,7 @@ import time
 import zlib
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from scripts.cli import OneLineParser, positive_int, unwritable_reason  # noqa: E402
+from scripts.cli import OneLineParser, directory_problem, positive_int  # noqa: E402
 
 LINALG = re.compile(r"potrf|trsm|MakeBatchPointers|Memcpy")
 SCATTER_GATHER = re.compile(r"scatter|gather")
@@ -157,21 +157,12 @@ def out_problem(out: str, scenes: list[str]) -> str | None:
     """Why --out cannot take the scenes' traces, or None: asked before the first compile. An
     earlier run's trace is not overwritten, nor its trace directory added to (``profile``
     would then summarise whichever of the two traces it found first)."""
-    if not out.strip():
-        return "--out is empty"
-    if os.path.exists(out) and not os.path.isdir(out):
-        return f"--out {out} exists and is not a directory"
-    for scene in scenes:
-        for name in (f"{scene}.perfetto.json.gz", f"{scene}-trace"):
-            if os.path.exists(os.path.join(out, name)):
-                return f"{os.path.join(out, name)} already exists (an earlier profile); choose another --out"
-    existing = os.path.abspath(out)  # os.makedirs makes a missing --out and its parents
-    while not os.path.exists(existing):
-        existing = os.path.dirname(existing)
-    if not os.path.isdir(existing):
-        return f"--out {out} cannot be made: {existing} is not a directory"
-    reason = unwritable_reason(os.path.join(existing, "trace"))
-    return None if reason is None else f"--out {out} cannot be written: {reason}"
+    if os.path.isdir(out):
+        for scene in scenes:
+            for name in (f"{scene}.perfetto.json.gz", f"{scene}-trace"):
+                if os.path.exists(os.path.join(out, name)):
+                    return f"{os.path.join(out, name)} already exists (an earlier profile); choose another --out"
+    return directory_problem("--out", out, "trace")
 
 
 def main(argv=None) -> int:

@@ -31,7 +31,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (OneLineParser, add_compile_cache_argument, non_negative_int,  # noqa: E402
-                         positive_float, positive_int, read_run_record, run_directory, unwritable_reason)
+                         positive_float, positive_int, run_directory, run_task_name, unwritable_reason)
 
 GL_CANDIDATES = ("egl", "osmesa")
 GL_HINT = ("install an offscreen OpenGL library: EGL (apt-get install libegl1, with a GPU driver or Mesa) "
@@ -735,7 +735,7 @@ def main(argv=None) -> int:
         # The task first, from the record alone: a task without a scene fails before the
         # (possibly slow) rebuild of its run.
         try:
-            task = run_config.resolve_task(read_run_record(args.source).get("task"), tasks.get,
+            task = run_config.resolve_task(run_task_name(args.source), tasks.get,
                                            os.path.join(args.source, run_files.RUN_RECORD))
         except (run_config.RunError, checkpoint.CheckpointError) as error:
             parser.fail(str(error))

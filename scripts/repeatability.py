@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, positive_int, unwritable_reason  # noqa: E402
+from scripts.cli import OneLineParser, directory_problem, positive_int  # noqa: E402
 
 TRAIN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train.py")
 REPORT = "report.json"
@@ -52,26 +52,14 @@ def _train(flags: list[str], output: str) -> None:
 def output_problem(output: str):
     """Why OUTPUT cannot take the three runs and the report, or None: asked before the first
     training, so a bad --output is not found minutes later. A missing OUTPUT is made by
-    train.py (parents too), so the nearest directory that exists must be writable."""
-    if not output.strip():
-        return "--output is empty"
-    if os.path.exists(output):
-        if not os.path.isdir(output):
-            return f"--output {output} exists and is not a directory"
+    train.py (parents too); an existing one must be empty."""
+    if output.strip() and os.path.isdir(output):
         try:
             if os.listdir(output):
                 return f"--output {output} is not empty"
         except OSError as error:
             return f"--output {output} cannot be listed ({error.strerror or error})"
-        reason = unwritable_reason(os.path.join(output, REPORT))
-    else:
-        existing = os.path.dirname(os.path.abspath(output))
-        while not os.path.exists(existing):
-            existing = os.path.dirname(existing)
-        if not os.path.isdir(existing):
-            return f"--output {output} cannot be made: {existing} is not a directory"
-        reason = unwritable_reason(os.path.join(existing, REPORT))
-    return None if reason is None else f"--output {output} cannot be written: {reason}"
+    return directory_problem("--output", output, REPORT)
 
 
 def _rows(directory: str) -> list[dict]:

@@ -37,7 +37,7 @@ from typing import Optional
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, positive_float, unwritable_reason  # noqa: E402
+from scripts.cli import OneLineParser, directory_problem, positive_float  # noqa: E402
 
 SUMMARY_FILES = ("summary.md", "summary.json", "curves.png")  # summary.md last written: "there is a summary"
 
@@ -245,20 +245,17 @@ def _last_error(log_path: str) -> str:
     return f": {last}" if re.search(r"(^|\s)error: |^\w*(Error|Exception)\b", last) else ""
 
 
-def output_problem(output: str) -> Optional[str]:
-    """Why the sweep could not make ``output`` and write its summary there (a file on
-    the way, no permission, a read-only disk), or None: asked before any run starts, so
-    hours of training do not end in a traceback."""
-    existing = os.path.abspath(output)
-    while not os.path.exists(existing):
-        existing = os.path.dirname(existing)
-    if not os.path.isdir(existing):
-        return f"{existing} is a file, not a directory"
+def make_output(parser, output: str) -> None:
+    """Makes ``output`` for the runs and the summary, or fails in one line (a file on the
+    way, no permission, a read-only disk): asked before any run starts, so hours of
+    training do not end in a traceback."""
+    problem = directory_problem("--output", output, "summary.md")
+    if problem:
+        parser.fail(problem)
     try:
         os.makedirs(output, exist_ok=True)
     except OSError as error:
-        return f"cannot be made ({error.strerror or error})"
-    return unwritable_reason(os.path.join(output, "summary.md"))
+        parser.fail(f"--output {output} cannot be made ({error.strerror or error})")
 
 
 def earlier_rows(output: str) -> list[dict]:
@@ -311,9 +308,7 @@ def main(argv=None) -> int:
                 read_run(directory)
             except UnreadableRun as error:
                 parser.fail(f"--existing {directory} cannot be tabulated: {error}")
-        problem = output_problem(args.output)
-        if problem:
-            parser.fail(f"--output {args.output}: {problem}")
+        make_output(parser, args.output)
         # The exit status of an earlier run is not known here: "-" in the table.
         rows = [summarise(d, name, "-", None) for name, d in directories.items()]
         print(write_summary(args.output, rows, directories))
@@ -354,9 +349,7 @@ def main(argv=None) -> int:
     if taken:
         parser.fail(f"{os.path.join(args.output, taken[0])} already exists (an earlier sweep's run or log); "
                     f"choose another --output or run name")
-    problem = output_problem(args.output)
-    if problem:
-        parser.fail(f"--output {args.output}: {problem}")
+    make_output(parser, args.output)
     env = dict(os.environ)
     # Without this every JAX process would reserve 75% of the GPU's memory at start.
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.9 / len(runs), 0.75):.3f}")

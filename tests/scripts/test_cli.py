@@ -104,3 +104,25 @@ def test_unwritable_reason_says_why_a_new_file_cannot_be_written(tmp_path):
     assert unwritable_reason(str(tmp_path / "new.json")) is None
     assert unwritable_reason(str(afile / "new.json")) == f"{afile} is a file, not a directory"
     assert unwritable_reason(str(tmp_path / "missing" / "new.json")).endswith("missing does not exist")
+
+
+def test_directory_problem_probes_the_directory_or_its_nearest_existing_parent(tmp_path):
+    """The one check that sweep, repeatability and profile_sim ask before their work: a
+    missing directory is fine where the nearest directory above it takes a file, and
+    nothing is made by asking."""
+    import os
+
+    from scripts.cli import directory_problem
+
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert directory_problem("--out", str(tmp_path), "trace") is None
+    assert directory_problem("--out", str(tmp_path / "a" / "b"), "trace") is None
+    assert not os.path.exists(tmp_path / "a")
+    assert directory_problem("--out", "  ", "trace") == "--out is empty"
+    assert directory_problem("--out", str(afile), "trace") == f"--out {afile} exists and is not a directory"
+    assert directory_problem("--out", str(afile / "a" / "b"), "trace") == \
+        f"--out {afile / 'a' / 'b'} cannot be made: {afile} is not a directory"
+    # /proc takes no new file, for root too: the probe, not a permission bit, answers.
+    assert directory_problem("--out", "/proc/gpsjax-x/y", "trace").startswith(
+        "--out /proc/gpsjax-x/y cannot be written: its directory /proc is not writable")

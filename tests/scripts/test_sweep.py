@@ -181,10 +181,12 @@ def test_an_output_under_a_file_or_a_name_clashing_with_the_sweeps_files_is_refu
     monkeypatch.setattr(sweep.subprocess, "Popen", _NoTraining)
     a_file = tmp_path / "afile"
     a_file.write_text("x")
-    assert f"{a_file} is a file" in _refused(["--output", str(a_file / "sub"), "--run", "a=--task pointmass"], capsys)
+    assert f"cannot be made: {a_file} is not a directory" in _refused(
+        ["--output", str(a_file / "sub"), "--run", "a=--task pointmass"], capsys)
     run = str(tmp_path / "run")
     _fake_run(run, [_row(0, 1.0, 0)], best_iteration=0)
-    assert f"{a_file} is a file" in _refused(["--output", str(a_file / "sub"), "--existing", run], capsys)
+    assert f"cannot be made: {a_file} is not a directory" in _refused(
+        ["--output", str(a_file / "sub"), "--existing", run], capsys)
     assert a_file.read_text() == "x"
     for name in ("summary.md", "curves.png", "summary.1.json", "a.log"):
         assert "clash" in _refused(["--output", str(tmp_path / "s"), "--run", f"{name}=--task pointmass"], capsys)

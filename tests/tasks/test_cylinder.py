@@ -469,7 +469,10 @@ def test_touch_plot_refuses_other_tasks_and_keeps_an_existing_png(tmp_path, caps
 
     run = tmp_path / "run"
     run.mkdir()
-    (run / "run.json").write_text(json.dumps({"task": "finger"}))
+    from gpsjax.iteration.config import GPSConfig
+
+    # A well-formed record of another task: refused for its task before any rebuild.
+    (run / "run.json").write_text(json.dumps({"task": "finger", "seed": 0, "config": GPSConfig().to_dict()}))
     with pytest.raises(SystemExit) as exit_info:
         plot_touch.main([str(run)])
     assert exit_info.value.code == 2 and "'finger' run; the touch plot is for cylinder runs" in capsys.readouterr().err
