@@ -5,6 +5,7 @@ refused); the finger run is an untrained one (initial GPS state saved as checkpo
 which is enough to exercise loading, the recorded MJX rollout and the renderer on CPU.
 """
 
+import json
 import os
 import sys
 
@@ -69,6 +70,11 @@ def test_missing_or_corrupt_run_directory(tmp_path, capsys):
     (tmp_path / "run.json").write_text("{not json")
     assert "unreadable" in _one_line_exit(capsys, [str(tmp_path)])
     (tmp_path / "run.json").write_text('{"task": "juggling"}')
+    assert "run.json is malformed: it has no seed" in _one_line_exit(capsys, [str(tmp_path)])
+    from gpsjax.iteration.config import GPSConfig
+
+    record = {"task": "juggling", "seed": 0, "config": GPSConfig().to_dict()}
+    (tmp_path / "run.json").write_text(json.dumps(record))
     assert f"{tmp_path / 'run.json'}: unknown task 'juggling'" in _one_line_exit(capsys, [str(tmp_path)])
 
 
