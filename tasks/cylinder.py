@@ -88,9 +88,8 @@ carried over; docs/experiments.md has runs with them and with the thesis' values
   * 16 training conditions (thesis 4, from its narrow placement range). 64 were worse:
     the policy could no longer fit its own training placements (docs/results.md).
   * finger's S-step regularisers, as the cuboid's: entropy_bonus = 5e-3, policy_steps =
-    1000 (thesis code 10 000, our former default 4000) and policy_weight_decay = 0.1. With
-    them the last iteration's error on the 1,000 fixed unseen placements fell on all three
-    seeds, and the privileged ceiling's by half (docs/results.md).
+    1000 (thesis code 10 000, our former default 4000) and policy_weight_decay = 0.1,
+    against the policy's late drift; docs/results.md has the runs that chose them.
 ``--set init_var=1e-4 --set nu_min=1e-6 --set obs_scale=dim --set entropy_bonus=0 --set
 policy_weight_decay=0 --set policy_steps=10000`` restores the thesis' GPS values, ``--set policy_time_input=false --set policy_history=0 --set memory_states=0`` its
 policy input; ``--task cylinder-thesis`` is the thesis code's setting in full.
@@ -377,8 +376,7 @@ TASK = Task(
                   dynamics_clusters=8, dynamics_buffer=150, policy_clusters=4, policy_buffer=150,
                   init_var=1e-3, nu_min=5e-3, obs_scale="group",
                   policy_time_input=True, policy_history=3, memory_states=4,
-                  # finger's S-step regularisers, as the cuboid's: the last iteration on the
-                  # 1,000 fixed placements better on 3 of 3 seeds (docs/results.md).
+                  # finger's S-step regularisers, as the cuboid's (the module docstring).
                   entropy_bonus=5e-3, policy_steps=1000, policy_weight_decay=0.1,
                   # The thesis' one eta per dual-search pass: every cylinder result in
                   # docs/results.md used it; eight at once is measured on finger only.
