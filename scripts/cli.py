@@ -172,6 +172,15 @@ def write_new_csv(path: str, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
+def write_new_json(path: str, record: dict) -> None:
+    """Writes ``record`` as JSON to a file that must not exist yet (never overwrites a result)."""
+    import json
+
+    with open(path, "x") as handle:
+        json.dump(record, handle, indent=1)
+        handle.write("\n")
+
+
 def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_cache):
     """A saved run (its latest checkpoint, or best/ with ``best``) with the compile cache
     on, or the parser's one-line error for a bad run directory or checkpoint."""

@@ -15,6 +15,11 @@ condition's index among those, its values as the task samples them (``c0``, ``c1
 e.g. the cuboid's 16 joint angles, box position and roll / pitch / yaw), its cost,
 whether it diverged, and each task metric: to see which starts the policy fails on, and
 which training condition a run has not learned.
+
+--json FILE.json writes the table itself to a new file, to be read by a program rather
+than a person: the run, which policy, both sets of conditions and, for each row, its
+conditions, mean cost, mean of each task metric, diverged rollouts and the median of the
+headline metric (the numbers the table prints, unrounded).
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import (Heartbeat, OneLineParser, add_compile_cache_argument, load_run_or_fail,  # noqa: E402
                          new_file_problem, non_negative_int, positive_int, run_directory,
-                         write_new_csv)
+                         write_new_csv, write_new_json)
 
 
 def main(argv=None) -> int:
@@ -46,11 +51,18 @@ def main(argv=None) -> int:
                         help="also write one row per rollout of the table (local and policy on each training "
                              "condition, policy on each unseen one: its values, cost, diverged, each metric) "
                              "to this new file")
+    parser.add_argument("--json", metavar="JSON",
+                        help="also write the table (every row's means, diverged count and headline median, "
+                             "unrounded) to this new file")
     add_compile_cache_argument(parser)
     args = parser.parse_args(argv)
-    problem = new_file_problem("--per-condition", args.per_condition)
-    if problem:
-        parser.fail(problem)
+    for flag, path in (("--per-condition", args.per_condition), ("--json", args.json)):
+        problem = new_file_problem(flag, path)
+        if problem:
+            parser.fail(problem)
+    if args.per_condition is not None and args.json is not None and \
+            os.path.abspath(args.per_condition) == os.path.abspath(args.json):
+        parser.fail("--per-condition and --json name the same file")
 
     import jax
     import jax.numpy as jnp
@@ -98,11 +110,22 @@ def main(argv=None) -> int:
     header = f"{'':24s} {'conditions':>12s} {'cost':>10s}" + "".join(f" {m:>24s}" for m in metrics) \
         + f" {'diverged':>9s} {median_name:>30s}"
     print(header)
+    table = {}
     for key, label in rows_shown:
         line = f"{label:24s} {sources[key]:>12s} {summary[f'{key}_cost']:10.4g}"
         line += "".join(f" {summary[f'{key}_{m}']:24.4g}" for m in metrics)
         median = np.median(experiment.rollout_metrics(run.task, result[key])[run.task.headline])
         print(line + f" {summary[f'{key}_invalid']:9d} {median:30.4g}")
+        table[key] = {"label": label, "conditions": sources[key], "cost": float(summary[f"{key}_cost"]),
+                      **{m: float(summary[f"{key}_{m}"]) for m in metrics},
+                      "diverged": int(summary[f"{key}_invalid"]), f"median_{run.task.headline}": float(median)}
+    if args.json:
+        write_new_json(args.json, {
+            "task": run.task.name, "run": os.path.abspath(args.run_dir), "iteration": iteration,
+            "best": bool(args.best), "policy": which, "seed": int(run.seed), "training_conditions": trained,
+            "unseen_conditions": args.conditions, "unseen_seed": args.seed, "headline": run.task.headline,
+            "rows": table})
+        print(f"table: {args.json}")
     if args.per_condition:
         training = np.asarray(run.problem.conditions)
         rows = []

@@ -345,6 +345,8 @@ def test_an_edited_run_record_is_refused_before_anything_is_trained_or_scored(st
 
 @pytest.mark.parametrize("flags, message", [
     (["--per-condition", ""], "--per-condition needs a file name"),  # wrote nothing, exit 0
+    (["--json", ""], "--json needs a file name"),
+    (["--json", "/proc/gpsjax-table.json"], "--json /proc/gpsjax-table.json cannot be written"),
     (["--conditions", str(10 ** 11)], "this batch needs more than"),  # numpy's 1.5 TiB MemoryError
 ])
 def test_evaluate_refuses_what_it_cannot_write_or_hold_in_one_line(straight, capsys, flags, message):

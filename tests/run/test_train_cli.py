@@ -246,6 +246,40 @@ def test_evaluate_per_condition_rows_are_the_table_rollouts_and_average_to_the_t
     assert open(path).read() == before
 
 
+def test_evaluate_json_is_the_printed_table_and_the_per_condition_rows(runs, capsys, tmp_path):
+    """--json holds the table's numbers unrounded: each row's means and headline median
+    are those of the per-condition rows of the same call (an independent record of the
+    same rollouts), its printed values are them rounded, and the file is never overwritten."""
+    straight, _ = runs
+    table_path, rows_path = str(tmp_path / "table.json"), str(tmp_path / "rows.csv")
+    assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3", "--json", table_path,
+                                 "--per-condition", rows_path, "--best"]) == 0
+    out = capsys.readouterr().out
+    table = json.load(open(table_path))
+    assert (table["task"], table["best"], table["unseen_conditions"], table["unseen_seed"]) == ("pointmass", True, 5, 3)
+    assert (table["training_conditions"], table["headline"]) == (4, "final_distance")
+    rows = list(csv.DictReader(open(rows_path)))
+    for key, rollouts in (("local", "local"), ("policy_train", "policy_seen"), ("policy_test", "policy_unseen")):
+        group = [r for r in rows if r["rollouts"] == rollouts]
+        row = table["rows"][key]
+        assert row["cost"] == pytest.approx(np.mean([float(r["cost"]) for r in group]), rel=1e-5)
+        assert row["final_distance"] == pytest.approx(np.mean([float(r["final_distance"]) for r in group]), rel=1e-5)
+        assert row["median_final_distance"] == pytest.approx(
+            np.median([float(r["final_distance"]) for r in group]), rel=1e-5)
+        assert row["diverged"] == sum(int(r["diverged"]) for r in group)
+        line = next(line for line in out.splitlines() if line.startswith(row["label"]))
+        assert line[24:].split()[2:6] == [f"{row['cost']:.4g}", f"{row['final_distance']:.4g}",
+                                          str(row["diverged"]), f"{row['median_final_distance']:.4g}"]
+    before = open(table_path).read()
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_script.main([straight, "--json", table_path])
+    assert exit_info.value.code == 2 and f"{table_path} already exists" in capsys.readouterr().err
+    assert open(table_path).read() == before
+    with pytest.raises(SystemExit):
+        evaluate_script.main([straight, "--json", str(tmp_path / "same"), "--per-condition", str(tmp_path / "same")])
+    assert "name the same file" in capsys.readouterr().err
+
+
 def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsys, tmp_path):
     """scripts/sensitivity.py: at offset 0 each training condition's local and policy
     rollouts are evaluate.py's; a shifted row starts from the shifted condition value and
