@@ -22,6 +22,15 @@ earlier one is kept as summary.1.md, summary.1.json and curves.1.png (then .2, .
 
 tabulates and plots runs made earlier (each named by its directory) without starting any;
 a run whose files are damaged is refused, naming the file.
+
+``--evaluate N`` (with ``--evaluate-seed S``, default 1) then evaluates every run that
+ended well, its last iteration and its best/, on the same N fresh unseen conditions
+(``scripts/evaluate.py RUN --conditions N --seed S --json ...``, all at once): one fixed
+set for every run and setting, as docs/results.md's 1,000-condition tables. Each table
+goes to OUTPUT/NAME-{last,best}<iteration>-fixed<N>s<S>.json (kept: a sweep continued in
+place evaluates only what is new), its console output to OUTPUT/NAME-fixed.log, and the
+summary gains a column: the headline metric's mean and median on the fixed set (and the
+success rate, where the task has one), last iteration and best/.
 """
 
 from __future__ import annotations
@@ -37,7 +46,7 @@ from typing import Optional
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from scripts.cli import OneLineParser, directory_problem, positive_float  # noqa: E402
+from scripts.cli import OneLineParser, directory_problem, non_negative_int, positive_float, positive_int  # noqa: E402
 
 SUMMARY_FILES = ("summary.md", "summary.json", "curves.png")  # summary.md last written: "there is a summary"
 
@@ -147,12 +156,96 @@ def summarise(directory: str, name: str, returncode, seconds: Optional[float]) -
     return row
 
 
+def fixed_set_file(output: str, name: str, which: str, iteration: int, conditions: int, seed: int) -> str:
+    """Where the evaluation of run ``name``'s ``which`` ("last" or "best") policy, from
+    ``iteration`` (counted from 1), on the fixed set (``conditions`` fresh of ``seed``) is kept."""
+    return os.path.join(output, f"{name}-{which}{iteration}-fixed{conditions}s{seed}.json")
+
+
+def fixed_set_targets(output: str, directories: dict[str, str], conditions: int, seed: int) -> list:
+    """(name, run directory, which, its JSON path) of each evaluation a summary of
+    ``directories`` needs on the fixed set: each readable run's last iteration, and its
+    best/ where best.json names one."""
+    targets = []
+    for name, (_, _, rows, best) in _readable_runs(directories).items():
+        targets.append((name, directories[name], "last",
+                        fixed_set_file(output, name, "last", len(rows), conditions, seed)))
+        if best is not None:
+            targets.append((name, directories[name], "best",
+                            fixed_set_file(output, name, "best", best["iteration"] + 1, conditions, seed)))
+    return targets
+
+
+def evaluate_fixed_set(output: str, directories: dict[str, str], conditions: int, seed: int, env: dict) -> None:
+    """Runs scripts/evaluate.py on every target of ``fixed_set_targets`` not already
+    evaluated, all at once (a GPU is shared, as by the runs), and says how each ended."""
+    evaluate = os.path.join(os.path.dirname(os.path.abspath(__file__)), "evaluate.py")
+    todo = [t for t in fixed_set_targets(output, directories, conditions, seed) if not os.path.exists(t[3])]
+    if not todo:
+        return
+    env = dict(env, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{min(0.9 / len(todo), 0.75):.3f}")
+    processes = []
+    for name, directory, which, path in todo:
+        log = open(os.path.join(output, f"{name}-fixed.log"), "a")
+        command = [sys.executable, evaluate, directory, "--conditions", str(conditions), "--seed", str(seed),
+                   "--json", path, *(["--best"] if which == "best" else [])]
+        log.write(" ".join(shlex.quote(c) for c in command) + "\n")
+        log.flush()
+        processes.append((name, which, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+    print(f"evaluating {len(todo)} policies on {conditions} fixed unseen conditions (seed {seed}); "
+          f"logs in {output}/<name>-fixed.log", flush=True)
+    for name, which, process, log in processes:
+        process.wait()
+        log.close()
+        if process.returncode:
+            print(f"{name}: the {which} policy's evaluation failed (exit {process.returncode})"
+                  f"{_last_error(log.name)}", flush=True)
+
+
+def fixed_set_summary(output: str, name: str, directory: str, conditions: int, seed: int) -> dict:
+    """{"last": ..., "best": ...} of run ``name``: for each evaluation kept, its iteration
+    and the unseen row's headline mean, median and success rate (None where the task has
+    none); an evaluation that is missing or unreadable is left out."""
+    found = {}
+    for _, _, which, path in fixed_set_targets(output, {name: directory}, conditions, seed):
+        try:
+            table = json.load(open(path))
+            unseen = table["rows"]["policy_test"]
+            headline = table["headline"]
+            found[which] = {"iteration": table["iteration"], "mean": float(unseen[headline]),
+                            "median": float(unseen[f"median_{headline}"]),
+                            "success": float(unseen["success"]) if "success" in unseen else None}
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return found
+
+
+def with_fixed_set(args, row: dict, directory: str) -> dict:
+    """``row`` with its fixed-set evaluations (``fixed_set_summary``) where --evaluate was given."""
+    if args.evaluate:
+        row["fixed"] = {"conditions": args.evaluate, "seed": args.evaluate_seed,
+                        **fixed_set_summary(args.output, row["run"], directory, args.evaluate, args.evaluate_seed)}
+    return row
+
+
 def table(rows: list[dict]) -> str:
     def fmt(value):
         return "-" if value is None else f"{value:.3g}" if isinstance(value, float) else str(value)
 
     head = ("run", "algorithm", "start", "N", "seed", "iters", "local 1st->last", "seen 1st->last",
             "unseen 1st->last", "unseen cost 1st->last", "best val it (unseen)", "failures", "s", "rc")
+    fixed = next((r["fixed"] for r in rows if r.get("fixed")), None)
+    if fixed:
+        head += (f"fixed {fixed['conditions']} (seed {fixed['seed']}): last; best/ (mean, median, success)",)
+
+    def fixed_cell(r) -> str:
+        def one(found):
+            success = "" if found["success"] is None else f", {100 * found['success']:.1f} %"
+            return f"{fmt(found['mean'])}, {fmt(found['median'])}{success} (it {found['iteration']})"
+
+        found = r.get("fixed") or {}
+        return "; ".join(one(found[w]) if w in found else "-" for w in ("last", "best"))
+
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         pair = lambda k: f"{fmt(r.get('first_' + k))} -> {fmt(r.get('last_' + k))}"
@@ -161,7 +254,8 @@ def table(rows: list[dict]) -> str:
         lines.append("| " + " | ".join([r["run"], fmt(r.get("algorithm")), fmt(r.get("start")), fmt(r.get("conditions")),
                                         fmt(r.get("seed")), fmt(r.get("iterations")), pair("local"),
                                         pair("policy_train"), pair("policy_test"), pair("policy_test_cost"), best,
-                                        failures, fmt(r.get("run_seconds")), str(r["returncode"])]) + " |")
+                                        failures, fmt(r.get("run_seconds")), str(r["returncode"])]
+                                       + ([fixed_cell(r)] if fixed else [])) + " |")
     return "\n".join(lines)
 
 
@@ -278,6 +372,11 @@ def main(argv=None) -> int:
                         help="tabulate and plot a run made earlier (repeatable; instead of --run)")
     parser.add_argument("--timeout", type=positive_float, default=None,
                         help="seconds before every run still going is stopped (continue it with --resume)")
+    parser.add_argument("--evaluate", type=positive_int, default=None, metavar="N",
+                        help="then evaluate every run that ended well (last iteration and best/) on the same N "
+                             "fresh unseen conditions, a column of the summary")
+    parser.add_argument("--evaluate-seed", type=non_negative_int, default=1, metavar="S",
+                        help="seed of --evaluate's conditions (default 1, as evaluate.py's)")
     args = parser.parse_args(argv)
     if not args.output.strip():
         parser.fail("--output is empty")
@@ -309,8 +408,10 @@ def main(argv=None) -> int:
             except UnreadableRun as error:
                 parser.fail(f"--existing {directory} cannot be tabulated: {error}")
         make_output(parser, args.output)
+        if args.evaluate:
+            evaluate_fixed_set(args.output, directories, args.evaluate, args.evaluate_seed, dict(os.environ))
         # The exit status of an earlier run is not known here: "-" in the table.
-        rows = [summarise(d, name, "-", None) for name, d in directories.items()]
+        rows = [with_fixed_set(args, summarise(d, name, "-", None), d) for name, d in directories.items()]
         print(write_summary(args.output, rows, directories))
         return 0
     try:
@@ -383,7 +484,11 @@ def main(argv=None) -> int:
     ending = {r["run"]: (r.get("returncode"), r.get("wall_seconds")) for r in earlier}
     ending.update(ended)
     order = list(dict.fromkeys([r["run"] for r in earlier] + names))
-    rows = [summarise(os.path.join(args.output, name), name, *ending[name]) for name in order]
+    if args.evaluate:
+        well = {name: os.path.join(args.output, name) for name in order if ending[name][0] == 0}
+        evaluate_fixed_set(args.output, well, args.evaluate, args.evaluate_seed, env)
+    rows = [with_fixed_set(args, summarise(os.path.join(args.output, name), name, *ending[name]),
+                           os.path.join(args.output, name)) for name in order]
     for name in names:
         directory = os.path.join(args.output, name)
         if ended[name][0] == 0 or os.path.exists(os.path.join(directory, "run.json")):

@@ -280,6 +280,39 @@ def test_evaluate_json_is_the_printed_table_and_the_per_condition_rows(runs, cap
     assert "name the same file" in capsys.readouterr().err
 
 
+def test_sweep_evaluates_its_runs_on_one_fixed_set(runs, capsys, tmp_path):
+    """sweep.py --evaluate: the last iteration and best/ of each run on the same fresh
+    conditions, each kept as evaluate.py's own table (the same numbers as evaluate.py run
+    directly on that set) and summarised in a column; an evaluation kept is not run again."""
+    from scripts import sweep
+
+    straight, _ = runs
+    output = str(tmp_path / "table")
+    assert sweep.main(["--output", output, "--existing", straight, "--evaluate", "3", "--evaluate-seed", "2"]) == 0
+    out = capsys.readouterr().out
+    best = json.load(open(os.path.join(straight, "best.json")))["iteration"] + 1
+    [row] = json.load(open(os.path.join(output, "summary.json")))
+    for which, iteration, flags in (("last", 4, []), ("best", best, ["--best"])):
+        kept = json.load(open(os.path.join(output, f"straight-{which}{iteration}-fixed3s2.json")))
+        direct = str(tmp_path / f"{which}.json")
+        assert evaluate_script.main([straight, "--conditions", "3", "--seed", "2", "--json", direct, *flags]) == 0
+        assert kept["rows"]["policy_test"] == json.load(open(direct))["rows"]["policy_test"]
+        assert (kept["iteration"], kept["best"]) == (iteration, which == "best")
+        unseen = kept["rows"]["policy_test"]
+        assert row["fixed"][which] == {"iteration": iteration, "mean": unseen["final_distance"],
+                                       "median": unseen["median_final_distance"], "success": None}
+    assert "fixed 3 (seed 2): last; best/" in out and "(it 4); " in out and f"(it {best}) |" in out
+
+    def no_evaluation(*args, **kwargs):
+        raise AssertionError("evaluated again")
+
+    popen, sweep.subprocess.Popen = sweep.subprocess.Popen, no_evaluation
+    try:
+        sweep.evaluate_fixed_set(output, {"straight": straight}, 3, 2, dict(os.environ))
+    finally:
+        sweep.subprocess.Popen = popen
+
+
 def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsys, tmp_path):
     """scripts/sensitivity.py: at offset 0 each training condition's local and policy
     rollouts are evaluate.py's; a shifted row starts from the shifted condition value and
