@@ -173,12 +173,31 @@ def write_new_csv(path: str, rows: list[dict]) -> None:
 
 
 def write_new_json(path: str, record: dict) -> None:
-    """Writes ``record`` as JSON to a file that must not exist yet (never overwrites a result)."""
+    """Writes ``record`` as JSON to a file that must not exist yet (never overwrites a
+    result), whole or not at all (a temporary file linked into place: a reader never finds
+    half a table); a value that is not finite is written as null, which every JSON reader
+    takes (NaN is no JSON)."""
     import json
+    import math
+    import tempfile
 
-    with open(path, "x") as handle:
-        json.dump(record, handle, indent=1)
+    def finite(value):
+        if isinstance(value, float) and not math.isfinite(value):
+            return None
+        if isinstance(value, dict):
+            return {key: finite(item) for key, item in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [finite(item) for item in value]
+        return value
+
+    directory = os.path.dirname(os.path.abspath(path))
+    with tempfile.NamedTemporaryFile("w", dir=directory, prefix=".gpsjax-", suffix=".json", delete=False) as handle:
+        json.dump(finite(record), handle, indent=1, allow_nan=False)
         handle.write("\n")
+    try:
+        os.link(handle.name, path)  # FileExistsError where the file appeared meanwhile
+    finally:
+        os.unlink(handle.name)
 
 
 def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_cache):

@@ -24,13 +24,15 @@ tabulates and plots runs made earlier (each named by its directory) without star
 a run whose files are damaged is refused, naming the file.
 
 ``--evaluate N`` (with ``--evaluate-seed S``, default 1) then evaluates every run that
-ended well, its last iteration and its best/, on the same N fresh unseen conditions
-(``scripts/evaluate.py RUN --conditions N --seed S --json ...``, all at once): one fixed
-set for every run and setting, as docs/results.md's 1,000-condition tables. Each table
-goes to OUTPUT/NAME-{last,best}<iteration>-fixed<N>s<S>.json (kept: a sweep continued in
-place evaluates only what is new), its console output to OUTPUT/NAME-fixed.log, and the
-summary gains a column: the headline metric's mean and median on the fixed set (and the
-success rate, where the task has one), last iteration and best/.
+ended well (with --existing: every run given), its latest checkpoint and its best/, on
+the same N fresh unseen conditions (``scripts/evaluate.py RUN --conditions N --seed S
+--json ...``, up to six at once, under the same --timeout as the runs): one fixed set for
+every run and setting, as docs/results.md's 1,000-condition tables. Each table goes to
+OUTPUT/NAME-{last,best}<iteration>-fixed<N>s<S>.json with its console output beside it
+(.log); a sweep continued in place evaluates only what is new, and a file there that is
+not this run's evaluation is named and left alone. The summary gains a column: the
+headline metric's mean and median on the fixed set (and the success rate, where the task
+has one), last iteration and best/.
 """
 
 from __future__ import annotations
@@ -156,66 +158,112 @@ def summarise(directory: str, name: str, returncode, seconds: Optional[float]) -
     return row
 
 
+FIXED_SET_PARALLEL = 6  # evaluations at once: what one GPU takes beside each other (docs/performance.md)
+
+
 def fixed_set_file(output: str, name: str, which: str, iteration: int, conditions: int, seed: int) -> str:
     """Where the evaluation of run ``name``'s ``which`` ("last" or "best") policy, from
-    ``iteration`` (counted from 1), on the fixed set (``conditions`` fresh of ``seed``) is kept."""
+    ``iteration`` (counted from 1), on the fixed set (``conditions`` fresh of ``seed``) is
+    kept; its console output goes beside it, with .log for .json."""
     return os.path.join(output, f"{name}-{which}{iteration}-fixed{conditions}s{seed}.json")
 
 
 def fixed_set_targets(output: str, directories: dict[str, str], conditions: int, seed: int) -> list:
-    """(name, run directory, which, its JSON path) of each evaluation a summary of
-    ``directories`` needs on the fixed set: each readable run's last iteration, and its
-    best/ where best.json names one."""
+    """(name, run directory, which, iteration, its JSON path) of each evaluation a summary
+    of ``directories`` needs on the fixed set: each readable run's latest checkpoint (what
+    evaluate.py loads) and its best/ where best.json names one."""
+    from gpsjax.run import checkpoint, run_files
+
     targets = []
-    for name, (_, _, rows, best) in _readable_runs(directories).items():
-        targets.append((name, directories[name], "last",
-                        fixed_set_file(output, name, "last", len(rows), conditions, seed)))
-        if best is not None:
-            targets.append((name, directories[name], "best",
-                            fixed_set_file(output, name, "best", best["iteration"] + 1, conditions, seed)))
+    for name, (_, _, _, best) in _readable_runs(directories).items():
+        directory = directories[name]
+        last = checkpoint.latest_step(os.path.join(directory, run_files.CHECKPOINTS))
+        for which, iteration in (("last", last), ("best", None if best is None else best["iteration"] + 1)):
+            if iteration:
+                targets.append((name, directory, which, iteration,
+                                fixed_set_file(output, name, which, iteration, conditions, seed)))
     return targets
 
 
-def evaluate_fixed_set(output: str, directories: dict[str, str], conditions: int, seed: int, env: dict) -> None:
-    """Runs scripts/evaluate.py on every target of ``fixed_set_targets`` not already
-    evaluated, all at once (a GPU is shared, as by the runs), and says how each ended."""
+def read_fixed_set(path: str, directory: str, which: str, iteration: int, conditions: int, seed: int) -> dict:
+    """The evaluate.py table in ``path`` if it is this run's ``which`` policy from
+    ``iteration`` on this fixed set; ValueError saying why not (unreadable, another run's)."""
+    try:
+        table = json.load(open(path))
+        said = (table["run"], table["best"], table["iteration"], table["unseen_conditions"], table["unseen_seed"])
+        unseen, headline = table["rows"]["policy_test"], table["headline"]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{path} is unreadable ({error})") from None
+    wanted = (os.path.abspath(directory), which == "best", iteration, conditions, seed)
+    if said != wanted:
+        raise ValueError(f"{path} is another evaluation (run, best, iteration, conditions, seed: {said}, "
+                         f"not {wanted})")
+    return {"iteration": iteration, "mean": unseen.get(headline), "median": unseen.get(f"median_{headline}"),
+            "success": unseen.get("success")}
+
+
+def evaluate_fixed_set(output: str, directories: dict[str, str], conditions: int, seed: int, env: dict,
+                       deadline: Optional[float] = None) -> bool:
+    """Runs scripts/evaluate.py on every target of ``fixed_set_targets`` with no file yet,
+    at most FIXED_SET_PARALLEL at once (a GPU is shared, as by the runs), each stopped at
+    ``deadline`` (time.time()) if one is given; says how each ended. A file already there
+    is never overwritten: reused if it is this evaluation, else named as not reused. True
+    when every evaluation the summary needs is there and this run's."""
     evaluate = os.path.join(os.path.dirname(os.path.abspath(__file__)), "evaluate.py")
-    todo = [t for t in fixed_set_targets(output, directories, conditions, seed) if not os.path.exists(t[3])]
+    todo, complete = [], True
+    for name, directory, which, iteration, path in fixed_set_targets(output, directories, conditions, seed):
+        if not os.path.exists(path):
+            todo.append((name, directory, which, path))
+            continue
+        try:
+            read_fixed_set(path, directory, which, iteration, conditions, seed)
+        except ValueError as error:
+            print(f"{name}: not reused: {error}", flush=True)
+            complete = False
     if not todo:
-        return
-    env = dict(env, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{min(0.9 / len(todo), 0.75):.3f}")
-    processes = []
-    for name, directory, which, path in todo:
-        log = open(os.path.join(output, f"{name}-fixed.log"), "a")
-        command = [sys.executable, evaluate, directory, "--conditions", str(conditions), "--seed", str(seed),
-                   "--json", path, *(["--best"] if which == "best" else [])]
-        log.write(" ".join(shlex.quote(c) for c in command) + "\n")
-        log.flush()
-        processes.append((name, which, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), log))
-    print(f"evaluating {len(todo)} policies on {conditions} fixed unseen conditions (seed {seed}); "
-          f"logs in {output}/<name>-fixed.log", flush=True)
-    for name, which, process, log in processes:
-        process.wait()
-        log.close()
-        if process.returncode:
-            print(f"{name}: the {which} policy's evaluation failed (exit {process.returncode})"
-                  f"{_last_error(log.name)}", flush=True)
+        return complete
+    if deadline is not None and time.time() > deadline:
+        print(f"--timeout reached: {len(todo)} fixed-set evaluations not run", flush=True)
+        return False
+    parallel = min(FIXED_SET_PARALLEL, len(todo))
+    env = dict(env)
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.9 / parallel, 0.75):.3f}")
+    print(f"evaluating {len(todo)} policies on {conditions} fixed unseen conditions (seed {seed}), {parallel} at "
+          f"once; logs beside their tables in {output}", flush=True)
+    waiting, running = list(todo), []
+    while waiting or running:
+        while waiting and len(running) < parallel:
+            name, directory, which, path = waiting.pop(0)
+            log = open(os.path.splitext(path)[0] + ".log", "a")
+            command = [sys.executable, evaluate, directory, "--conditions", str(conditions), "--seed", str(seed),
+                       "--json", path, *(["--best"] if which == "best" else [])]
+            log.write(" ".join(shlex.quote(c) for c in command) + "\n")
+            log.flush()
+            running.append((name, which, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+        for entry in list(running):
+            name, which, process, log = entry
+            if deadline is not None and time.time() > deadline and process.poll() is None:
+                process.terminate()
+            if process.poll() is not None:
+                running.remove(entry)
+                log.close()
+                if process.returncode:
+                    complete = False
+                    print(f"{name}: the {which} policy's evaluation ended with exit {process.returncode}"
+                          f"{_last_error(log.name)}", flush=True)
+        time.sleep(0.5)
+    return complete
 
 
 def fixed_set_summary(output: str, name: str, directory: str, conditions: int, seed: int) -> dict:
-    """{"last": ..., "best": ...} of run ``name``: for each evaluation kept, its iteration
-    and the unseen row's headline mean, median and success rate (None where the task has
-    none); an evaluation that is missing or unreadable is left out."""
+    """{"last": ..., "best": ...} of run ``name``: for each evaluation kept that is this
+    run's (``read_fixed_set``), its iteration and the unseen row's headline mean, median and
+    success rate (None where the task has none)."""
     found = {}
-    for _, _, which, path in fixed_set_targets(output, {name: directory}, conditions, seed):
+    for _, _, which, iteration, path in fixed_set_targets(output, {name: directory}, conditions, seed):
         try:
-            table = json.load(open(path))
-            unseen = table["rows"]["policy_test"]
-            headline = table["headline"]
-            found[which] = {"iteration": table["iteration"], "mean": float(unseen[headline]),
-                            "median": float(unseen[f"median_{headline}"]),
-                            "success": float(unseen["success"]) if "success" in unseen else None}
-        except (OSError, ValueError, KeyError, TypeError):
+            found[which] = read_fixed_set(path, directory, which, iteration, conditions, seed)
+        except ValueError:
             continue
     return found
 
@@ -373,8 +421,9 @@ def main(argv=None) -> int:
     parser.add_argument("--timeout", type=positive_float, default=None,
                         help="seconds before every run still going is stopped (continue it with --resume)")
     parser.add_argument("--evaluate", type=positive_int, default=None, metavar="N",
-                        help="then evaluate every run that ended well (last iteration and best/) on the same N "
-                             "fresh unseen conditions, a column of the summary")
+                        help="then evaluate every run that ended well (with --existing: every run given), its "
+                             "last iteration and best/, on the same N fresh unseen conditions: a column of the "
+                             "summary; exit 1 if an evaluation fails")
     parser.add_argument("--evaluate-seed", type=non_negative_int, default=1, metavar="S",
                         help="seed of --evaluate's conditions (default 1, as evaluate.py's)")
     args = parser.parse_args(argv)
@@ -408,12 +457,12 @@ def main(argv=None) -> int:
             except UnreadableRun as error:
                 parser.fail(f"--existing {directory} cannot be tabulated: {error}")
         make_output(parser, args.output)
-        if args.evaluate:
-            evaluate_fixed_set(args.output, directories, args.evaluate, args.evaluate_seed, dict(os.environ))
+        evaluated = not args.evaluate or evaluate_fixed_set(args.output, directories, args.evaluate,
+                                                            args.evaluate_seed, dict(os.environ))
         # The exit status of an earlier run is not known here: "-" in the table.
         rows = [with_fixed_set(args, summarise(d, name, "-", None), d) for name, d in directories.items()]
         print(write_summary(args.output, rows, directories))
-        return 0
+        return 0 if evaluated else 1
     try:
         runs = [parse_run(text) for text in args.run]
     except ValueError as error:
@@ -484,9 +533,10 @@ def main(argv=None) -> int:
     ending = {r["run"]: (r.get("returncode"), r.get("wall_seconds")) for r in earlier}
     ending.update(ended)
     order = list(dict.fromkeys([r["run"] for r in earlier] + names))
-    if args.evaluate:
+    evaluated = True
+    if args.evaluate:  # under the same --timeout as the runs, so the summary is always written
         well = {name: os.path.join(args.output, name) for name in order if ending[name][0] == 0}
-        evaluate_fixed_set(args.output, well, args.evaluate, args.evaluate_seed, env)
+        evaluated = evaluate_fixed_set(args.output, well, args.evaluate, args.evaluate_seed, env, deadline)
     rows = [with_fixed_set(args, summarise(os.path.join(args.output, name), name, *ending[name]),
                            os.path.join(args.output, name)) for name in order]
     for name in names:
@@ -504,7 +554,7 @@ def main(argv=None) -> int:
         again = " ".join(f"--run {shlex.quote(name + '=' + shlex.join(resuming[name]))}" for name in stopped)
         print(f"stopped by --timeout: {', '.join(stopped)}; continue in place with: "
               f"python scripts/sweep.py --output {shlex.quote(args.output)} {again}", flush=True)
-    return 0 if all(returncode == 0 for returncode, _ in ended.values()) else 1
+    return 0 if evaluated and all(returncode == 0 for returncode, _ in ended.values()) else 1
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ thesis code's settings where ours depart from them:
     everywhere, docs/model.md) and the joint armature of its URDF inertias
     (``hand.THESIS_ARMATURE``);
   * its GPS values: init_var 1e-4, no floor on nu, the per-entry input z-score and
-    10,000 Adam steps per S-step.
+    10,000 Adam steps per S-step, with no entropy bonus nor weight decay.
 ``python scripts/train.py --task cylinder-thesis`` runs it; every policy-input option of
 gpsjax.iteration.policy_inputs applies to it as to the cylinder.
 """

@@ -6,6 +6,7 @@ shared with the other tests); the finger task end to end lives in test_finger.py
 
 import csv
 import json
+import shutil
 import os
 
 import jax
@@ -303,12 +304,23 @@ def test_sweep_evaluates_its_runs_on_one_fixed_set(runs, capsys, tmp_path):
                                        "median": unseen["median_final_distance"], "success": None}
     assert "fixed 3 (seed 2): last; best/" in out and "(it 4); " in out and f"(it {best}) |" in out
 
+    assert os.path.exists(os.path.join(output, "straight-last4-fixed3s2.log"))
+
     def no_evaluation(*args, **kwargs):
         raise AssertionError("evaluated again")
 
     popen, sweep.subprocess.Popen = sweep.subprocess.Popen, no_evaluation
-    try:
-        sweep.evaluate_fixed_set(output, {"straight": straight}, 3, 2, dict(os.environ))
+    try:  # kept and this run's: reused
+        assert sweep.evaluate_fixed_set(output, {"straight": straight}, 3, 2, dict(os.environ))
+        # Another run of the same name (an --existing directory elsewhere) finds the file
+        # of this one: named, not reused, not overwritten, and the sweep exits 1.
+        other = str(tmp_path / "elsewhere" / "straight")
+        shutil.copytree(straight, other)
+        before = open(os.path.join(output, "straight-last4-fixed3s2.json")).read()
+        assert not sweep.evaluate_fixed_set(output, {"straight": other}, 3, 2, dict(os.environ))
+        assert "straight: not reused: " in capsys.readouterr().out
+        assert sweep.fixed_set_summary(output, "straight", other, 3, 2) == {}
+        assert open(os.path.join(output, "straight-last4-fixed3s2.json")).read() == before
     finally:
         sweep.subprocess.Popen = popen
 

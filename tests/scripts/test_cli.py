@@ -126,3 +126,22 @@ def test_directory_problem_probes_the_directory_or_its_nearest_existing_parent(t
     # /proc takes no new file, for root too: the probe, not a permission bit, answers.
     assert directory_problem("--out", "/proc/gpsjax-x/y", "trace").startswith(
         "--out /proc/gpsjax-x/y cannot be written: its directory /proc is not writable")
+
+
+def test_write_new_json_writes_whole_files_of_json_and_never_overwrites(tmp_path):
+    import json
+    import math
+
+    import pytest
+
+    from scripts.cli import write_new_json
+
+    path = tmp_path / "table.json"
+    write_new_json(str(path), {"mean": math.nan, "rows": [1.5, math.inf], "n": 3})
+    # Strict JSON (no NaN token): a reader outside Python takes it.
+    assert json.loads(path.read_text(), parse_constant=lambda name: pytest.fail(name)) == \
+        {"mean": None, "rows": [1.5, None], "n": 3}
+    with pytest.raises(FileExistsError):
+        write_new_json(str(path), {"n": 4})
+    assert json.loads(path.read_text())["n"] == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["table.json"]  # no temporary file left

@@ -77,3 +77,15 @@ def test_bench_gps_refuses_an_output_or_a_config_before_it_compiles(tmp_path, ca
     argv = ["--task", "pointmass", "--phases"] + [f.format(missing=tmp_path / "missing", existing=existing) for f in flags]
     assert message in _refused(bench_gps.main, argv, capsys)
     assert existing.read_text() == "[]"
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--task", "finger"], "invalid choice: 'finger'"),  # finger has no settle
+    (["--horizon", "0"], "must be a positive integer"),
+    (["--solver-loop", "fast"], "invalid choice: 'fast'"),
+])
+def test_bench_settle_refuses_bad_input_before_building_anything(argv, says, capsys, monkeypatch):
+    from scripts import bench_settle
+
+    monkeypatch.setattr("tasks.get", lambda name: pytest.fail("built a task"))
+    assert says in _refused(bench_settle.main, argv, capsys)
