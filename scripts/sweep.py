@@ -202,16 +202,16 @@ def read_fixed_set(path: str, directory: str, which: str, iteration: int, condit
             "success": unseen.get("success")}
 
 
-def evaluate_fixed_set(output: str, directories: dict[str, str], conditions: int, seed: int, env: dict,
+def evaluate_fixed_set(output: str, targets: list, conditions: int, seed: int, env: dict,
                        deadline: Optional[float] = None) -> bool:
-    """Runs scripts/evaluate.py on every target of ``fixed_set_targets`` with no file yet,
+    """Runs scripts/evaluate.py on every target (``fixed_set_targets``) with no file yet,
     at most FIXED_SET_PARALLEL at once (a GPU is shared, as by the runs), each stopped at
     ``deadline`` (time.time()) if one is given; says how each ended. A file already there
     is never overwritten: reused if it is this evaluation, else named as not reused. True
     when every evaluation the summary needs is there and this run's."""
     evaluate = os.path.join(os.path.dirname(os.path.abspath(__file__)), "evaluate.py")
     todo, complete = [], True
-    for name, directory, which, iteration, path in fixed_set_targets(output, directories, conditions, seed):
+    for name, directory, which, iteration, path in targets:
         if not os.path.exists(path):
             todo.append((name, directory, which, path))
             continue
@@ -255,12 +255,12 @@ def evaluate_fixed_set(output: str, directories: dict[str, str], conditions: int
     return complete
 
 
-def fixed_set_summary(output: str, name: str, directory: str, conditions: int, seed: int) -> dict:
-    """{"last": ..., "best": ...} of run ``name``: for each evaluation kept that is this
-    run's (``read_fixed_set``), its iteration and the unseen row's headline mean, median and
-    success rate (None where the task has none)."""
+def fixed_set_summary(targets: list, name: str, conditions: int, seed: int) -> dict:
+    """{"last": ..., "best": ...} of run ``name`` among ``targets`` (``fixed_set_targets``):
+    for each evaluation kept that is this run's (``read_fixed_set``), its iteration and the
+    unseen row's headline mean, median and success rate (None where the task has none)."""
     found = {}
-    for _, _, which, iteration, path in fixed_set_targets(output, {name: directory}, conditions, seed):
+    for _, directory, which, iteration, path in (t for t in targets if t[0] == name):
         try:
             found[which] = read_fixed_set(path, directory, which, iteration, conditions, seed)
         except ValueError:
@@ -268,11 +268,12 @@ def fixed_set_summary(output: str, name: str, directory: str, conditions: int, s
     return found
 
 
-def with_fixed_set(args, row: dict, directory: str) -> dict:
-    """``row`` with its fixed-set evaluations (``fixed_set_summary``) where --evaluate was given."""
+def with_fixed_set(args, row: dict, targets: list) -> dict:
+    """``row`` with its fixed-set evaluations (``fixed_set_summary`` of ``targets``) where
+    --evaluate was given."""
     if args.evaluate:
         row["fixed"] = {"conditions": args.evaluate, "seed": args.evaluate_seed,
-                        **fixed_set_summary(args.output, row["run"], directory, args.evaluate, args.evaluate_seed)}
+                        **fixed_set_summary(targets, row["run"], args.evaluate, args.evaluate_seed)}
     return row
 
 
@@ -457,10 +458,13 @@ def main(argv=None) -> int:
             except UnreadableRun as error:
                 parser.fail(f"--existing {directory} cannot be tabulated: {error}")
         make_output(parser, args.output)
-        evaluated = not args.evaluate or evaluate_fixed_set(args.output, directories, args.evaluate,
+        # Each run's files are read once for the evaluations and the summary's column.
+        targets = fixed_set_targets(args.output, directories, args.evaluate, args.evaluate_seed) \
+            if args.evaluate else []
+        evaluated = not args.evaluate or evaluate_fixed_set(args.output, targets, args.evaluate,
                                                             args.evaluate_seed, dict(os.environ))
         # The exit status of an earlier run is not known here: "-" in the table.
-        rows = [with_fixed_set(args, summarise(d, name, "-", None), d) for name, d in directories.items()]
+        rows = [with_fixed_set(args, summarise(d, name, "-", None), targets) for name, d in directories.items()]
         print(write_summary(args.output, rows, directories))
         return 0 if evaluated else 1
     try:
@@ -533,12 +537,14 @@ def main(argv=None) -> int:
     ending = {r["run"]: (r.get("returncode"), r.get("wall_seconds")) for r in earlier}
     ending.update(ended)
     order = list(dict.fromkeys([r["run"] for r in earlier] + names))
-    evaluated = True
+    evaluated, targets = True, []
     if args.evaluate:  # under the same --timeout as the runs, so the summary is always written
-        well = {name: os.path.join(args.output, name) for name in order if ending[name][0] == 0}
+        targets = fixed_set_targets(args.output, {name: os.path.join(args.output, name) for name in order},
+                                    args.evaluate, args.evaluate_seed)
+        well = [target for target in targets if ending[target[0]][0] == 0]
         evaluated = evaluate_fixed_set(args.output, well, args.evaluate, args.evaluate_seed, env, deadline)
-    rows = [with_fixed_set(args, summarise(os.path.join(args.output, name), name, *ending[name]),
-                           os.path.join(args.output, name)) for name in order]
+    rows = [with_fixed_set(args, summarise(os.path.join(args.output, name), name, *ending[name]), targets)
+            for name in order]
     for name in names:
         directory = os.path.join(args.output, name)
         if ended[name][0] == 0 or os.path.exists(os.path.join(directory, "run.json")):

@@ -311,15 +311,17 @@ def test_sweep_evaluates_its_runs_on_one_fixed_set(runs, capsys, tmp_path):
 
     popen, sweep.subprocess.Popen = sweep.subprocess.Popen, no_evaluation
     try:  # kept and this run's: reused
-        assert sweep.evaluate_fixed_set(output, {"straight": straight}, 3, 2, dict(os.environ))
+        targets = sweep.fixed_set_targets(output, {"straight": straight}, 3, 2)
+        assert sweep.evaluate_fixed_set(output, targets, 3, 2, dict(os.environ))
         # Another run of the same name (an --existing directory elsewhere) finds the file
         # of this one: named, not reused, not overwritten, and the sweep exits 1.
         other = str(tmp_path / "elsewhere" / "straight")
         shutil.copytree(straight, other)
         before = open(os.path.join(output, "straight-last4-fixed3s2.json")).read()
-        assert not sweep.evaluate_fixed_set(output, {"straight": other}, 3, 2, dict(os.environ))
+        targets = sweep.fixed_set_targets(output, {"straight": other}, 3, 2)
+        assert not sweep.evaluate_fixed_set(output, targets, 3, 2, dict(os.environ))
         assert "straight: not reused: " in capsys.readouterr().out
-        assert sweep.fixed_set_summary(output, "straight", other, 3, 2) == {}
+        assert sweep.fixed_set_summary(targets, "straight", 3, 2) == {}
         assert open(os.path.join(output, "straight-last4-fixed3s2.json")).read() == before
     finally:
         sweep.subprocess.Popen = popen
