@@ -108,13 +108,15 @@ class GPSConfig:
     policy_samples: int = static(0)
     # What the policy sees beyond the task's observation (gpsjax.iteration.policy_inputs; none of
     # them in the thesis, all off by default): the time step t / T; the last
-    # ``policy_history`` observations of the task's ``Task.history_entries``; the task's
+    # ``policy_history`` observations of the task's ``Task.history_entries``; the same
+    # entries of the first observation, o_0 (``policy_start_input``); the task's
     # ``Task.privileged_state`` entries of x (a diagnostic ceiling, not a tactile policy);
     # ``memory_states`` continuous memory values the policy reads and writes (Zhang et al.
     # 2016), whose writes cost 1/2 memory_cost ||m'||^2. Static: each changes o's (and the
     # memory x's and u's) shape.
     policy_time_input: bool = static(False)
     policy_history: int = static(0)
+    policy_start_input: bool = static(False)
     policy_state_input: bool = static(False)
     memory_states: int = static(0)
     memory_cost: float = static(0.01)
@@ -166,7 +168,7 @@ class GPSConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 problems.append(f"{name} must be a non-negative integer, got {value!r}")
-        for name in ("policy_time_input", "policy_state_input"):
+        for name in ("policy_time_input", "policy_start_input", "policy_state_input"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 problems.append(f"{name} must be true or false, got {getattr(self, name)!r}")
         hidden = self.policy_hidden

@@ -4,12 +4,16 @@ A time-varying local controller u = K_t x + k_t acts on its time step and on the
 state x; the policy pi(o) sees neither. Where o does not determine what the controllers
 act on (the cylinder is axisymmetric: no taxel says how far it has turned), the S-step
 asks one function of o to reproduce several different actions, and no amount of data
-fixes that. Four ways to give the policy what it lacks, each a ``GPSConfig`` field:
+fixes that. Five ways to give the policy what it lacks, each a ``GPSConfig`` field:
 
   policy_time_input   o gets t / T: the phase of the motion (static bool).
   policy_history      o gets the last k observations of the task's ``history`` entries
                       (joints and taxels on the hand tasks), so that a motion's progress
                       shows in how the fingers moved (static int k).
+  policy_start_input  o also gets the first observation's ``history`` entries, o_0, at every
+                      step: where the object rolls under the fingertips, how far the joints
+                      have moved since the start says how far it has turned, which a
+                      window of the last k steps cannot (static bool).
   memory_states       GPS with memory states (Zhang, McCarthy, Finn, Levine and Abbeel,
                       "Learning deep neural network policies with continuous memory states",
                       ICRA 2016; docs/algorithm.md derives it): dM continuous memory values m
@@ -27,7 +31,7 @@ fixes that. Four ways to give the policy what it lacks, each a ``GPSConfig`` fie
 it returns them unchanged (the same objects, so existing runs compile the same program).
 The wrapped observation is laid out as
 
-    o' = [o (dO), history (k x dH, newest first), t / T (1), x[privileged] (dP), m (dM)]
+    o' = [o (dO), history (k x dH, newest first), o_0 (dH), t / T (1), x[privileged] (dP), m (dM)]
 
 and the wrapped state and action as x' = [x, m], u' = [u, m']: the task's own entries keep
 their indices, so its metrics and cost read x' and u' unchanged.
@@ -51,7 +55,8 @@ class PolicyInputs:
     """The options of one wrapped environment (all static: they set shapes).
 
     T: steps per rollout (the time input is t / T); time: bool; history: k past
-    observations; history_entries: (start, stop) of o that the history keeps;
+    observations; history_entries: (start, stop) of o that the history and the start
+    input keep; start: whether o gets the first observation's entries;
     privileged: indices of x appended to o; memory: dM; memory_cost: the weight of
     1/2 ||m'||^2 in the cost."""
 
@@ -59,23 +64,26 @@ class PolicyInputs:
     time: bool = struct.field(pytree_node=False, default=False)
     history: int = struct.field(pytree_node=False, default=0)
     history_entries: Optional[tuple] = struct.field(pytree_node=False, default=None)
+    start: bool = struct.field(pytree_node=False, default=False)
     privileged: tuple = struct.field(pytree_node=False, default=())
     memory: int = struct.field(pytree_node=False, default=0)
     memory_cost: float = struct.field(pytree_node=False, default=0.0)
 
     @property
     def active(self) -> bool:
-        return bool(self.time or self.history or self.privileged or self.memory)
+        return bool(self.time or self.history or self.start or self.privileged or self.memory)
 
 
 @struct.dataclass
 class AugmentedState:
     """The wrapped environment's state: the task's own, the step count, the history
-    buffer [k, dH] (newest first) and the memory [dM]."""
+    buffer [k, dH] (newest first), the first observation's entries [dH] (or [0] without
+    the start input) and the memory [dM]."""
 
     inner: Any
     t: jax.Array
     history: jax.Array
+    first: jax.Array
     memory: jax.Array
 
 
@@ -86,8 +94,8 @@ def inner_state(sim_state):
 
 def requested(config) -> bool:
     """Whether a GPSConfig asks for any policy input beyond the task's observation."""
-    return bool(config.policy_time_input or config.policy_history or config.policy_state_input
-                or config.memory_states)
+    return bool(config.policy_time_input or config.policy_history or config.policy_start_input
+                or config.policy_state_input or config.memory_states)
 
 
 def from_config(config, history_entries: Optional[tuple] = None, privileged_state: Optional[tuple] = None) -> PolicyInputs:
@@ -102,7 +110,7 @@ def from_config(config, history_entries: Optional[tuple] = None, privileged_stat
         privileged = tuple(int(i) for i in privileged_state)
     return PolicyInputs(T=int(config.T), time=bool(config.policy_time_input), history=int(config.policy_history),
                         history_entries=None if history_entries is None else tuple(int(i) for i in history_entries),
-                        privileged=privileged, memory=int(config.memory_states),
+                        start=bool(config.policy_start_input), privileged=privileged, memory=int(config.memory_states),
                         memory_cost=float(config.memory_cost))
 
 
@@ -116,6 +124,7 @@ def augment(env: Environment, cost: Callable, inputs: PolicyInputs) -> tuple[Env
     if any(not 0 <= i < env.dX for i in inputs.privileged):
         raise ValueError(f"privileged state entries {inputs.privileged} are not inside the {env.dX} states")
     k, dH, dM, dU = inputs.history, stop - start, inputs.memory, env.dU
+    dS = dH if inputs.start else 0
     privileged = np.asarray(inputs.privileged, int)
     # The closures hold the task's functions and plain values, never the Environment or
     # PolicyInputs objects: the trace cache keys a program on its closures' contents.
@@ -129,7 +138,7 @@ def augment(env: Environment, cost: Callable, inputs: PolicyInputs) -> tuple[Env
         # Before the first step the history repeats the first observation: "no motion yet".
         history = jnp.broadcast_to(o[start:stop], (k, dH))
         return AugmentedState(inner=inner, t=jnp.zeros((), jnp.int32), history=history,
-                              memory=jnp.zeros((dM,), o.dtype))
+                              first=o[start:start + dS], memory=jnp.zeros((dM,), o.dtype))
 
     def step(params, s, u):
         history = s.history
@@ -137,14 +146,14 @@ def augment(env: Environment, cost: Callable, inputs: PolicyInputs) -> tuple[Env
             newest = inner_observe(params, s.inner)[start:stop]
             history = jnp.concatenate([newest[None], s.history[:-1]])
         return AugmentedState(inner=inner_step(params, s.inner, u[:dU]), t=s.t + 1, history=history,
-                              memory=u[dU:].astype(s.memory.dtype))
+                              first=s.first, memory=u[dU:].astype(s.memory.dtype))
 
     def state(params, s):
         return jnp.concatenate([inner_state(params, s.inner), s.memory])
 
     def observe(params, s):
         o = inner_observe(params, s.inner)
-        parts = [o, s.history.reshape(-1)]
+        parts = [o, s.history.reshape(-1), s.first]
         if time_input:
             parts.append((s.t / horizon).astype(o.dtype)[None])
         if len(privileged):
@@ -155,12 +164,13 @@ def augment(env: Environment, cost: Callable, inputs: PolicyInputs) -> tuple[Env
     def clip_action(u):
         return jnp.concatenate([inner_clip(u[:dU]), u[dU:]])
 
-    # A taxel group of the kept entries is a group in every copy of the history too.
+    # A taxel group of the kept entries is a group in every copy of the history (and in
+    # the start input, which follows the history) too.
     groups = list(env.obs_groups)
-    for copy in range(k):
+    for copy in range(k + int(inputs.start)):
         offset = env.dO + copy * dH - start
         groups += [(a + offset, b + offset) for a, b in env.obs_groups if start <= a and b <= stop]
-    dO = env.dO + k * dH + int(inputs.time) + len(privileged) + dM
+    dO = env.dO + k * dH + dS + int(inputs.time) + len(privileged) + dM
     wrapped = Environment(params=env.params, reset=reset, step=step, state=state, observe=observe,
                           clip_action=clip_action, dX=env.dX + dM, dU=dU + dM, dO=dO, obs_groups=tuple(groups))
     if not dM:

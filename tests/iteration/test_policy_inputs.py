@@ -18,7 +18,8 @@ from gpsjax.core.rollout import rollout
 from systems import point_mass, point_mass_cost
 
 T = 6
-EVERYTHING = dict(policy_time_input=True, policy_history=2, policy_state_input=True, memory_states=2)
+EVERYTHING = dict(policy_time_input=True, policy_history=2, policy_start_input=True, policy_state_input=True,
+                  memory_states=2)
 
 
 def _inputs(**options):
@@ -33,11 +34,12 @@ def test_no_option_leaves_the_system_as_it_is():
 
 def test_wrapped_observation_holds_history_time_state_and_memory():
     """Rollouts of the wrapped point mass under random actions: every added block of o
-    equals what the rollout itself recorded (the base observation steps earlier, t / T,
-    x's velocity, the memory written one step before), and x = [x, m], u = [u, m']."""
+    equals what the rollout itself recorded (the base observation steps earlier, the
+    first one, t / T, x's velocity, the memory written one step before), and x = [x, m],
+    u = [u, m']."""
     base = point_mass()
     env, cost = policy_inputs.augment(base, point_mass_cost, _inputs(**EVERYTHING))
-    assert (env.dX, env.dU, env.dO) == (4 + 2, 2 + 2, 6 + 2 * 4 + 1 + 2 + 2)
+    assert (env.dX, env.dU, env.dO) == (4 + 2, 2 + 2, 6 + 2 * 4 + 4 + 1 + 2 + 2)
     conditions = jnp.array([[0.1, -0.2], [0.3, 0.4]])
     noise = jax.random.normal(jax.random.PRNGKey(0), (2, 3, T, env.dU))
     samples = rollout(env, conditions, lambda _, t, x, o, eps: eps, noise)
@@ -49,9 +51,11 @@ def test_wrapped_observation_holds_history_time_state_and_memory():
     for lag, start in ((1, 6), (2, 10)):  # newest first; before the start, the first observation
         lagged = np.concatenate([np.repeat(base_o[:, :, :1, :4], lag, axis=2), base_o[:, :, :-lag, :4]], axis=2)
         np.testing.assert_allclose(O[..., start:start + 4], lagged, rtol=1e-6)
-    np.testing.assert_allclose(O[..., 14], np.broadcast_to(np.arange(T) / T, O.shape[:3]), rtol=1e-6)
-    np.testing.assert_allclose(O[..., 15:17], X[..., 2:4], rtol=1e-6)
-    np.testing.assert_allclose(O[..., 17:], X[..., 4:], rtol=1e-6)
+    np.testing.assert_allclose(O[..., 14:18], np.broadcast_to(base_o[:, :, :1, :4], O.shape[:3] + (4,)), rtol=1e-6)
+    assert np.abs(base_o[:, :, -1, :4] - base_o[:, :, 0, :4]).min() > 0  # and o itself moved since
+    np.testing.assert_allclose(O[..., 18], np.broadcast_to(np.arange(T) / T, O.shape[:3]), rtol=1e-6)
+    np.testing.assert_allclose(O[..., 19:21], X[..., 2:4], rtol=1e-6)
+    np.testing.assert_allclose(O[..., 21:], X[..., 4:], rtol=1e-6)
     np.testing.assert_array_equal(X[:, :, 0, 4:], 0.0)
     np.testing.assert_allclose(X[:, :, 1:, 4:], U[:, :, :-1, 2:], rtol=1e-6)
     # The memory's write costs 1/2 w ||m'||^2 on top of the task's cost.
@@ -65,6 +69,8 @@ def test_history_copies_the_observation_groups():
     env, _ = policy_inputs.augment(base, point_mass_cost, _inputs(policy_history=2))
     # (4, 6) lies outside the kept entries (0, 4): only (0, 2) is copied, once per step back.
     assert env.obs_groups == ((0, 2), (4, 6), (6, 8), (10, 12))
+    env, _ = policy_inputs.augment(base, point_mass_cost, _inputs(policy_history=2, policy_start_input=True))
+    assert env.obs_groups == ((0, 2), (4, 6), (6, 8), (10, 12), (14, 16))  # and once for o_0
 
 
 def test_an_unwrapped_environment_is_refused_for_an_input_option():
@@ -178,6 +184,17 @@ def test_history_shows_the_policy_the_observation_before():
 
 
 @pytest.mark.slow
+def test_start_input_shows_the_policy_the_first_observation_at_every_step():
+    """The memory test's task (u = c at every step after the first, o = 0 there for both
+    cues, so a policy on o alone has mean |u - c| >= 1) with no memory: the start input
+    holds o_0 = c at every step, so the policy needs no memory to act on it."""
+    error = lambda U: float(np.abs(U[:, 1:] - np.asarray(CUES)).mean())
+    O = _plain_observations(CUES)
+    np.testing.assert_array_equal(O[:, :, 1:], 0.0)
+    assert error(_policy_actions(recall_cost, CUES, 10, policy_start_input=True)) < 0.2
+
+
+@pytest.mark.slow
 def test_time_input_lets_one_policy_follow_a_clock():
     """o is the same at every step after the first, so without the time input the policy's
     actions there are one value a, and mean |a - t / T| over t = 1..5 is at least
@@ -208,3 +225,4 @@ def test_the_trace_cache_can_key_a_wrapped_system():
     assert key(**EVERYTHING) == key(**EVERYTHING)
     assert key(**EVERYTHING) != key(**{**EVERYTHING, "memory_states": 3})
     assert key(policy_history=2) != key(policy_history=1)
+    assert key(policy_history=2) != key(policy_history=2, policy_start_input=True)

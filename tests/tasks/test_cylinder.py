@@ -526,18 +526,19 @@ def test_touch_trace_of_a_diverged_rollout_is_not_finite(monkeypatch):
 
 def test_policy_input_options_shape_the_cylinder_run(tmp_path):
     """Every policy-input option on the cylinder (shapes only: nothing is compiled but the
-    state's initialisation): o = [60 task inputs, 3 x 58 joints and taxels back, t / T, the
-    angle and its velocity, 4 memory values]; each past step's two taxel groups get their
-    own input scale; the press start is padded to write no memory."""
+    state's initialisation): o = [60 task inputs, 3 x 58 joints and taxels back, the first
+    step's 58, t / T, the angle and its velocity, 4 memory values]; each past step's (and
+    the first step's) two taxel groups get their own input scale; the press start is
+    padded to write no memory."""
     from gpsjax.run import experiment
 
     overrides = dict(T=4, conditions=2, samples=2, policy_time_input=True, policy_history=3,
-                     policy_state_input=True, memory_states=4, iterations=1)
+                     policy_start_input=True, policy_state_input=True, memory_states=4, iterations=1)
     run = experiment.build_run(str(tmp_path / "run"), cylinder.TASK, 0, overrides, 2, start="press")
     env = run.problem.env
-    assert (env.dX, env.dU, env.dO) == (14 + 4, 6 + 4, 60 + 3 * 58 + 1 + 2 + 4)
+    assert (env.dX, env.dU, env.dO) == (14 + 4, 6 + 4, 60 + 3 * 58 + 58 + 1 + 2 + 4)
     taxels = [(12, 35), (35, 58)]
-    assert env.obs_groups == tuple(taxels + [(a + 60 + 58 * j, b + 60 + 58 * j) for j in range(3) for a, b in taxels])
+    assert env.obs_groups == tuple(taxels + [(a + 60 + 58 * j, b + 60 + 58 * j) for j in range(4) for a, b in taxels])
     kernel = jax.tree.leaves(run.state.policy.params)
     assert any(leaf.shape == (env.dO, 150) for leaf in kernel)
     K = np.asarray(run.state.controllers.K)
