@@ -98,6 +98,8 @@ the runs):
   * ``condition_jitter`` (metres of placement): each sample starts near its condition;
   * ``policy_input_noise`` (metres): the S-step fits from a blurred position;
   * ``policy_samples``: rollouts of the policy itself, labelled by the controllers;
+  * ``policy_start_input``: the first observation's joints and taxels at every step
+    (worse than the defaults on three seeds, docs/results.md);
   * ``policy_state_input``: the cylinder's angle and angular velocity
     (``privileged_state``), a diagnostic ceiling, never a tactile result.
 
