@@ -164,22 +164,42 @@ def set_deterministic_gpu_ops(enabled: bool, environ=None) -> str:
     return environ["XLA_FLAGS"]
 
 
+def _write_new(path: str, suffix: str, write) -> None:
+    """``write(handle)`` into a file that must not exist yet (never overwrites a result),
+    whole or not at all: a temporary file beside it, linked into place, so a reader never
+    finds half a table (FileExistsError where the file appeared meanwhile)."""
+    import tempfile
+
+    directory = os.path.dirname(os.path.abspath(path))
+    with tempfile.NamedTemporaryFile("w", dir=directory, prefix=".gpsjax-", suffix=suffix, delete=False,
+                                     newline="") as handle:
+        try:
+            write(handle)
+        except BaseException:
+            os.unlink(handle.name)
+            raise
+    try:
+        os.link(handle.name, path)
+    finally:
+        os.unlink(handle.name)
+
+
 def write_new_csv(path: str, rows: list[dict]) -> None:
-    """Writes rows to a file that must not exist yet (never overwrites a result)."""
-    with open(path, "x", newline="") as handle:
+    """Writes rows to a file that must not exist yet, whole or not at all (``_write_new``)."""
+    def write(handle):
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
 
+    _write_new(path, ".csv", write)
+
 
 def write_new_json(path: str, record: dict) -> None:
-    """Writes ``record`` as JSON to a file that must not exist yet (never overwrites a
-    result), whole or not at all (a temporary file linked into place: a reader never finds
-    half a table); a value that is not finite is written as null, which every JSON reader
-    takes (NaN is no JSON)."""
+    """Writes ``record`` as JSON to a file that must not exist yet, whole or not at all
+    (``_write_new``); a value that is not finite is written as null, which every JSON
+    reader takes (NaN is no JSON)."""
     import json
     import math
-    import tempfile
 
     def finite(value):
         if isinstance(value, float) and not math.isfinite(value):
@@ -190,14 +210,11 @@ def write_new_json(path: str, record: dict) -> None:
             return [finite(item) for item in value]
         return value
 
-    directory = os.path.dirname(os.path.abspath(path))
-    with tempfile.NamedTemporaryFile("w", dir=directory, prefix=".gpsjax-", suffix=".json", delete=False) as handle:
+    def write(handle):
         json.dump(finite(record), handle, indent=1, allow_nan=False)
         handle.write("\n")
-    try:
-        os.link(handle.name, path)  # FileExistsError where the file appeared meanwhile
-    finally:
-        os.unlink(handle.name)
+
+    _write_new(path, ".json", write)
 
 
 def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_cache):

@@ -145,3 +145,24 @@ def test_write_new_json_writes_whole_files_of_json_and_never_overwrites(tmp_path
         write_new_json(str(path), {"n": 4})
     assert json.loads(path.read_text())["n"] == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["table.json"]  # no temporary file left
+
+
+def test_write_new_csv_writes_whole_files_and_never_overwrites(tmp_path, monkeypatch):
+    """A table is linked into place whole: a write that fails halfway leaves no file (and
+    no temporary one), and an existing file is never replaced."""
+    import csv
+
+    import pytest
+
+    from scripts import cli
+
+    path = tmp_path / "rows.csv"
+    cli.write_new_csv(str(path), [{"a": 1, "b": 2.5}, {"a": 3, "b": 4.5}])
+    assert list(csv.DictReader(open(path))) == [{"a": "1", "b": "2.5"}, {"a": "3", "b": "4.5"}]
+    with pytest.raises(FileExistsError):
+        cli.write_new_csv(str(path), [{"a": 9}])
+    assert open(path).read().count("\n") == 3
+    broken = tmp_path / "broken.csv"
+    with pytest.raises(ValueError):  # a row with a field the header lacks: DictWriter refuses it mid-write
+        cli.write_new_csv(str(broken), [{"a": 1}, {"a": 2, "c": 3}])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rows.csv"]
