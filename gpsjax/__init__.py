@@ -13,6 +13,7 @@ gps_iteration``). Names are loaded lazily, on first use, so ``import gpsjax`` st
     Task                                                      a system + cost + conditions + metrics
     LinearGaussianController, Samples                         the controllers and rollouts
     rollout_controllers, rollout_policy                       batched rollouts (gpsjax.core.rollout)
+    settle, Starts                                            conditions' initial states, simulated once
     load_model, make_environment                              an MJCF system (gpsjax.mjx)
 """
 
@@ -38,6 +39,8 @@ _EXPORTS = {
     "Samples": "gpsjax.core.types",
     "rollout_controllers": "gpsjax.core.rollout",
     "rollout_policy": "gpsjax.core.rollout",
+    "settle": "gpsjax.core.rollout",
+    "Starts": "gpsjax.core.rollout",
     "load_model": "gpsjax.mjx.model",
     "make_environment": "gpsjax.mjx.sim",
 }

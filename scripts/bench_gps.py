@@ -24,6 +24,7 @@ the whole iteration's time."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -44,6 +45,9 @@ def main(argv=None) -> int:
     parser.add_argument("--test-conditions", type=positive_int, default=100)
     parser.add_argument("--repeat", type=positive_int, default=3)
     parser.add_argument("--phases", action="store_true", help="time each phase of the iteration apart")
+    parser.add_argument("--settle-once", action=argparse.BooleanOptionalAction, default=True,
+                        help="start the rollouts from initial states simulated once, as train.py does "
+                             "(--no-settle-once: every rollout program resets its conditions; default: on)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a GPSConfig field, as train.py does (e.g. --set eta_candidates=8)")
     parser.add_argument("--json")
@@ -76,39 +80,39 @@ def main(argv=None) -> int:
     for n in args.conditions:
         overrides = _overrides(args, n)
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions)
-        tests = jnp.asarray(experiment.evaluation_conditions(run))
+        problem, tests, settle_s = _problem_and_tests(run, args.settle_once)
         state = run.state
         say(f"{args.task}, {n} conditions: gps_iteration, then evaluate, then both as one program; "
             f"each first with its compile, then {args.repeat} runs")
         with Heartbeat("gps_iteration, compile included"):
             began = time.perf_counter()
-            state, metrics = jax.block_until_ready(gps_iteration(run.problem, state, jax.random.PRNGKey(0)))
+            state, metrics = jax.block_until_ready(gps_iteration(problem, state, jax.random.PRNGKey(0)))
             first = time.perf_counter() - began
         with Heartbeat("evaluate, compile included"):
             began = time.perf_counter()
-            jax.block_until_ready(evaluate(run.problem, state, tests))
+            jax.block_until_ready(evaluate(problem, state, tests))
             first_eval = time.perf_counter() - began
         say(f"  first calls, compile included: gps_iteration {first:.1f} s, evaluate {first_eval:.1f} s")
         times, eval_times = [], []
         with Heartbeat(f"{args.repeat} runs of each"):
             for i in range(args.repeat):
                 began = time.perf_counter()
-                state, metrics = jax.block_until_ready(gps_iteration(run.problem, state, jax.random.PRNGKey(i + 1)))
+                state, metrics = jax.block_until_ready(gps_iteration(problem, state, jax.random.PRNGKey(i + 1)))
                 times.append(time.perf_counter() - began)
                 began = time.perf_counter()
-                jax.block_until_ready(evaluate(run.problem, state, tests))
+                jax.block_until_ready(evaluate(problem, state, tests))
                 eval_times.append(time.perf_counter() - began)
         say(f"  gps_iteration {sum(times) / len(times):.3f} s, evaluate {sum(eval_times) / len(eval_times):.3f} s")
         # The same iteration and evaluation as one program sharing one rollout (issue 16).
         with Heartbeat("gps_iteration_evaluating, compile included"):
             began = time.perf_counter()
-            jax.block_until_ready(gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(0), tests))
+            jax.block_until_ready(gps_iteration_evaluating(problem, state, jax.random.PRNGKey(0), tests))
             fused_first = time.perf_counter() - began
         fused_times = []
         with Heartbeat(f"{args.repeat} runs of gps_iteration_evaluating"):
             for i in range(args.repeat):
                 began = time.perf_counter()
-                jax.block_until_ready(gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(i + 1), tests))
+                jax.block_until_ready(gps_iteration_evaluating(problem, state, jax.random.PRNGKey(i + 1), tests))
                 fused_times.append(time.perf_counter() - began)
         say(f"  gps_iteration_evaluating: first {fused_first:.1f} s, then {sum(fused_times) / len(fused_times):.3f} s")
         row = {"task": args.task, "device": device, "conditions": n, "samples": args.samples,
@@ -116,20 +120,42 @@ def main(argv=None) -> int:
                "first_iteration_s": first, "iteration_s": sum(times) / len(times),
                "first_evaluation_s": first_eval, "evaluation_s": sum(eval_times) / len(eval_times),
                "fused_first_s": fused_first, "fused_s": sum(fused_times) / len(fused_times),
+               "settle_once": args.settle_once, "settle_s": settle_s,
                "compiles": gps_iteration._cache_size()}
         rows.append(row)
         print(json.dumps(row), flush=True)
     print("\n| task | device | N x M | T | policy steps | 1st iteration (incl. compile) s | iteration s | "
-          "evaluation s | iteration + evaluation, one rollout: 1st s | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "evaluation s | iteration + evaluation, one rollout: 1st s | s | settled once (incl. compile) s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        settle = "no" if r["settle_s"] is None else f"{r['settle_s']:.1f}"
         print(f"| {r['task']} | {r['device']} | {r['conditions']} x {r['samples']} | {r['T']} | {r['policy_steps']} | "
               f"{r['first_iteration_s']:.1f} | {r['iteration_s']:.3f} | {r['evaluation_s']:.3f} | "
-              f"{r['fused_first_s']:.1f} | {r['fused_s']:.3f} |")
+              f"{r['fused_first_s']:.1f} | {r['fused_s']:.3f} | {settle} |")
     if args.json:
         with open(args.json, "x") as handle:
             json.dump(rows, handle, indent=2)
     return 0
+
+
+def _problem_and_tests(run, settle_once: bool):
+    """(problem, evaluation batch, seconds of the settle or None) as the training loop
+    builds them: with ``settle_once`` the conditions' initial states are simulated first,
+    once (timed, compile included), and every program starts from them."""
+    import jax
+    import jax.numpy as jnp
+
+    from gpsjax.run import experiment
+
+    tests = jnp.asarray(experiment.evaluation_conditions(run))
+    if not settle_once:
+        return run.problem, tests, None
+    with Heartbeat("initial states (the settle), compile included"):
+        began = time.perf_counter()
+        problem, tests = jax.block_until_ready(experiment.settled(run.problem, tests))
+        seconds = time.perf_counter() - began
+    say(f"  initial states simulated once: {seconds:.1f} s, compile included")
+    return problem, tests, seconds
 
 
 def _overrides(args, conditions: int) -> dict:
@@ -176,7 +202,7 @@ def _timed(fn, repeat: int, *args, **kwargs):
     return out, first, sum(times) / len(times)
 
 
-def time_phases(run, repeat: int, directory: str) -> list[dict]:
+def time_phases(run, repeat: int, directory: str, settle_once: bool = True) -> list[dict]:
     """Rows {phase, seconds, compile_seconds, sequential} for ``run`` (see the docstring)."""
     import jax
     import jax.numpy as jnp
@@ -185,8 +211,8 @@ def time_phases(run, repeat: int, directory: str) -> list[dict]:
     from gpsjax.iteration import algorithms, gps, phases
     from gpsjax.run import checkpoint, experiment, report, run_files
 
-    problem, config = run.problem, run.config
-    tests = jnp.asarray(experiment.evaluation_conditions(run))
+    config = run.config
+    problem, tests, _ = _problem_and_tests(run, settle_once)
     # One real iteration first: the priors' buffers, the previous iteration and the policy
     # then hold what they hold in a run, so each phase does its real work.
     say("the whole iteration first (one program), for the state every phase starts from...")
@@ -299,7 +325,7 @@ def phases_main(args) -> int:
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions,
                                    validation_conditions=20)
         with tempfile.TemporaryDirectory() as directory:
-            rows = time_phases(run, args.repeat, os.path.join(directory, "run"))
+            rows = time_phases(run, args.repeat, os.path.join(directory, "run"), args.settle_once)
         head = (f"{args.task}, {device}, N x M = {n} x {args.samples}, T = {run.config.T}, "
                 f"{run.config.algorithm}, policy steps {run.config.policy_steps}, mean of {args.repeat}"
                 + "".join(f", {k} = {v}" for k, v in args.overrides.items()))

@@ -100,6 +100,11 @@ def _main(argv, where: dict) -> int:
                              "simulated as one batch (equal numbers up to float rounding, one compile fewer, one "
                              "extra iteration's work at the end; a run may be resumed with or without it; "
                              "--no-one-rollout: an iteration program and an evaluation program; default: on)")
+    parser.add_argument("--settle-once", action=argparse.BooleanOptionalAction, default=True,
+                        help="simulate the conditions' initial states (a contact task's settle) once before "
+                             "the first iteration and start every rollout from them (equal numbers up to float "
+                             "rounding; a run may be resumed with or without it; --no-settle-once: every rollout "
+                             "program resets its conditions itself; default: on)")
     parser.add_argument("--trace-cache", action=argparse.BooleanOptionalAction,
                         default=trace_cache_default(),
                         help="keep the traced programs beside the compile cache (DIR/traced), so a warm start "
@@ -221,7 +226,7 @@ def _train(args, run, start: int, cache_directory, parser) -> int:
         return Heartbeat(what)
 
     rows_of_run = experiment.iterate(run, start, one_rollout=args.one_rollout, trace_cache=traced,
-                                     keep_checkpoints=args.keep_checkpoints)
+                                     keep_checkpoints=args.keep_checkpoints, settle_once=args.settle_once)
     for row in _beating(rows_of_run, Heartbeat("first iteration, compile included"), next_heartbeat):
         rows.append(row)
         cached = ""

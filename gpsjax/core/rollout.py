@@ -14,6 +14,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from gpsjax.core.env import Environment
 from gpsjax.core.types import LinearGaussianController, Samples
@@ -44,6 +45,39 @@ def exploration_noise(key: jax.Array, shape: tuple, smooth: bool = False, sigma:
 RecordFn = Callable[[Any], Any]  # sim_state -> pytree kept per step (e.g. qpos for video)
 
 
+@struct.dataclass
+class Starts:
+    """Conditions with the simulator states ``env.reset`` made of them, so that rollouts
+    from them begin at the states instead of resetting again: a contact task's reset
+    settles the hand on the object (the cylinder's 30 control steps are 300 of a
+    rollout's 1,300 sequential physics steps, docs/performance.md), and a condition's
+    settled state never changes over a run. Accepted wherever a rollout takes conditions.
+
+    conditions: [R, dC]; states: the reset's states, leaves [R, ...]."""
+
+    conditions: jax.Array
+    states: Any
+
+
+def settle(env: Environment, conditions: jax.Array) -> Starts:
+    """Starts of conditions [R, dC]: ``env.reset`` of each, once (jit it to run it once
+    as its own program)."""
+    return Starts(conditions=conditions, states=jax.vmap(lambda c: env.reset(env.params, c))(conditions))
+
+
+def start_conditions(starts) -> jax.Array:
+    """The conditions [R, dC] of conditions or of ``Starts``."""
+    return starts.conditions if isinstance(starts, Starts) else starts
+
+
+def start_states(env: Environment, starts):
+    """The initial simulator states (leaves [R, ...]) of conditions [R, dC] (reset here)
+    or of ``Starts`` (their states)."""
+    if isinstance(starts, Starts):
+        return starts.states
+    return jax.vmap(lambda condition: env.reset(env.params, condition))(starts)
+
+
 def _finite_or_zero(X, U, O) -> tuple:
     """Flags rollouts with any non-finite value and zeroes them (valid: [...])."""
     finite = lambda a: jnp.all(jnp.isfinite(a), axis=(-2, -1))
@@ -56,7 +90,8 @@ def rollout(env: Environment, conditions: jax.Array, act: Callable[[int], Action
             noise: jax.Array, act_args: Any = None, record: RecordFn | None = None):
     """Rolls out every condition x sample.
 
-    conditions: [N, dC] condition parameters for ``env.reset``; noise: [N, M, T, dU];
+    conditions: [N, dC] condition parameters for ``env.reset``, or ``Starts`` of them
+    (rolled out from their states, with no reset); noise: [N, M, T, dU];
     act(args_n, t, x, o, eps) -> u with ``act_args`` a pytree with leading axis N (for
     example the per-condition controllers), or None for an action rule shared by all.
     Returns Samples with X [N, M, T, dX], U [N, M, T, dU], O [N, M, T, dO], valid [N, M];
@@ -70,7 +105,7 @@ def rollout(env: Environment, conditions: jax.Array, act: Callable[[int], Action
     # A scan inside vmap (vmap(scan(step))) makes JAX's batching rule trace the step again
     # until it knows which carry leaves are batched, and the MJX step's own loops do the
     # same inside it; the saving is measured in docs/performance.md.
-    initial = jax.vmap(lambda condition: env.reset(env.params, condition))(conditions)
+    initial = start_states(env, conditions)
     initial = jax.tree.map(lambda a: jnp.broadcast_to(a[:, None], (N, M) + a.shape[1:]), initial)
 
     def control_step(args_n, sim_state, t, eps):

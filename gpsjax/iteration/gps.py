@@ -22,6 +22,7 @@ from gpsjax.iteration import algorithms, phases, policy_inputs
 from gpsjax.core import prior as prior_lib
 from gpsjax.iteration.config import GPSConfig
 from gpsjax.core.env import trace_step
+from gpsjax.core.rollout import start_conditions
 from gpsjax.iteration.state import SCALED_OPTIONS, GPSProblem, GPSState, PreviousIteration
 from gpsjax.core.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
@@ -132,10 +133,11 @@ def check_fits(problem: GPSProblem, state: GPSState, test_conditions: Optional[j
         raise ValueError(f"the problem has training conditions of shape {tuple(conditions.shape)}, but the state "
                          f"was made for config.conditions={config.conditions}")
     check_controllers(state.controllers, config, problem.env.dX, problem.env.dU, what="state.controllers")
-    if test_conditions is not None and (jnp.ndim(test_conditions) != 2
-                                        or jnp.shape(test_conditions)[1] != conditions.shape[1]):
-        raise ValueError(f"test_conditions must be [P, dC={conditions.shape[1]}], the training conditions' width, "
-                         f"got {tuple(jnp.shape(test_conditions))}")
+    if test_conditions is not None:
+        tests = start_conditions(test_conditions)
+        if jnp.ndim(tests) != 2 or jnp.shape(tests)[1] != conditions.shape[1]:
+            raise ValueError(f"test_conditions must be [P, dC={conditions.shape[1]}], the training conditions' "
+                             f"width, got {tuple(jnp.shape(tests))}")
 
 
 @jax.jit

@@ -27,7 +27,8 @@ from gpsjax.core import lqr, policy as policy_lib, prior as prior_lib, trajopt
 from gpsjax.iteration.config import GPSConfig
 from gpsjax.core.cost import quadratic_expansion, trajectory_costs
 from gpsjax.core.env import Environment
-from gpsjax.core.rollout import exploration_noise, linear_gaussian_action, rollout, rollout_controllers
+from gpsjax.core.rollout import (Starts, exploration_noise, linear_gaussian_action, rollout, rollout_controllers,
+                                 start_conditions, start_states)
 from gpsjax.iteration.state import GPSProblem, GPSState, PreviousIteration
 from gpsjax.core.types import LinearGaussianController, QuadraticCost, Samples
 
@@ -74,7 +75,7 @@ def sample(problem: GPSProblem, config: GPSConfig, controllers: LinearGaussianCo
     shape = (config.conditions, config.samples, config.T, problem.env.dU)
     noise = exploration_noise(key, shape, config.smooth_noise, config.noise_smoothing_sigma)
     if not _jittered(problem, config):
-        return rollout_controllers(problem.env, problem.conditions, controllers, noise)
+        return rollout_controllers(problem.env, problem.starts, controllers, noise)
     starts, row_controllers, row_noise = _sampling_rows(problem, config, controllers, noise, key)
     rows = rollout(problem.env, starts, linear_gaussian_action, row_noise, row_controllers)
     return jax.tree.map(lambda a: a.reshape(shape[:2] + a.shape[2:]), rows)
@@ -93,10 +94,12 @@ def _sampling_rows(problem: GPSProblem, config: GPSConfig, controllers: LinearGa
     without jitter. noise: [N, M, T, dU]."""
     N, M, T, dU = noise.shape
     repeat = lambda a: jnp.repeat(a, M, axis=0)
-    starts = repeat(problem.conditions)
-    if _jittered(problem, config):
-        offsets = jax.random.uniform(jax.random.fold_in(key, 1), starts.shape, starts.dtype, -1.0, 1.0)
-        starts = starts + offsets * (config.condition_jitter * problem.condition_jitter_scale).astype(starts.dtype)
+    if not _jittered(problem, config):
+        return (jax.tree.map(repeat, problem.starts), jax.tree.map(repeat, controllers),
+                noise.reshape(N * M, 1, T, dU))
+    starts = repeat(problem.conditions)  # a jittered start is a new condition: it resets
+    offsets = jax.random.uniform(jax.random.fold_in(key, 1), starts.shape, starts.dtype, -1.0, 1.0)
+    starts = starts + offsets * (config.condition_jitter * problem.condition_jitter_scale).astype(starts.dtype)
     return starts, jax.tree.map(repeat, controllers), noise.reshape(N * M, 1, T, dU)
 
 
@@ -370,7 +373,7 @@ def deployed_policy(state: GPSState) -> policy_lib.PolicyState:
 def evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     """Noise-free rollouts with the mean action (thesis 5): local controllers and global
     policy (``deployed_policy``) on the training conditions, the global policy on
-    ``test_conditions`` [P, dC]; where the state keeps a moving average, the S-step's last
+    ``test_conditions`` [P, dC] (or ``Starts`` of them); where the state keeps a moving average, the S-step's last
     fit on both sets too (``last_fit_train``, ``last_fit_test``), so a run shows what the
     average changed at every iteration.
 
@@ -378,9 +381,9 @@ def evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     depends on the batch size, so separate calls would cost that many times as much).
     Returns a dict of Samples (each with M = 1) and their total costs [N or P]."""
     conditions, controllers, use_policy, last_fit = _evaluation_rows(problem, state, test_conditions)
-    noise = jnp.zeros((conditions.shape[0], 1, state.config.T, problem.env.dU))
+    noise = jnp.zeros((use_policy.shape[0], 1, state.config.T, problem.env.dU))
     samples = rollout_rows(problem, state, conditions, controllers, use_policy, noise, last_fit=last_fit)
-    return _evaluation_result(problem, samples, state.config.conditions, test_conditions.shape[0])
+    return _evaluation_result(problem, samples, state.config.conditions, start_conditions(test_conditions).shape[0])
 
 
 
@@ -393,7 +396,7 @@ def rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, co
     else with its local controller and its noise (zero noise: the controller's mean
     action). With ``policy_noise`` (static) the policy rows add their noise too, shaped by
     the policy's covariance: u = mu(o) + chol(Sigma^pi) eps (``config.policy_samples``).
-    conditions [R, dC]; controllers leading axis R; use_policy [R]; noise [R, 1, T, dU].
+    conditions [R, dC] (or ``Starts``); controllers leading axis R; use_policy [R]; noise [R, 1, T, dU].
     Under vmap every action is computed on every row (the policy is one small MLP per
     step beside the physics). -> Samples [R, 1, ...]."""
     network = policy_network(state.config, problem.env)
@@ -419,16 +422,34 @@ def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.
     an average: conditions [R, dC], controllers (the local ones for the first N rows, zeros
     never used on the policy rows), the policy-row flags [R] and the last-fit flags [R]
     (all False without an average)."""
-    N, P = state.config.conditions, test_conditions.shape[0]
-    tests = test_conditions.astype(problem.conditions.dtype)
-    conditions = [problem.conditions, problem.conditions, tests]
+    N, P = state.config.conditions, start_conditions(test_conditions).shape[0]
+    tests = _as_dtype(test_conditions, problem.conditions.dtype)
+    conditions = [problem.starts, problem.starts, tests]
     if state.policy_average is not None:
-        conditions += [problem.conditions, tests]
-    conditions = jnp.concatenate(conditions)
-    R = conditions.shape[0]
+        conditions += [problem.starts, tests]
+    conditions = concatenate_starts(problem.env, conditions)
+    R = N + N + P if state.policy_average is None else 3 * N + 2 * P
     zero_controller = jax.tree.map(lambda a: jnp.zeros((R - N,) + a.shape[1:], a.dtype), state.controllers)
     controllers = jax.tree.map(lambda a, z: jnp.concatenate([a, z]), state.controllers, zero_controller)
     return conditions, controllers, jnp.arange(R) >= N, jnp.arange(R) >= 2 * N + P
+
+
+def _as_dtype(starts, dtype):
+    """Conditions (or ``Starts``' conditions) as ``dtype``."""
+    if isinstance(starts, Starts):
+        return starts.replace(conditions=starts.conditions.astype(dtype))
+    return starts.astype(dtype)
+
+
+def concatenate_starts(env: Environment, parts: list):
+    """Rows of conditions [R_i, dC] or ``Starts`` -> one batch along the rows: conditions
+    where every part is conditions, else ``Starts`` (a part without states is reset here,
+    inside the program)."""
+    if not any(isinstance(part, Starts) for part in parts):
+        return jnp.concatenate(parts)
+    states = [start_states(env, part) for part in parts]
+    return Starts(conditions=jnp.concatenate([start_conditions(part) for part in parts]),
+                  states=jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *states))
 
 
 def _evaluation_result(problem: GPSProblem, samples: Samples, N: int, P: int) -> dict:
@@ -484,11 +505,12 @@ def sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditio
                        jnp.zeros(N * Mp, bool)))
     if test_conditions is not None:
         eval_conditions, eval_controllers, eval_policy, eval_last_fit = _evaluation_rows(problem, state, test_conditions)
-        R = eval_conditions.shape[0]
+        R = eval_policy.shape[0]
         groups.append((eval_conditions, eval_controllers, eval_policy, jnp.zeros((R, 1, T, dU), noise.dtype),
                        eval_last_fit))
-    conditions, controllers, use_policy, all_noise, last_fit = jax.tree.map(
-        lambda *parts: jnp.concatenate(parts), *groups)
+    conditions = concatenate_starts(problem.env, [group[0] for group in groups])
+    controllers, use_policy, all_noise, last_fit = jax.tree.map(
+        lambda *parts: jnp.concatenate(parts), *[group[1:] for group in groups])
     every = rollout_rows(problem, state, conditions, controllers, use_policy, all_noise, policy_noise=bool(Mp),
                          last_fit=last_fit)
     rows = lambda begin, end, shape: jax.tree.map(lambda a: a[begin:end].reshape(shape + a.shape[2:]), every)
@@ -497,6 +519,6 @@ def sample_and_evaluate(problem: GPSProblem, state: GPSState, key, test_conditio
     evaluation = None
     if test_conditions is not None:
         evaluation = _evaluation_result(problem, jax.tree.map(lambda a: a[N * (M + Mp):], every), N,
-                                        test_conditions.shape[0])
+                                        start_conditions(test_conditions).shape[0])
     return samples, policy_samples, evaluation
 

@@ -13,7 +13,10 @@ from gpsjax.core import policy as policy_lib, prior as prior_lib
 from gpsjax.iteration.config import GPSConfig
 from gpsjax.core.cost import CostFn
 from gpsjax.core.env import Environment
+from gpsjax.core.rollout import Starts, settle
 from gpsjax.core.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+_settle = jax.jit(settle)
 
 # GPSConfig options that move entries of the problem by a unit the problem gives, in its
 # field ``<option>_scale`` (GPSProblem, and Task for a run built from a task).
@@ -29,7 +32,10 @@ class GPSProblem:
     condition_jitter_scale: [dC] or None, the unit of ``GPSConfig.condition_jitter`` per
     condition value (0 where a value is never jittered; None: no value is);
     policy_input_noise_scale: [dO] or None, the unit of ``GPSConfig.policy_input_noise`` per
-    observation entry (0 where an entry is never noised; None: no entry is).
+    observation entry (0 where an entry is never noised; None: no entry is);
+    initial_states: None, or ``env.reset``'s states of ``conditions`` (leaves [N, ...]),
+    from which every rollout of a training condition then starts without resetting
+    again (``with_initial_states``; a jittered sampling start still resets).
     """
 
     env: Environment
@@ -37,6 +43,23 @@ class GPSProblem:
     cost_fn: CostFn = struct.field(pytree_node=False)
     condition_jitter_scale: Optional[jax.Array] = None
     policy_input_noise_scale: Optional[jax.Array] = None
+    initial_states: Any = None
+
+    @property
+    def starts(self):
+        """The training conditions [N, dC] as rollouts take them: ``Starts`` where the
+        problem keeps their initial states, else the conditions themselves."""
+        if self.initial_states is None:
+            return self.conditions
+        return Starts(conditions=self.conditions, states=self.initial_states)
+
+    def with_initial_states(self, settle_program=None) -> "GPSProblem":
+        """This problem with its conditions' initial states computed once (a contact
+        task's settle), so that no iteration simulates them again. ``settle_program``:
+        (env, conditions) -> ``Starts``, ``jax.jit(gpsjax.core.rollout.settle)`` unless given
+        (the training loop passes its trace-cached one)."""
+        settle_program = _settle if settle_program is None else settle_program
+        return self.replace(initial_states=settle_program(self.env, self.conditions).states)
 
 
 @struct.dataclass

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gpsjax.core import rollout as rollout_lib
 from gpsjax.run import checkpoint
 from gpsjax.iteration import gps
 from gpsjax.iteration.config import to_plain
@@ -363,7 +364,7 @@ def training_programs(trace_cache=None) -> TrainingPrograms:
 
 
 def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bool] = None,
-            trace_cache=None, keep_checkpoints: Optional[int] = None) -> Iterable[dict]:
+            trace_cache=None, keep_checkpoints: Optional[int] = None, settle_once: bool = True) -> Iterable[dict]:
     """Runs iterations start..iterations-1, saving after each; yields each metrics row.
 
     On an accelerator the next iteration is dispatched (JAX runs it asynchronously) before
@@ -379,6 +380,11 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
     to float rounding. ``overlap``: dispatch ahead of the file work (default: off the CPU).
     ``keep_checkpoints``: how many of the newest checkpoints stay (default None: every
     iteration's; best/ is a copy of its own and stays either way).
+    ``settle_once`` (default): the training and evaluation conditions' initial states
+    (``env.reset``: the contact tasks' settle) are simulated once, before the first
+    iteration, in a program of their own, and every rollout starts from them
+    (``gpsjax.core.rollout.Starts``); off, every rollout program resets its conditions
+    itself, as before. Numbers equal up to float rounding either way.
     ``trace_cache``: a gpsjax.run.trace_cache.TraceCache for the programs (default none: each
     start traces them; a program read back is the program traced, so its numbers equal
     a traced one's up to how XLA compiles it: identical in every run measured)."""
@@ -396,18 +402,21 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
     best = record["score"] if record is not None else np.inf
 
     iteration_program, evaluate_program, evaluating_program = training_programs(trace_cache)
+    problem = run.problem
+    if settle_once:
+        problem, tests = settled(problem, tests, trace_cache)
     # Each call does iteration i from its state: (state after it, its metrics, an evaluation).
     # The key depends only on (seed, iteration), so a resumed run draws what an
     # uninterrupted one would have drawn.
     if one_rollout:
         def call(state, i):
             # The evaluation it brings is of the state it starts from.
-            return evaluating_program(run.problem, state, jax.random.fold_in(base_key, i), tests)
+            return evaluating_program(problem, state, jax.random.fold_in(base_key, i), tests)
         lead = 1  # row i's evaluation, of the state after iteration i, comes with call i + 1
     else:
         def call(state, i):
-            state, metrics = iteration_program(run.problem, state, jax.random.fold_in(base_key, i))
-            return state, metrics, evaluate_program(run.problem, state, tests)
+            state, metrics = iteration_program(problem, state, jax.random.fold_in(base_key, i))
+            return state, metrics, evaluate_program(problem, state, tests)
         lead = 0  # row i's evaluation comes with call i
 
     calls = {}
@@ -439,6 +448,23 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
         if not overlap:
             dispatch(iteration + 1, state)
         yield row
+
+
+def settled(problem: GPSProblem, tests, trace_cache=None):
+    """(problem with its training conditions' initial states, ``Starts`` of the test
+    conditions [P, dC]): each condition's reset (a contact task's settle) simulated once,
+    both sets in one batch of one program of its own (through ``trace_cache`` when
+    given), for rollouts that then start from the states (``iterate``'s ``settle_once``)."""
+    settle_program = jax.jit(rollout_lib.settle) if trace_cache is None \
+        else trace_cache.wrap("settle", rollout_lib.settle)
+    # Both sets in one batch: one program to compile (a contact settle's compile is tens of
+    # seconds on a CPU), not one per set's shape.
+    N = problem.conditions.shape[0]
+    tests = jnp.asarray(tests, problem.conditions.dtype)
+    every = settle_program(problem.env, jnp.concatenate([problem.conditions, tests]))
+    rows = lambda part: jax.tree.map(lambda a: a[part], every.states)
+    return (problem.replace(initial_states=rows(slice(0, N))),
+            rollout_lib.Starts(conditions=tests, states=rows(slice(N, None))))
 
 
 def evaluation_conditions(run: Run) -> np.ndarray:

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gpsjax.iteration import phases
+from gpsjax.iteration import gps, phases
 from gpsjax.iteration.config import GPSConfig
 from gpsjax.iteration.state import GPSProblem
 from gpsjax.iteration.gps import evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state, place_state
@@ -619,3 +619,76 @@ def test_a_policy_prox_holds_later_fits_at_the_previous_fits_actions_but_not_the
     # Measured (CPU): later moves 9 % and 1 % of the first with the pull, 65 % and 30 % without.
     assert max(moved[1:]) < 0.2 * moved[0], moved
     assert all(np.isfinite(h["policy_loss"]) for h in history)
+
+
+def _settling_point_mass(traces: list):
+    """The point mass whose reset "settles": from the condition it is pushed toward the
+    origin for 20 steps and stopped, as a contact task's reset settles the hand (so a
+    reset's result is no copy of its condition). ``traces`` gets one entry each time the
+    reset is traced."""
+    env = point_mass()
+
+    def reset(params, condition):
+        traces.append(1)
+        pushed = jax.lax.fori_loop(0, 20, lambda _, x: env.step(params, x, -0.5 * x[:2]),
+                                   env.reset(params, condition))
+        return pushed.at[2:].set(0.0)
+
+    return env.replace(reset=reset)
+
+
+def test_initial_states_start_every_rollout_and_take_the_reset_out_of_the_programs():
+    """GPSProblem.with_initial_states: the conditions' reset runs once, in a program of its
+    own; the fused iteration (samples of the controllers, the evaluation of training and
+    test conditions) then starts every row from those states, whose reset it no longer
+    traces, and gives what resetting inside gives. Test conditions given as conditions
+    beside a problem with states are reset inside; jittered sampling starts too."""
+    from gpsjax.core.rollout import Starts, settle
+
+    traces = []
+    config = _config("badmm", conditions=2, samples=3, T=6)
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, 2))
+    tests = jnp.asarray(pointmass.TASK.test_conditions(0, 3))
+    problem = GPSProblem(env=_settling_point_mass(traces), conditions=conditions, cost_fn=point_mass_cost)
+    cached = problem.with_initial_states()
+    np.testing.assert_array_equal(cached.initial_states[:, 2:], 0.0)
+    assert np.abs(np.asarray(cached.initial_states[:, :2] - conditions)).min() > 0.01  # it did move
+    test_starts = settle(problem.env, tests)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(5)
+
+    def fused(problem, tests):
+        traces.clear()
+        out = jax.jit(gps._gps_iteration_evaluating)(problem, state, key, tests)
+        return out, len(traces)
+
+    (want_state, want_metrics, want_eval), resets = fused(problem, tests)
+    assert resets > 0
+    (got_state, got_metrics, got_eval), resets = fused(cached, test_starts)
+    assert resets == 0
+    (mixed_state, _, mixed_eval), resets = fused(cached, tests)
+    assert resets > 0  # the test conditions' reset, inside the program
+    for evaluation in (got_eval, mixed_eval):
+        for name in ("local", "policy_train", "policy_test"):
+            np.testing.assert_allclose(evaluation[name].X, want_eval[name].X, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got_metrics["sample_cost"], want_metrics["sample_cost"], rtol=1e-5)
+    np.testing.assert_allclose(got_state.controllers.k, want_state.controllers.k, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(mixed_state.controllers.k, want_state.controllers.k, rtol=1e-4, atol=1e-5)
+    # The samples start at the settled states, not at the conditions.
+    samples = phases.sample(cached, config, state.controllers, key)
+    np.testing.assert_allclose(samples.X[:, :, 0], np.broadcast_to(cached.initial_states[:, None], (2, 3, 4)))
+    # A jittered start is a new condition: it is reset, from its own jittered condition.
+    jitter = config.replace(condition_jitter=0.05)
+    scale = jnp.array([1.0, 0.0])
+    jittered = phases.sample(cached.replace(condition_jitter_scale=scale), jitter, state.controllers, key)
+    plain = phases.sample(problem.replace(condition_jitter_scale=scale), jitter, state.controllers, key)
+    np.testing.assert_allclose(jittered.X, plain.X, rtol=1e-6)
+    assert np.asarray(jittered.X[:, :, 0, 0]).std(axis=1).min() > 0
+    assert isinstance(cached.starts, Starts) and problem.starts is problem.conditions
+    # The training loop settles both sets in one batch: the same states as one set at a time.
+    from gpsjax.run import experiment
+
+    loop_problem, loop_tests = experiment.settled(problem, tests)
+    np.testing.assert_allclose(loop_problem.initial_states, cached.initial_states, rtol=1e-6)
+    np.testing.assert_allclose(loop_tests.states, test_starts.states, rtol=1e-6)
+    np.testing.assert_array_equal(loop_tests.conditions, tests)

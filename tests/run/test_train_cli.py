@@ -81,6 +81,19 @@ def test_resume_reproduces_an_uninterrupted_run(runs):
             np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
 
 
+def test_settling_in_every_rollout_program_learns_as_settling_once(runs, tmp_path):
+    """--no-settle-once: every rollout program resets its conditions itself (the loop
+    before the settle cache); the rows equal the default's, which starts them from states
+    simulated once (the point mass's reset is a copy, so up to rounding alone)."""
+    straight, _ = runs
+    inside = str(tmp_path / "inside")
+    assert _train("--iterations", "2", "--output", inside, "--no-settle-once") == 0
+    for row_a, row_b in zip(metric_rows(straight)[:2], metric_rows(inside), strict=True):
+        for key in row_a:
+            if key != "seconds":
+                np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
+
+
 @pytest.fixture(scope="module")
 def two_program_runs(tmp_path_factory):
     """The loop of --no-one-rollout: an iteration program and an evaluation program."""
