@@ -70,7 +70,6 @@ def main(argv=None) -> int:
         return phases_main(args)
 
     import jax
-    import jax.numpy as jnp
 
     import tasks
     from gpsjax.iteration.gps import evaluate, gps_iteration, gps_iteration_evaluating
@@ -143,16 +142,14 @@ def _problem_and_tests(run, settle_once: bool):
     builds them: with ``settle_once`` the conditions' initial states are simulated first,
     once (timed, compile included), and every program starts from them."""
     import jax
-    import jax.numpy as jnp
 
     from gpsjax.run import experiment
 
-    tests = jnp.asarray(experiment.evaluation_conditions(run))
     if not settle_once:
-        return run.problem, tests, None
+        return (*experiment.loop_inputs(run, settle_once=False), None)
     with Heartbeat("initial states (the settle), compile included"):
         began = time.perf_counter()
-        problem, tests = jax.block_until_ready(experiment.settled(run.problem, tests))
+        problem, tests = jax.block_until_ready(experiment.loop_inputs(run))
         seconds = time.perf_counter() - began
     say(f"  initial states simulated once: {seconds:.1f} s, compile included")
     return problem, tests, seconds

@@ -87,7 +87,6 @@ def loop_main(args) -> int:
     import concurrent.futures
 
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     import tasks
@@ -98,12 +97,12 @@ def loop_main(args) -> int:
     if args.policy_steps:
         overrides["policy_steps"] = args.policy_steps
     run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, 100, validation_conditions=20)
-    tests = jnp.asarray(experiment.evaluation_conditions(run))
+    problem, tests = experiment.loop_inputs(run, settle_once=False)
     print(f"{args.task}, {jax.devices()[0].device_kind}, N x M = {args.conditions} x {args.samples}, "
           f"T = {args.horizon}, {tests.shape[0]} evaluation conditions, the loop's iteration program", flush=True)
     print("the settle...", flush=True)
     began = time.perf_counter()
-    problem, starts = jax.block_until_ready(experiment.settled(run.problem, tests))
+    problem, starts = jax.block_until_ready(experiment.settled(problem, tests))
     settle_seconds = time.perf_counter() - began
     key = jax.random.PRNGKey(0)
     program = jax.jit(gps._gps_iteration_evaluating)

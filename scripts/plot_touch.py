@@ -45,13 +45,15 @@ def touch_trace(run, condition, program=None):
     from tasks import cylinder
 
     mj_model, _ = cylinder._model()
-    from gpsjax.run.experiment import evaluation_conditions
+    from gpsjax.run.experiment import evaluation_conditions, settled
 
     program = gps_iteration_evaluating if program is None else program
     tests = np.array(evaluation_conditions(run))  # a copy: row 0 becomes the fresh condition
     tests[0] = condition
+    # As the training loop passes them (its initial states settled once), so that its program serves.
+    problem, starts = settled(run.problem, jnp.asarray(tests))
     # The evaluation is noise-free: the key only draws the iteration's samples, unused here.
-    _, _, evaluation = program(run.problem, run.state, jax.random.PRNGKey(0), jnp.asarray(tests))
+    _, _, evaluation = program(problem, run.state, jax.random.PRNGKey(0), starts)
     policy_rows = evaluation["policy_test"]
     settle = jax.jit(cylinder.settle_taxels_fn(mj_model))(run.problem.env.params, jnp.asarray(condition))
     X, O, settle = (np.asarray(a) for a in jax.device_get((policy_rows.X[0, 0], policy_rows.O[0, 0], settle)))

@@ -395,16 +395,13 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
         overlap = jax.default_backend() != "cpu"
     base_key = jax.random.PRNGKey(run.seed)
     num_validation = int(run.validation_conditions.shape[0])
-    tests = jnp.asarray(evaluation_conditions(run))
+    problem, tests = loop_inputs(run, settle_once, trace_cache)
     # The score of what best/ holds, from its own record (prepare_directory made it agree
     # with best/ and the metrics on resume).
     record = read_best(run.directory) if start > 0 else None
     best = record["score"] if record is not None else np.inf
 
     iteration_program, evaluate_program, evaluating_program = training_programs(trace_cache)
-    problem = run.problem
-    if settle_once:
-        problem, tests = settled(problem, tests, trace_cache)
     # Each call does iteration i from its state: (state after it, its metrics, an evaluation).
     # The key depends only on (seed, iteration), so a resumed run draws what an
     # uninterrupted one would have drawn.
@@ -450,13 +447,24 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
         yield row
 
 
+_SETTLE = jax.jit(rollout_lib.settle)
+
+
+def loop_inputs(run: Run, settle_once: bool = True, trace_cache=None):
+    """(problem, evaluation batch) as ``iterate`` hands them to its programs: the batch is
+    ``evaluation_conditions``; with ``settle_once`` both are ``settled``. Whatever runs a
+    run's programs outside the loop (plot_touch, bench_gps) passes these, so it reuses the
+    program training compiled."""
+    tests = jnp.asarray(evaluation_conditions(run))
+    return settled(run.problem, tests, trace_cache) if settle_once else (run.problem, tests)
+
+
 def settled(problem: GPSProblem, tests, trace_cache=None):
     """(problem with its training conditions' initial states, ``Starts`` of the test
     conditions [P, dC]): each condition's reset (a contact task's settle) simulated once,
     both sets in one batch of one program of its own (through ``trace_cache`` when
     given), for rollouts that then start from the states (``iterate``'s ``settle_once``)."""
-    settle_program = jax.jit(rollout_lib.settle) if trace_cache is None \
-        else trace_cache.wrap("settle", rollout_lib.settle)
+    settle_program = _SETTLE if trace_cache is None else trace_cache.wrap("settle", rollout_lib.settle)
     # Both sets in one batch: one program to compile (a contact settle's compile is tens of
     # seconds on a CPU), not one per set's shape.
     N = problem.conditions.shape[0]
@@ -470,10 +478,7 @@ def settled(problem: GPSProblem, tests, trace_cache=None):
 def evaluation_conditions(run: Run) -> np.ndarray:
     """[P + V, dC]: the batch a run's ``evaluate`` takes, its unseen test conditions then
     its validation ones (validation rows ride in the unseen-test batch: one rollout call
-    either way). Whatever evaluates a run outside the loop (plot_touch, bench_gps) passes
-    this shape, so it reuses a program training compiled where a compile cache holds it:
-    the default loop's ``gps_iteration_evaluating`` (plot_touch), or the two-program loop's
-    ``evaluate``."""
+    either way); ``loop_inputs`` gives it as the training loop passes it."""
     if run.validation_conditions.shape[0] == 0:
         return np.asarray(run.test_conditions)
     return np.concatenate([run.test_conditions, run.validation_conditions])

@@ -178,10 +178,10 @@ def test_train_reads_its_traced_programs_back_with_equal_numbers(tmp_path, monke
               "--test-conditions", "2", "--validation-conditions", "0", "--iterations", "2", "--no-progress"]
     _fresh_process()
     assert train.main(common + ["--output", str(tmp_path / "a")]) == 0
-    assert "1 traced program stored" in capsys.readouterr().out  # the one-rollout iteration
+    assert "2 traced programs stored" in capsys.readouterr().out  # the settle, the one-rollout iteration
     _fresh_process()
     assert train.main(common + ["--output", str(tmp_path / "b")]) == 0
-    assert "1 traced program read back, tracing skipped" in capsys.readouterr().out
+    assert "2 traced programs read back, tracing skipped" in capsys.readouterr().out
     assert train.main(common + ["--output", str(tmp_path / "c"), "--no-trace-cache"]) == 0
     assert "traced program" not in capsys.readouterr().out
 

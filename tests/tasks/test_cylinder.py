@@ -329,7 +329,8 @@ run = experiment.load_run(root + "/straight", tasks.get)
 state = run.state
 tests = np.concatenate([run.test_conditions, run.validation_conditions])
 trained_programs = gps_iteration_evaluating._cache_size()
-_, _, result = gps_iteration_evaluating(run.problem, state, jax.random.PRNGKey(0), jnp.asarray(tests))
+problem, starts = experiment.loop_inputs(run)
+_, _, result = gps_iteration_evaluating(problem, state, jax.random.PRNGKey(0), starts)
 network = policy_network(state.config, run.problem.env)
 mean = jax.jit(jax.vmap(jax.vmap(lambda o: network.mean(state.policy, o))))
 out = dict(train_conditions=np.asarray(run.problem.conditions), test_conditions=tests,
@@ -515,7 +516,10 @@ def test_touch_trace_of_a_diverged_rollout_is_not_finite(monkeypatch):
     T, dO = 5, 60
     rows = Samples(X=np.zeros((1, 1, T, 14)), U=np.zeros((1, 1, T, 6)), O=np.zeros((1, 1, T, dO)),
                    valid=np.zeros((1, 1), bool))
+    from gpsjax.run import experiment
+
     monkeypatch.setattr(cylinder, "settle_taxels_fn", lambda mj_model: lambda params, c: np.ones((3, 92)))
+    monkeypatch.setattr(experiment, "settled", lambda problem, tests: (problem, tests))  # no simulator here
     run = SimpleNamespace(test_conditions=np.zeros((1, 10)), validation_conditions=np.zeros((0, 10)),
                           problem=SimpleNamespace(env=SimpleNamespace(params=None)), state=None)
     program = lambda problem, state, key, tests: (state, {}, {"policy_test": rows})  # the training's signature

@@ -84,9 +84,8 @@ def test_a_loaded_run_evaluates_with_the_training_runs_program(finger_runs):
     run = experiment.load_run(straight, tasks.get)
     assert run.config.policy_hidden == (16,)
     compiled = gps_iteration_evaluating._cache_size()
-    tests = np.concatenate([run.test_conditions, run.validation_conditions])  # train.py's batch
-    _, _, evaluation = gps_iteration_evaluating(run.problem, run.state, jax.random.PRNGKey(0),
-                                                jax.numpy.asarray(tests))
+    problem, tests = experiment.loop_inputs(run)  # train.py's batch, as its loop passes it
+    _, _, evaluation = gps_iteration_evaluating(problem, run.state, jax.random.PRNGKey(0), tests)
     assert gps_iteration_evaluating._cache_size() == compiled
     assert np.isfinite(np.asarray(evaluation["policy_test"].X)).all()
 
