@@ -61,8 +61,15 @@ class Starts:
 
 def settle(env: Environment, conditions: jax.Array) -> Starts:
     """Starts of conditions [R, dC]: ``env.reset`` of each, once (jit it to run it once
-    as its own program)."""
-    return Starts(conditions=conditions, states=jax.vmap(lambda c: env.reset(env.params, c))(conditions))
+    as its own program).
+
+    Traced with full float32 matrix products, as the iteration program traces the reset
+    when it settles inside (``gps._iterate``): on a GPU JAX's default would let the
+    settle's physics run its products in TF32, and every rollout of the run would start
+    from those states."""
+    with jax.default_matmul_precision("highest"):
+        states = jax.vmap(lambda c: env.reset(env.params, c))(conditions)
+    return Starts(conditions=conditions, states=states)
 
 
 def start_conditions(starts) -> jax.Array:

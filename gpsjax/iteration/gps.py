@@ -22,7 +22,7 @@ from gpsjax.iteration import algorithms, phases, policy_inputs
 from gpsjax.core import prior as prior_lib
 from gpsjax.iteration.config import GPSConfig
 from gpsjax.core.env import trace_step
-from gpsjax.core.rollout import start_conditions
+from gpsjax.core.rollout import Starts, start_conditions
 from gpsjax.iteration.state import SCALED_OPTIONS, GPSProblem, GPSState, PreviousIteration
 from gpsjax.core.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
@@ -133,11 +133,28 @@ def check_fits(problem: GPSProblem, state: GPSState, test_conditions: Optional[j
         raise ValueError(f"the problem has training conditions of shape {tuple(conditions.shape)}, but the state "
                          f"was made for config.conditions={config.conditions}")
     check_controllers(state.controllers, config, problem.env.dX, problem.env.dU, what="state.controllers")
+    _check_states_match(problem.initial_states, conditions.shape[0], "problem.initial_states",
+                        "the training conditions")
     if test_conditions is not None:
         tests = start_conditions(test_conditions)
         if jnp.ndim(tests) != 2 or jnp.shape(tests)[1] != conditions.shape[1]:
             raise ValueError(f"test_conditions must be [P, dC={conditions.shape[1]}], the training conditions' "
                              f"width, got {tuple(jnp.shape(tests))}")
+        if isinstance(test_conditions, Starts):
+            _check_states_match(test_conditions.states, tests.shape[0], "test_conditions.states",
+                                "its conditions")
+
+
+def _check_states_match(states, rows: int, what: str, of: str) -> None:
+    """A one-line ValueError where settled states (leaves [R, ...]) are not one per
+    condition: e.g. a problem whose conditions were replaced after ``with_initial_states``
+    would otherwise start its rollouts from another set's states."""
+    if states is None:
+        return
+    counts = {int(jnp.shape(leaf)[0]) if jnp.ndim(leaf) else None for leaf in jax.tree.leaves(states)}
+    if counts != {rows}:
+        raise ValueError(f"{what} hold {sorted(counts, key=str)} rows, not one per row of {of} ({rows}): "
+                         f"settle them again (GPSProblem.with_initial_states)")
 
 
 @jax.jit

@@ -62,7 +62,10 @@ def shard_state(state, mesh: Mesh):
 
 
 def shard_problem(problem, mesh: Mesh):
-    """Training conditions sharded like the state; the system parameters replicated."""
+    """Training conditions (and their initial states, where settled once) sharded like the
+    state; the system parameters replicated."""
     n = problem.conditions.shape[0]
+    states = problem.initial_states
     return problem.replace(conditions=_place(problem.conditions, mesh, n, True),
+                           initial_states=None if states is None else _place(states, mesh, n, True),
                            env=problem.env.replace(params=_place(problem.env.params, mesh, n, False)))

@@ -395,7 +395,8 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
         overlap = jax.default_backend() != "cpu"
     base_key = jax.random.PRNGKey(run.seed)
     num_validation = int(run.validation_conditions.shape[0])
-    problem, tests = loop_inputs(run, settle_once, trace_cache)
+    # A finished run (resumed at its last iteration) has nothing to settle for.
+    problem, tests = loop_inputs(run, settle_once and start < run.iterations, trace_cache)
     # The score of what best/ holds, from its own record (prepare_directory made it agree
     # with best/ and the metrics on resume).
     record = read_best(run.directory) if start > 0 else None
@@ -470,9 +471,31 @@ def settled(problem: GPSProblem, tests, trace_cache=None):
     N = problem.conditions.shape[0]
     tests = jnp.asarray(tests, problem.conditions.dtype)
     every = settle_program(problem.env, jnp.concatenate([problem.conditions, tests]))
+    _warn_unsettled(every.states, N)
     rows = lambda part: jax.tree.map(lambda a: a[part], every.states)
     return (problem.replace(initial_states=rows(slice(0, N))),
             rollout_lib.Starts(conditions=tests, states=rows(slice(N, None))))
+
+
+def unsettled_rows(states) -> np.ndarray:
+    """[R] bool: the rows of settled states (leaves [R, ...]) with a non-finite float."""
+    leaves = jax.tree.leaves(states)
+    bad = np.zeros(np.shape(leaves[0])[0], bool)
+    for leaf in leaves:
+        if jnp.issubdtype(leaf.dtype, jnp.inexact):
+            bad |= ~np.isfinite(np.asarray(leaf)).reshape(bad.shape[0], -1).all(axis=1)
+    return bad
+
+
+def _warn_unsettled(states, num_training: int) -> None:
+    """A warning where a condition's settle diverged: every rollout from it then counts as
+    diverged in every iteration (the metrics' invalid counts), so the user hears it once
+    here rather than reading the same count in every row."""
+    bad = unsettled_rows(states)
+    if bad.any():
+        warn(f"the settle diverged (a non-finite state) for {int(bad[:num_training].sum())} of {num_training} "
+             f"training and {int(bad[num_training:].sum())} of {bad.shape[0] - num_training} evaluation "
+             f"conditions; their rollouts count as diverged in every iteration")
 
 
 def evaluation_conditions(run: Run) -> np.ndarray:

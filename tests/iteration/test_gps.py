@@ -692,3 +692,89 @@ def test_initial_states_start_every_rollout_and_take_the_reset_out_of_the_progra
     np.testing.assert_allclose(loop_problem.initial_states, cached.initial_states, rtol=1e-6)
     np.testing.assert_allclose(loop_tests.states, test_starts.states, rtol=1e-6)
     np.testing.assert_array_equal(loop_tests.conditions, tests)
+
+
+def _dot_precisions(lowered_text: str) -> set:
+    """The precisions of every dot_general in a lowered program's StableHLO."""
+    return {line.split("precision = [")[1].split("]")[0] for line in lowered_text.splitlines()
+            if "dot_general" in line}
+
+
+def test_the_settle_runs_its_products_at_full_float32_as_the_iteration_does():
+    """A settle run once (rollout.settle, its own program) traces the reset's matrix
+    products as the iteration program traces them when it settles inside: at full float32
+    (HIGHEST), not the default that lets a GPU use TF32. The lowered StableHLO is the
+    truth; the same reset jitted bare shows the default, so the check can tell them."""
+    from gpsjax.core.rollout import settle
+
+    env = point_mass()
+    mixing = jnp.asarray([[0.9, 0.1], [-0.2, 1.1]])
+
+    def reset(params, condition):
+        state = env.reset(params, condition)
+        return state.at[:2].set(mixing @ state[:2])
+
+    mixed = env.replace(reset=reset)
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, 2))
+    bare = jax.jit(jax.vmap(lambda c: mixed.reset(mixed.params, c))).lower(conditions).as_text()
+    assert _dot_precisions(bare) == {"DEFAULT, DEFAULT"}
+    assert _dot_precisions(jax.jit(settle).lower(mixed, conditions).as_text()) == {"HIGHEST, HIGHEST"}
+    inside = jax.jit(gps._iterate).lower(GPSProblem(env=mixed, conditions=conditions, cost_fn=point_mass_cost),
+                                         init_gps_state(GPSProblem(env=mixed, conditions=conditions,
+                                                                   cost_fn=point_mass_cost),
+                                                        _config("badmm", conditions=2, samples=2, T=3),
+                                                        jax.random.PRNGKey(0)),
+                                         jax.random.PRNGKey(1)).as_text()
+    assert _dot_precisions(inside) == {"HIGHEST, HIGHEST"}
+
+
+def test_settled_states_that_do_not_match_their_conditions_are_refused_in_one_line():
+    """States settled for one set of conditions, then handed with another (conditions
+    replaced after with_initial_states, or Starts cut short), would start rollouts from
+    the wrong states: the iteration and the evaluation refuse them, naming the field."""
+    from gpsjax.core.rollout import Starts, settle
+
+    config = _config("badmm", conditions=2, samples=2, T=4)
+    conditions = jnp.asarray(pointmass.TASK.training_conditions(0, 3))
+    problem = GPSProblem(env=point_mass(), conditions=conditions[:2], cost_fn=point_mass_cost)
+    state = init_gps_state(problem, config, jax.random.PRNGKey(0))
+    stale = problem.with_initial_states().replace(conditions=conditions)  # 3 conditions, 2 states
+    three = init_gps_state(problem.replace(conditions=conditions), config.replace(conditions=3),
+                           jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"problem.initial_states hold \[2\] rows, not one per row of the "
+                                         r"training conditions \(3\)"):
+        gps_iteration(stale, three, jax.random.PRNGKey(1))
+    tests = settle(problem.env, conditions)
+    short = Starts(conditions=tests.conditions, states=tests.states[:2])
+    with pytest.raises(ValueError, match=r"test_conditions.states hold \[2\] rows.*its conditions \(3\)"):
+        evaluate(problem, state, short)
+    evaluate(problem, state, tests)  # the matching ones go through
+
+
+def test_a_diverged_settle_is_said_once_and_its_rollouts_count_as_diverged(capsys):
+    """A condition whose settle ends in a non-finite state (here: a reset that takes the
+    square root of a condition value, negative for one training and one test condition)
+    is named once, by count, when the loop settles; every rollout from it then counts as
+    diverged in the iteration's metrics rather than entering a fit."""
+    from gpsjax.run import experiment
+
+    env = point_mass()
+
+    def reset(params, condition):
+        state = env.reset(params, condition)
+        return state.at[0].set(jnp.sqrt(condition[0]))
+
+    conditions = jnp.asarray([[0.5, 0.2], [-0.5, 0.1]])
+    tests = jnp.asarray([[0.3, 0.0], [0.4, -0.1], [-0.2, 0.3]])
+    problem = GPSProblem(env=env.replace(reset=reset), conditions=conditions, cost_fn=point_mass_cost)
+    settled_problem, settled_tests = experiment.settled(problem, tests)
+    assert "warning: the settle diverged (a non-finite state) for 1 of 2 training and 1 of 3 evaluation " \
+           "conditions" in capsys.readouterr().err
+    np.testing.assert_array_equal(experiment.unsettled_rows(settled_tests.states), [False, False, True])
+    config = _config("badmm", conditions=2, samples=3, T=4)
+    state = init_gps_state(settled_problem, config, jax.random.PRNGKey(0))
+    _, metrics, evaluation = gps_iteration_evaluating(settled_problem, state, jax.random.PRNGKey(1), settled_tests)
+    assert int(metrics["invalid_samples"]) == 3  # the second condition's 3 samples
+    assert not bool(evaluation["policy_test"].valid[2]) and bool(evaluation["policy_test"].valid[:2].all())
+    experiment.settled(problem.replace(conditions=conditions[:1]), tests[:2])
+    assert "warning" not in capsys.readouterr().err

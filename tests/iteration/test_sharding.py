@@ -46,6 +46,10 @@ SCRIPT = textwrap.dedent("""
     kept = placed.controllers.K.sharding == sharded.controllers.K.sharding
     beside = placed.iteration.sharding.device_set == sharded.controllers.K.sharding.device_set
     assert kept and beside, (placed.controllers.K.sharding, placed.iteration.sharding)
+    # Initial states settled once are per condition: spread like the conditions.
+    settled = sharding.shard_problem(problem.with_initial_states(), mesh)
+    assert settled.initial_states.sharding == settled.conditions.sharding, settled.initial_states.sharding
+    assert len(settled.initial_states.sharding.device_set) == 4
     a, b = jax.device_get(runs["single"]), jax.device_get(runs["sharded"])
     diff = max(float(np.max(np.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
                if np.issubdtype(np.asarray(x).dtype, np.floating))
