@@ -39,7 +39,6 @@ import functools
 import hashlib
 import importlib.metadata
 import inspect
-import marshal
 import os
 import pathlib
 import pickle
@@ -121,7 +120,7 @@ def _fingerprint(value, digest, depth: int = 0) -> None:
             _fingerprint(part, digest, depth + 1)
     elif isinstance(value, types.FunctionType):
         digest.update(f"function:{value.__module__}.{value.__qualname__};".encode())
-        digest.update(marshal.dumps(value.__code__))
+        _fingerprint_code(value.__code__, digest)
         _fingerprint(value.__defaults__, digest, depth + 1)
         _fingerprint(value.__kwdefaults__, digest, depth + 1)
         for cell in value.__closure__ or ():
@@ -132,6 +131,32 @@ def _fingerprint(value, digest, depth: int = 0) -> None:
             _fingerprint(contents, digest, depth + 1)
     else:
         raise Unkeyable(f"cannot key a static {type(value).__name__}")
+
+
+def _fingerprint_code(code: types.CodeType, digest) -> None:
+    """Feeds a code object's bytecode, names and constants (nested code objects too) into
+    ``digest``. Not ``marshal.dumps``: marshal marks an object it may meet again by its
+    reference count, so one function marshals to other bytes once more of the process
+    refers to its constants (a second run in one process missed the cache so)."""
+    digest.update(f"code:{code.co_argcount},{code.co_posonlyargcount},{code.co_kwonlyargcount},"
+                  f"{code.co_flags};".encode())
+    digest.update(code.co_code)
+    for names in (code.co_names, code.co_varnames, code.co_freevars, code.co_cellvars):
+        digest.update(("names:" + ",".join(names) + ";").encode())
+    for constant in code.co_consts:
+        _fingerprint_constant(constant, digest)
+
+
+def _fingerprint_constant(constant, digest) -> None:
+    if isinstance(constant, types.CodeType):
+        _fingerprint_code(constant, digest)
+    elif isinstance(constant, (tuple, frozenset)):
+        items = constant if isinstance(constant, tuple) else sorted(constant, key=repr)
+        digest.update(f"{type(constant).__name__}[{len(items)}];".encode())
+        for item in items:
+            _fingerprint_constant(item, digest)
+    else:  # None, Ellipsis, bool, int, float, complex, str, bytes: their repr is their value
+        digest.update(f"{type(constant).__name__}:{constant!r};".encode())
 
 
 def _static_functions(tree, seen=None) -> list:

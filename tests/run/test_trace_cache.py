@@ -2,6 +2,7 @@
 numbers of the program traced afresh without tracing its Python, and anything its key
 covers that changes (a source file, a shape) or a corrupt entry makes it trace again."""
 
+import hashlib
 import json
 
 import jax
@@ -135,6 +136,36 @@ def test_the_key_is_the_same_in_a_new_process(tmp_path):
             "print(digest.hexdigest(), hashlib.sha256(cache._environment_key(functions).encode()).hexdigest())\n")
     keys = [out.split() for out in fresh_process_outputs(code)]
     assert keys[0] == keys[1] and len(keys[0]) == 2
+
+
+def _compiled_function(source: str):
+    namespace = {}
+    exec(compile(source, "<trace-cache test>", "exec"), namespace)
+    return namespace["f"]
+
+
+def _function_fingerprint(function) -> str:
+    digest = hashlib.sha256()
+    trace_cache._fingerprint(function, digest)
+    return digest.hexdigest()
+
+
+def test_a_function_keys_alike_however_much_of_the_process_refers_to_its_constants():
+    """A function's part of the key depends on its code, not on the reference counts of
+    its constants (which marshal.dumps, the key's former basis, writes into its bytes:
+    there a second train.py run in one process missed the cache of the first), and
+    changes with its code."""
+    source = "def f(x):\n    return (x, 'a string with spaces', 2.5, (1, 'a tuple with spaces'))\n"
+    function = _compiled_function(source)
+    before = _function_fingerprint(function)
+    held = list(function.__code__.co_consts) * 3  # more of the process refers to them
+    assert _function_fingerprint(function) == before
+    assert _function_fingerprint(_compiled_function(source)) == before
+    assert _function_fingerprint(_compiled_function(source.replace("2.5", "2.6"))) != before
+    nested = "def f(x):\n    g = lambda y: y * {}\n    return g(x)\n"
+    assert _function_fingerprint(_compiled_function(nested.format(3))) != \
+        _function_fingerprint(_compiled_function(nested.format(4)))  # a nested code object's constant
+    del held
 
 
 def test_a_program_the_key_cannot_cover_runs_as_a_plain_jit(tiny_run, tmp_path):
