@@ -592,7 +592,7 @@ def _simulate(parser: OneLineParser, args, task):
     from gpsjax.run import checkpoint, experiment, run_config
 
     try:
-        run = experiment.load_run(args.source, task)
+        run = experiment.load_run(args.source, task, best=args.best)
     except (run_config.RunError, checkpoint.CheckpointError, ValueError) as error:
         parser.fail(str(error))
     env, T = run.problem.env, int(run.config.T)
@@ -615,6 +615,8 @@ def main(argv=None) -> int:
                         help="a run directory, or a rollout (.npz) that --save-rollout wrote")
     parser.add_argument("--conditions", type=positive_int, help="fresh unseen conditions (clips; default 4)")
     parser.add_argument("--seed", type=non_negative_int, help="seed of the fresh conditions (default 0)")
+    parser.add_argument("--best", action="store_true",
+                        help="the best validation iteration's policy (best/) instead of the last checkpoint's")
     parser.add_argument("--output", help="video path, .mp4 or .gif (default RUN_DIR/policy.mp4, or .gif "
                                          "without imageio-ffmpeg)")
     parser.add_argument("--fps", type=positive_float,
@@ -644,6 +646,8 @@ def main(argv=None) -> int:
         for flag, value in (("--conditions", args.conditions), ("--seed", args.seed)):
             if value is not None:
                 parser.fail(f"{flag} chooses the conditions of a new rollout; {args.source} holds its own")
+        if args.best:
+            parser.fail(f"--best chooses the policy of a new rollout; {args.source} holds its own")
     if args.save_rollout is not None:  # what only a picture uses would be ignored
         given = [flag for flag, value in (("--fps", args.fps), ("--width", args.width), ("--height", args.height),
                                           ("--camera", args.camera), ("--taxels", args.taxels)) if value is not None]

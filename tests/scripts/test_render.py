@@ -304,6 +304,7 @@ def test_saved_rollout_misuse_is_one_line(finger_run, tmp_path, capsys):
         ([saved, "--conditions", "3", "--final-frame", png], "holds its own"),
         ([saved, "--seed", "3", "--final-frame", png], "holds its own"),
         ([saved, "--save-rollout", str(tmp_path / "again.npz")], "is a saved rollout already"),
+        ([saved, "--best", "--final-frame", png], "--best chooses the policy of a new rollout"),
         ([saved], "needs --output or --final-frame"),
         ([finger_run, "--save-rollout", saved], "already exists"),
         ([finger_run, "--save-rollout", str(tmp_path / "r.txt")], "must end in .npz"),
@@ -339,6 +340,45 @@ def test_saved_rollout_misuse_is_one_line(finger_run, tmp_path, capsys):
         patch.setattr(render, "select_gl_backend", lambda: "none")
         assert "clip(s) 2 of" in _one_line_exit(capsys, [str(tmp_path / "nan.npz"), "--final-frame", png])
     assert not os.path.exists(png)
+
+
+class _Recorded(Exception):
+    """Stops render.py where it would simulate, with the policy it was about to roll out."""
+
+
+def test_best_rolls_out_the_best_validation_iterations_policy(finger_run, tmp_path, capsys, monkeypatch):
+    """--best renders best/'s policy, not the latest checkpoint's: here checkpoint 2 holds
+    a policy with every weight zeroed and best/ checkpoint 1's; a run with no best
+    iteration is refused in one line. (The simulation is stopped before it starts: what is
+    asked is which policy it would roll out.)"""
+    import shutil
+
+    import jax
+    import jax.numpy as jnp
+
+    directory = str(tmp_path / "finger")
+    shutil.copytree(finger_run, directory)
+    out = str(tmp_path / "r.npz")
+    assert "has no best iteration" in _one_line_exit(capsys, [directory, "--best", "--save-rollout", out])
+    run = experiment.load_run(directory, tasks.get)
+    first = run.state.policy.params
+    zeroed = run.state.replace(policy=run.state.policy.replace(params=jax.tree.map(jnp.zeros_like, first)))
+    checkpoint.save(os.path.join(directory, run_files.CHECKPOINTS), 2, zeroed, run.identity)
+    run_files.save_best(directory, 1, 0.5)
+
+    def recorded(env, network, policy, conditions, T):
+        raise _Recorded(policy.params)
+
+    monkeypatch.setattr(render, "record_policy", recorded)
+    rolled = {}
+    for name, argv in (("best", ["--best"]), ("latest", [])):
+        with pytest.raises(_Recorded) as stop:
+            render.main([directory, "--save-rollout", out, "--no-progress"] + argv)
+        rolled[name] = jax.tree.leaves(stop.value.args[0])
+    assert all(np.array_equal(a, b) for a, b in zip(rolled["best"], jax.tree.leaves(first)))
+    assert any(np.abs(np.asarray(a)).max() > 0 for a in rolled["best"])
+    assert all(not np.asarray(a).any() for a in rolled["latest"])
+    assert not os.path.exists(out)
 
 
 @needs_gl
