@@ -217,16 +217,17 @@ def write_new_json(path: str, record: dict) -> None:
     _write_new(path, ".json", write)
 
 
-def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_cache):
-    """A saved run (its latest checkpoint, or best/ with ``best``) with the compile cache
-    on, or the parser's one-line error for a bad run directory or checkpoint."""
+def load_run_or_fail(parser: OneLineParser, run_dir: str, best: bool, compile_cache, after=None):
+    """A saved run (its latest checkpoint, best/ with ``best``, or the checkpoint after
+    ``after`` iterations) with the compile cache on, or the parser's one-line error for a
+    bad run directory or checkpoint."""
     import tasks
     from gpsjax.run import experiment, run_config
     from gpsjax.run.checkpoint import CheckpointError
 
     try:
         experiment.enable_compile_cache(compile_cache)
-        return experiment.load_run(run_dir, tasks.get, best=best)
+        return experiment.load_run(run_dir, tasks.get, best=best, after=after)
     except (run_config.RunError, CheckpointError) as error:
         parser.fail(str(error))
 

@@ -44,6 +44,9 @@ def main(argv=None) -> int:
                         help="seed of the fresh unseen conditions (not of the training rows)")
     parser.add_argument("--best", action="store_true",
                         help="the best validation iteration's policy (best/) instead of the last")
+    parser.add_argument("--checkpoint", type=positive_int, metavar="K",
+                        help="the policy after K iterations (checkpoints/K; the console's iteration K) "
+                             "instead of the last")
     parser.add_argument("--last-fit", action="store_true",
                         help="the S-step's last fit instead of the deployed policy, where the run keeps a "
                              "moving average of its fits (policy_average_decay > 0)")
@@ -60,6 +63,8 @@ def main(argv=None) -> int:
         problem = new_file_problem(flag, path)
         if problem:
             parser.fail(problem)
+    if args.best and args.checkpoint is not None:
+        parser.fail("--best and --checkpoint each choose the policy: pass one")
     if args.per_condition is not None and args.json is not None and \
             os.path.abspath(args.per_condition) == os.path.abspath(args.json):
         parser.fail("--per-condition and --json name the same file")
@@ -72,7 +77,7 @@ def main(argv=None) -> int:
     from gpsjax.iteration.gps import evaluate
 
     with Heartbeat("loading the run"):  # its scene and conditions are built (compiled) again
-        run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache)
+        run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache, args.checkpoint)
     try:  # a batch no device holds is refused before it is drawn or compiled
         experiment.check_memory(run.config, run.problem.env, args.conditions, advice="use fewer --conditions")
     except experiment.RunError as error:

@@ -594,10 +594,13 @@ def interrupts_deferred():
                 raise KeyboardInterrupt
 
 
-def load_run(directory: str, tasks: TaskSource, best: bool = False) -> Run:
+def load_run(directory: str, tasks: TaskSource, best: bool = False, after: Optional[int] = None) -> Run:
     """Rebuilds a saved run from its record and restores its latest checkpoint (with
-    ``best``, the checkpoint of its best validation iteration). ``tasks``: the run's Task,
-    or a resolver name -> Task for the name run.json stores (``tasks.get``)."""
+    ``best``, the checkpoint of its best validation iteration; with ``after`` = K, the
+    checkpoint after K iterations, ``checkpoints/K``). ``tasks``: the run's Task, or a
+    resolver name -> Task for the name run.json stores (``tasks.get``)."""
+    if best and after is not None:
+        raise RunError("load_run takes best or after, not both")
     path = os.path.join(directory, RUN_RECORD)
     stored = read_run_record(path)
     task = resolve_task(stored["task"], tasks, path)
@@ -619,6 +622,14 @@ def load_run(directory: str, tasks: TaskSource, best: bool = False) -> Run:
             raise checkpoint.CheckpointError(f"{error}; python scripts/train.py --resume --output {directory} "
                                              f"rebuilds {BEST}/ from checkpoints/") from None
     else:
-        _, restored = checkpoint.restore(os.path.join(directory, CHECKPOINTS), run.state, identity=run.identity)
+        kept = os.path.join(directory, CHECKPOINTS)
+        if after is not None and os.path.isdir(kept) and after not in checkpoint.steps(kept):
+            steps = checkpoint.steps(kept)
+            have = f"{steps[0]}-{steps[-1]}" if len(steps) > 2 and steps == list(range(steps[0], steps[-1] + 1)) \
+                else ", ".join(map(str, steps))
+            raise checkpoint.CheckpointError(
+                f"no checkpoint after {after} iterations in {kept} (it keeps {have or 'none'}"
+                f"{'; --keep-checkpoints removes older ones' if steps and after < steps[0] else ''})")
+        _, restored = checkpoint.restore(kept, run.state, after, identity=run.identity)
     run.state = place_state(restored)
     return run

@@ -212,6 +212,32 @@ def test_best_is_chosen_by_valid_validation_rollouts_and_survives_resume(tmp_pat
     assert "after 1 iterations" in capsys.readouterr().out
 
 
+def test_evaluate_checkpoint_k_is_the_policy_after_k_iterations(runs, capsys, tmp_path):
+    """evaluate.py --checkpoint K evaluates checkpoints/K: its seen rows are the metrics
+    line of iteration K (counted from 1; that line's evaluation is of the state after it,
+    a record the training wrote); a checkpoint the run no longer keeps, or --best beside
+    it, is refused in one line."""
+    straight, resumed = runs
+    table_path = str(tmp_path / "k2.json")
+    assert evaluate_script.main([straight, "--checkpoint", "2", "--conditions", "3", "--json", table_path]) == 0
+    assert "after 2 iterations" in capsys.readouterr().out
+    table, row = json.load(open(table_path)), metric_rows(straight)[1]
+    assert table["iteration"] == 2
+    for key in ("local", "policy_train"):
+        assert table["rows"][key]["cost"] == pytest.approx(row[f"{key}_cost"], rel=1e-5), key
+        assert table["rows"][key]["final_distance"] == pytest.approx(row[f"{key}_final_distance"], rel=1e-5), key
+    assert table["rows"]["policy_train"]["cost"] != pytest.approx(metric_rows(straight)[3]["policy_train_cost"],
+                                                                  rel=1e-5)  # not the last checkpoint's
+    for argv, message in (([resumed, "--checkpoint", "2"], "no checkpoint after 2 iterations in "),
+                          ([resumed, "--checkpoint", "2"], "(it keeps 4; --keep-checkpoints removes older ones)"),
+                          ([straight, "--checkpoint", "9"], "(it keeps 1-4)"),
+                          ([straight, "--checkpoint", "2", "--best"], "--best and --checkpoint each choose")):
+        with pytest.raises(SystemExit) as exit_info:
+            evaluate_script.main(argv)
+        err = capsys.readouterr().err.strip()
+        assert exit_info.value.code == 2 and message in err and len(err.splitlines()) == 1, (argv, err)
+
+
 def test_evaluate_script_prints_table(runs, capsys):
     straight, _ = runs
     assert evaluate_script.main([straight, "--conditions", "5", "--seed", "3"]) == 0
