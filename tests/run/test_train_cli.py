@@ -81,13 +81,27 @@ def test_resume_reproduces_an_uninterrupted_run(runs):
             np.testing.assert_allclose(row_a[key], row_b[key], rtol=1e-5, atol=1e-7, err_msg=key)
 
 
-def test_settling_in_every_rollout_program_learns_as_settling_once(runs, tmp_path):
+def test_settling_in_every_rollout_program_learns_as_settling_once(runs, tmp_path, monkeypatch):
     """--no-settle-once: every rollout program resets its conditions itself (the loop
     before the settle cache); the rows equal the default's, which starts them from states
-    simulated once (the point mass's reset is a copy, so up to rounding alone)."""
+    simulated once (the point mass's reset is a copy, so up to rounding alone; the
+    iteration's equality with a reset that moves the state is test_gps's). The default
+    loop settles once per run, both sets together; --no-settle-once never."""
+    from gpsjax.run import experiment
+
     straight, _ = runs
+    calls, real = [], experiment.settled
+
+    def settled(problem, tests, trace_cache=None):
+        calls.append((problem.conditions.shape[0], tests.shape[0]))
+        return real(problem, tests, trace_cache)
+
+    monkeypatch.setattr(experiment, "settled", settled)
+    assert _train("--iterations", "1", "--output", str(tmp_path / "once")) == 0
+    assert calls == [(4, 8 + 20)]  # 4 training conditions; 8 unseen and 20 validation ones
     inside = str(tmp_path / "inside")
     assert _train("--iterations", "2", "--output", inside, "--no-settle-once") == 0
+    assert len(calls) == 1
     for row_a, row_b in zip(metric_rows(straight)[:2], metric_rows(inside), strict=True):
         for key in row_a:
             if key != "seconds":
