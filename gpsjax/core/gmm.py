@@ -85,13 +85,19 @@ def _component_log_densities(gmm: GaussianMixture, points: jax.Array) -> jax.Arr
     diag = jnp.diagonal(chol, axis1=-2, axis2=-1)
     ok = jnp.all(jnp.isfinite(chol), axis=(-2, -1)) & jnp.all(diag > 0, axis=-1)
     chol = jnp.where(ok[:, None, None], chol, _eye_like(d, points.dtype))
+    # L^-1 once per component, then one matrix product over all points: a triangular solve
+    # with P right-hand sides is D sequential passes over a [D, P] block (on CPU a
+    # substitution loop, linalg.py), memory-bound at buffer sizes (15,000 points of D = 80
+    # on finger); the product reads the points once. Same accuracy here (float32, against
+    # float64 densities: tests/core/test_gmm.py).
+    inverse = linalg.solve_triangular(chol, jnp.broadcast_to(_eye_like(d, points.dtype), chol.shape), lower=True)
 
-    def one(mean, lower):
-        sol = linalg.solve_triangular(lower, (points - mean).T, lower=True)
+    def one(mean, inverse_lower, lower):
+        whitened = (points - mean) @ inverse_lower.T  # [P, D]: L^-1 (x_p - mean)
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(lower)))
-        return -0.5 * (jnp.sum(sol**2, axis=0) + d * math.log(2 * math.pi)) - half_logdet
+        return -0.5 * (jnp.sum(whitened**2, axis=1) + d * math.log(2 * math.pi)) - half_logdet
 
-    logn = jax.vmap(one)(gmm.means, chol).T
+    logn = jax.vmap(one)(gmm.means, inverse, chol).T
     return jnp.where(ok[None, :], logn, -jnp.inf)
 
 

@@ -203,3 +203,25 @@ def test_posterior_weights_and_niw_prior():
     np.testing.assert_allclose(niw.n0, strength * (n_fit - 2 - 2) / n_fit, rtol=1e-6)
     # n0 is clipped at 0 when the mixture was fitted on fewer than D + 2 points.
     assert float(niw_fn(gmm, q, qw, strength, 3.0).n0) == 0.0
+
+
+def test_log_densities_keep_float32_accuracy_in_high_dimension_and_poor_conditioning():
+    """The E-step's log N(x | mean_k, cov_k) at the dynamics prior's size on finger (D = 80)
+    with covariances of condition number 1e5 (the relative jitter's floor), in float32,
+    against float64 densities of the same float32-rounded numbers: within 0.02 at each
+    point's own component (log densities ~ 10-50) and 1e-3 relative everywhere (other
+    components' far tails, ~ -1e6)."""
+    rng = np.random.default_rng(3)
+    d, k, per = 80, 3, 100
+    rotations = [np.linalg.qr(rng.normal(size=(d, d)))[0] for _ in range(k)]
+    covs = np.stack([q @ np.diag(np.logspace(-4, 1, d)) @ q.T for q in rotations]).astype(np.float32)
+    means = (rng.normal(size=(k, d)) * 3 + 5).astype(np.float32)
+    x = np.concatenate([rng.multivariate_normal(means[j], covs[j], size=per) for j in range(k)]).astype(np.float32)
+    gmm = G.GaussianMixture(log_weights=jnp.full(k, -np.log(k), jnp.float32), means=jnp.asarray(means),
+                            covs=jnp.asarray(covs))
+    got = np.asarray(jax.jit(G._component_log_densities)(gmm, jnp.asarray(x)))
+    want = np.stack([multivariate_normal(np.float64(means[j]), np.float64(covs[j])).logpdf(np.float64(x))
+                     for j in range(k)], 1)
+    own = np.repeat(np.arange(k), per)
+    np.testing.assert_allclose(got[np.arange(k * per), own], want[np.arange(k * per), own], rtol=0, atol=0.02)
+    np.testing.assert_allclose(got, want, rtol=1e-3)
