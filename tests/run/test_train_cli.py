@@ -382,8 +382,10 @@ def test_sweep_evaluates_its_runs_on_one_fixed_set(runs, capsys, tmp_path):
 
 def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsys, tmp_path):
     """scripts/sensitivity.py: at offset 0 each training condition's local and policy
-    rollouts are evaluate.py's; a shifted row starts from the shifted condition value and
-    ends elsewhere; a column the task does not have is refused in one line."""
+    rollouts are evaluate.py's; a shifted row starts from the shifted condition value, and
+    shifting a condition's start changes where its rollouts end (one of its two shifts may
+    land as near the target as the unshifted start, by chance: a closed loop converges); a
+    column the task does not have is refused in one line."""
     from scripts import sensitivity
 
     straight, _ = runs
@@ -394,13 +396,17 @@ def test_sensitivity_rows_at_offset_zero_are_the_evaluation_rollouts(runs, capsy
     assert sensitivity.main([straight, "--column", "0", "--offsets=-0.3,0,0.3", "--csv", shifted]) == 0
     rows = list(csv.DictReader(open(shifted)))
     assert len(rows) == 2 * 4 * 3
+    moved = {}
     for row in rows:
         source = reference[("local" if row["actor"] == "local" else "policy_seen", int(row["condition"]))]
         assert float(row["value"]) == pytest.approx(float(source["c0"]) + float(row["offset"]), abs=1e-6)
         if float(row["offset"]) == 0:
             assert float(row["final_distance"]) == pytest.approx(float(source["final_distance"]), rel=1e-4, abs=1e-6)
         else:
-            assert float(row["final_distance"]) != pytest.approx(float(source["final_distance"]), rel=1e-3)
+            elsewhere = float(row["final_distance"]) != pytest.approx(float(source["final_distance"]), rel=1e-3)
+            key = (row["actor"], row["condition"])
+            moved[key] = moved.get(key, False) or elsewhere
+    assert len(moved) == 2 * 4 and all(moved.values()), moved
     capsys.readouterr()
     with pytest.raises(SystemExit) as exit_info:
         sensitivity.main([straight, "--column", "99", "--offsets=0"])
