@@ -68,8 +68,13 @@ def settle(env: Environment, conditions: jax.Array) -> Starts:
     settle's physics run its products in TF32, and every rollout of the run would start
     from those states."""
     with jax.default_matmul_precision("highest"):
-        states = jax.vmap(lambda c: env.reset(env.params, c))(conditions)
+        states = _reset_each(env, conditions)
     return Starts(conditions=conditions, states=states)
+
+
+def _reset_each(env: Environment, conditions: jax.Array):
+    """``env.reset`` of each condition [R, dC]: states, leaves [R, ...]."""
+    return jax.vmap(lambda condition: env.reset(env.params, condition))(conditions)
 
 
 def start_conditions(starts) -> jax.Array:
@@ -82,7 +87,7 @@ def start_states(env: Environment, starts):
     or of ``Starts`` (their states)."""
     if isinstance(starts, Starts):
         return starts.states
-    return jax.vmap(lambda condition: env.reset(env.params, condition))(starts)
+    return _reset_each(env, starts)
 
 
 def _finite_or_zero(X, U, O) -> tuple:

@@ -428,7 +428,7 @@ def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.
     if state.policy_average is not None:
         conditions += [problem.starts, tests]
     conditions = concatenate_starts(problem.env, conditions)
-    R = N + N + P if state.policy_average is None else 3 * N + 2 * P
+    R = start_conditions(conditions).shape[0]
     zero_controller = jax.tree.map(lambda a: jnp.zeros((R - N,) + a.shape[1:], a.dtype), state.controllers)
     controllers = jax.tree.map(lambda a, z: jnp.concatenate([a, z]), state.controllers, zero_controller)
     return conditions, controllers, jnp.arange(R) >= N, jnp.arange(R) >= 2 * N + P

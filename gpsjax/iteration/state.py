@@ -16,7 +16,8 @@ from gpsjax.core.env import Environment
 from gpsjax.core.rollout import Starts, settle
 from gpsjax.core.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
-_settle = jax.jit(settle)
+# The settle as its own program; the training loop's (experiment.settled) is this one too.
+SETTLE = jax.jit(settle)
 
 # GPSConfig options that move entries of the problem by a unit the problem gives, in its
 # field ``<option>_scale`` (GPSProblem, and Task for a run built from a task).
@@ -58,7 +59,7 @@ class GPSProblem:
         task's settle), so that no iteration simulates them again. ``settle_program``:
         (env, conditions) -> ``Starts``, ``jax.jit(gpsjax.core.rollout.settle)`` unless given
         (the training loop passes its trace-cached one)."""
-        settle_program = _settle if settle_program is None else settle_program
+        settle_program = SETTLE if settle_program is None else settle_program
         return self.replace(initial_states=settle_program(self.env, self.conditions).states)
 
 

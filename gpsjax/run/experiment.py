@@ -37,7 +37,7 @@ from gpsjax.core import rollout as rollout_lib
 from gpsjax.run import checkpoint
 from gpsjax.iteration import gps
 from gpsjax.iteration.config import to_plain
-from gpsjax.iteration.state import GPSProblem, GPSState, SCALED_OPTIONS
+from gpsjax.iteration.state import SETTLE, GPSProblem, GPSState, SCALED_OPTIONS
 from gpsjax.iteration.gps import evaluate, gps_iteration, gps_iteration_evaluating, init_gps_state, place_state
 from gpsjax.run.report import plot_learning_curve
 from gpsjax.run.run_config import (Run, RunError, TaskSource, check_task, make_config, resolve_start,
@@ -448,9 +448,6 @@ def iterate(run: Run, start: int, one_rollout: bool = True, overlap: Optional[bo
         yield row
 
 
-_SETTLE = jax.jit(rollout_lib.settle)
-
-
 def loop_inputs(run: Run, settle_once: bool = True, trace_cache=None):
     """(problem, evaluation batch) as ``iterate`` hands them to its programs: the batch is
     ``evaluation_conditions``; with ``settle_once`` both are ``settled``. Whatever runs a
@@ -465,7 +462,7 @@ def settled(problem: GPSProblem, tests, trace_cache=None):
     conditions [P, dC]): each condition's reset (a contact task's settle) simulated once,
     both sets in one batch of one program of its own (through ``trace_cache`` when
     given), for rollouts that then start from the states (``iterate``'s ``settle_once``)."""
-    settle_program = _SETTLE if trace_cache is None else trace_cache.wrap("settle", rollout_lib.settle)
+    settle_program = SETTLE if trace_cache is None else trace_cache.wrap("settle", rollout_lib.settle)
     # Both sets in one batch: one program to compile (a contact settle's compile is tens of
     # seconds on a CPU), not one per set's shape.
     N = problem.conditions.shape[0]
@@ -623,8 +620,8 @@ def load_run(directory: str, tasks: TaskSource, best: bool = False, after: Optio
                                              f"rebuilds {BEST}/ from checkpoints/") from None
     else:
         kept = os.path.join(directory, CHECKPOINTS)
-        if after is not None and os.path.isdir(kept) and after not in checkpoint.steps(kept):
-            steps = checkpoint.steps(kept)
+        steps = checkpoint.steps(kept) if after is not None else []
+        if after is not None and os.path.isdir(kept) and after not in steps:
             have = f"{steps[0]}-{steps[-1]}" if len(steps) > 2 and steps == list(range(steps[0], steps[-1] + 1)) \
                 else ", ".join(map(str, steps))
             raise checkpoint.CheckpointError(
