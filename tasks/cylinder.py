@@ -84,7 +84,9 @@ carried over; docs/experiments.md has runs with them and with the thesis' values
     (``policy_history = 3``, entries ``history_entries``) and 4 memory states that it
     writes and reads (``memory_states = 4``; GPS with memory states, Zhang et al. 2016).
     The cylinder is axisymmetric: no taxel says how far it has turned, and without these
-    the policy cannot follow time-varying controllers that act on the angle.
+    the policy cannot follow time-varying controllers that act on the angle. A 10-step
+    history and 8 memory states were each tried over three seeds and kept neither
+    (docs/results.md).
   * 16 training conditions (thesis 4, from its narrow placement range). 64 were worse:
     the policy could no longer fit its own training placements (docs/results.md).
   * finger's S-step regularisers, as the cuboid's: entropy_bonus = 5e-3, policy_steps =
