@@ -11,7 +11,8 @@ same iteration and evaluation as one program whose samples and evaluation rollou
 one batch (``gps_iteration_evaluating``).
 
 --phases times each phase of one iteration as its own compiled program, fed with the
-previous phase's outputs (after one real iteration, so buffers and priors hold data):
+previous phase's outputs (after --warm-iterations real iterations, default 1, so buffers
+and priors hold data):
 sampling, cost expansion, dynamics prior + fit, policy linearisation (with its prior
 update), step size, C-step, S-step, relinearisation + dual update, the evaluation
 rollout, then the host side of the training loop: metrics transfer, metrics line +
@@ -45,6 +46,10 @@ def main(argv=None) -> int:
     parser.add_argument("--test-conditions", type=positive_int, default=100)
     parser.add_argument("--repeat", type=positive_int, default=3)
     parser.add_argument("--phases", action="store_true", help="time each phase of the iteration apart")
+    parser.add_argument("--warm-iterations", type=positive_int, default=1, metavar="K",
+                        help="with --phases: run K whole iterations before timing the phases (default 1; "
+                             "the priors' buffers fill in the first few, and while they fill the mixtures "
+                             "are reseeded with k-means every iteration)")
     parser.add_argument("--settle-once", action=argparse.BooleanOptionalAction, default=True,
                         help="start the rollouts from initial states simulated once, as train.py does "
                              "(--no-settle-once: every rollout program resets its conditions; default: on)")
@@ -199,7 +204,7 @@ def _timed(fn, repeat: int, *args, **kwargs):
     return out, first, sum(times) / len(times)
 
 
-def time_phases(run, repeat: int, directory: str, settle_once: bool = True) -> list[dict]:
+def time_phases(run, repeat: int, directory: str, settle_once: bool = True, warm_iterations: int = 1) -> list[dict]:
     """Rows {phase, seconds, compile_seconds, sequential} for ``run`` (see the docstring)."""
     import jax
     import jax.numpy as jnp
@@ -218,8 +223,10 @@ def time_phases(run, repeat: int, directory: str, settle_once: bool = True) -> l
         whole_program = gps.gps_iteration.lower(problem, run.state, jax.random.PRNGKey(0)).compile()
         whole_compile = time.perf_counter() - began
     say(f"  whole iteration: compiled in {whole_compile:.1f} s")
-    with Heartbeat("whole iteration: running"):
-        state, _ = jax.block_until_ready(whole_program(problem, run.state, jax.random.PRNGKey(0)))
+    state = run.state
+    for warm in range(warm_iterations):
+        with Heartbeat(f"whole iteration {warm + 1} of {warm_iterations}: running"):
+            state, _ = jax.block_until_ready(whole_program(problem, state, jax.random.PRNGKey(warm)))
     keys = jax.random.split(jax.random.PRNGKey(1), 4)
     rows = []
 
@@ -322,9 +329,11 @@ def phases_main(args) -> int:
         run = experiment.build_run("/nonexistent", tasks.get(args.task), 0, overrides, args.test_conditions,
                                    validation_conditions=20)
         with tempfile.TemporaryDirectory() as directory:
-            rows = time_phases(run, args.repeat, os.path.join(directory, "run"), args.settle_once)
+            rows = time_phases(run, args.repeat, os.path.join(directory, "run"), args.settle_once,
+                               args.warm_iterations)
         head = (f"{args.task}, {device}, N x M = {n} x {args.samples}, T = {run.config.T}, "
-                f"{run.config.algorithm}, policy steps {run.config.policy_steps}, mean of {args.repeat}"
+                f"{run.config.algorithm}, policy steps {run.config.policy_steps}, mean of {args.repeat}, "
+                f"after {args.warm_iterations} whole iteration(s)"
                 + "".join(f", {k} = {v}" for k, v in args.overrides.items()))
         print(f"\n{head}\n\n| phase | s | compile s | sequential work |\n|---|---|---|---|")
         device_phases = [r for r in rows if not r["phase"].startswith(("whole", "metrics", "files", "  "))]
@@ -333,6 +342,7 @@ def phases_main(args) -> int:
         print(f"| sum of the device phases above | {sum(r['seconds'] for r in device_phases):.4f} | | |")
         for r in rows:
             r.update(task=args.task, device=device, conditions=n, samples=args.samples, T=run.config.T,
+                     warm_iterations=args.warm_iterations,
                      policy_steps=run.config.policy_steps, algorithm=run.config.algorithm)
         all_rows += rows
     if args.json:

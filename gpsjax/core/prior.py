@@ -7,7 +7,8 @@ GPS keeps two such priors per condition: the dynamics prior over (x_t, u_t, x_{t
 (x_t, E[pi_theta(u | o_t)]) (``dynamics.policy_points``, T per trajectory).
 
 This module is the prior's one owner: ``update`` pushes the new samples into a ring buffer
-of recent trajectories and refits the mixture (``gmm.gmm_init`` / ``gmm.gmm_em``);
+of recent trajectories and refits the mixture (``gmm.gmm_init`` / ``gmm.gmm_em``;
+``refit_many`` for all conditions at once);
 ``step_priors`` turns the mixture into the NIW prior of every time step's fit
 (``gmm.niw_prior_from_gmm``), which ``gpsjax.core.dynamics`` then consumes as plain arrays.
 """
@@ -79,63 +80,82 @@ def push(prior: MixturePrior, trajectories: jax.Array, valid: jax.Array) -> Mixt
     return prior.replace(buffer=buffer, buffer_valid=buffer_valid, write_index=write_index)
 
 
-def refit(
-    prior: MixturePrior,
-    key: jax.Array,
+def refit(prior: MixturePrior, key: jax.Array, **refit_options):
+    """Refits one mixture on all its valid buffered points (no push): ``refit_many`` on a
+    batch of one (its keyword options pass through). Returns (prior, info)."""
+    priors, info = refit_many(jax.tree.map(lambda leaf: leaf[None], prior), key[None], **refit_options)
+    return jax.tree.map(lambda leaf: leaf[0], (priors, info))
+
+
+def refit_many(
+    priors: MixturePrior,
+    keys: jax.Array,
     em_iterations: int = 10,
     min_points_per_cluster: float = 1000.0,
     regularization: float = 1e-6,
     num_kmeans_iterations: int = 10,
     relative_regularization: float = 1e-5,
 ):
-    """Refits the mixture on all valid buffered points (no push).
+    """Refits N mixtures, each on all its valid buffered points (no push).
 
     The number of active components follows cbfinn:
     clip(floor(num_points / min_points_per_cluster), 2, K) (thesis: 1000 points/cluster
-    for dynamics, 500 for the policy). The mixture is reseeded with ``gmm_init`` on the
+    for dynamics, 500 for the policy). A mixture is reseeded with ``gmm_init`` on its
     first fit and whenever that number changes (as cbfinn re-initialises when K changes),
-    otherwise EM is warm-started from the previous mixture. A failed fit keeps the
+    otherwise EM is warm-started from its previous mixture. A failed fit keeps the
     previous mixture. For the policy prior, cbfinn re-evaluates the current policy on all
-    buffered observations before every refit: replace ``prior.buffer`` accordingly and
+    buffered observations before every refit: replace ``priors.buffer`` accordingly and
     call this.
 
+    The reseed decision is taken for all N together, outside the vmap over conditions:
+    under vmap a ``lax.cond`` with a per-condition predicate becomes a select that
+    computes both branches, so k-means would run in every iteration; here it runs only in
+    an iteration where some condition reseeds (once its buffer has filled, in none).
+
+    Args:
+      priors: MixturePrior with a leading [N] axis; keys: [N] PRNG keys (k-means++ draws).
     Returns:
-      (prior, info): info is ``gmm_em``'s plus ``num_points`` [], ``num_active`` [],
-      ``reinitialized`` [] bool; ``failed`` also covers an empty buffer.
+      (priors, info): info [N] per entry is ``gmm_em``'s plus ``num_points``,
+      ``num_active``, ``reinitialized`` (bool); ``failed`` also covers an empty buffer.
     """
-    b, t, d = prior.buffer.shape
-    k_max = prior.gmm.means.shape[0]
-    dtype = prior.buffer.dtype
-    points = prior.buffer.reshape(b * t, d)
+    n, b, t, d = priors.buffer.shape
+    k_max = priors.gmm.means.shape[1]
+    dtype = priors.buffer.dtype
+    points = priors.buffer.reshape(n, b * t, d)
     # A buffered trajectory is finite (``push`` skips the others); the check is for a
     # buffer a caller replaced, as the policy prior's re-evaluation does.
-    usable = jnp.repeat(prior.buffer_valid, t) & jnp.all(jnp.isfinite(points), axis=-1)
-    points = jnp.where(usable[:, None], points, 0.0)
+    usable = jnp.repeat(priors.buffer_valid, t, axis=1) & jnp.all(jnp.isfinite(points), axis=-1)
+    points = jnp.where(usable[..., None], points, 0.0)
     weights = usable.astype(dtype)
-    num_points = jnp.sum(weights)
+    num_points = jnp.sum(weights, axis=1)
     k_eff = jnp.floor(num_points / min_points_per_cluster).astype(jnp.int32)
     k_eff = jnp.clip(k_eff, min(2, k_max), k_max)
-    reinit = ~prior.initialized | (k_eff != prior.num_active)
-    start = jax.lax.cond(
-        reinit,
-        lambda: gmm_init(
-            points, weights, k_max, key, k_eff, num_kmeans_iterations, regularization,
-            relative_regularization=relative_regularization,
-        ),
-        lambda: prior.gmm,
-    )
-    gmm, info = gmm_em(
-        start, points, weights, em_iterations, regularization, relative_regularization=relative_regularization
-    )
+    reinit = ~priors.initialized | (k_eff != priors.num_active)
+
+    def reseeded():
+        seeded = jax.vmap(lambda pts, w, key, k: gmm_init(
+            pts, w, k_max, key, k, num_kmeans_iterations, regularization,
+            relative_regularization=relative_regularization))(points, weights, keys, k_eff)
+        return jax.tree.map(lambda new, kept: jnp.where(_along(reinit, new), new, kept), seeded, priors.gmm)
+
+    start = jax.lax.cond(jnp.any(reinit), reseeded, lambda: priors.gmm)
+    gmm, info = jax.vmap(lambda initial, pts, w: gmm_em(
+        initial, pts, w, em_iterations, regularization,
+        relative_regularization=relative_regularization))(start, points, weights)
     ok = ~info["failed"]
-    new = prior.replace(
-        gmm=jax.tree.map(lambda fitted, kept: jnp.where(ok, fitted, kept), gmm, prior.gmm),
-        initialized=prior.initialized | ok,
-        num_points=jnp.where(ok, num_points, prior.num_points),
-        num_active=jnp.where(ok, k_eff, prior.num_active),
+    new = priors.replace(
+        gmm=jax.tree.map(lambda fitted, kept: jnp.where(_along(ok, fitted), fitted, kept), gmm, priors.gmm),
+        initialized=priors.initialized | ok,
+        num_points=jnp.where(ok, num_points, priors.num_points),
+        num_active=jnp.where(ok, k_eff, priors.num_active),
     )
     info = dict(info, num_points=num_points, num_active=k_eff, reinitialized=reinit)
     return new, info
+
+
+def _along(flags: jax.Array, leaf: jax.Array) -> jax.Array:
+    """``flags`` [N] shaped to broadcast against ``leaf`` [N, ...]."""
+    return flags.reshape(flags.shape + (1,) * (leaf.ndim - flags.ndim))
 
 
 def update(prior: MixturePrior, trajectories: jax.Array, valid: jax.Array, key: jax.Array, **refit_options):
@@ -155,20 +175,20 @@ def condition_step_priors(
 ):
     """Both of an iteration's uses of a per-condition prior, over N conditions at once:
     with ``key`` each condition's mixture is first updated with its samples' points
-    (``update``), then each step's NIW prior is formed from those points (``step_priors``).
+    (``push``, then ``refit_many`` for all N), then each step's NIW prior is formed from
+    those points (``step_priors``).
 
     Args:
       priors: a MixturePrior with a leading [N] axis; points: [N, M, T, D]; valid: [N, M];
       strength: [] prior strength; key: one key for all conditions, or None to reuse the
-        mixtures as they are (as after an S-step); refit_options: see ``refit``.
+        mixtures as they are (as after an S-step); refit_options: see ``refit_many``.
     Returns:
       (priors, info or None, NIW priors with leading [N, T] axes).
     """
     info = None
     if key is not None:
         keys = jax.random.split(key, valid.shape[0])
-        priors, info = jax.vmap(lambda p, pts, v, k: update(p, pts, v, k, **refit_options))(
-            priors, points, valid, keys)
+        priors, info = refit_many(jax.vmap(push)(priors, points, valid), keys, **refit_options)
     weights = valid.astype(points.dtype)
     niws = jax.vmap(step_priors, in_axes=(0, 0, 0, None))(priors, points, weights, strength)
     return priors, info, niws

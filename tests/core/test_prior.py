@@ -66,3 +66,53 @@ def test_step_priors_follow_each_steps_data():
     # Each step's covariance is its own cluster's (variance 0.01), not the blend's (~67).
     phi = np.asarray(step.Phi) / 3.0
     assert np.all(np.diagonal(phi, axis1=1, axis2=2) < 0.05), phi
+
+
+def _three_priors_in_three_states():
+    """Three conditions' priors, each about to be refitted from a different state: one
+    never fitted (reseeds), one fitted whose K stays (warm start), one fitted whose K
+    changes with its new points (reseeds)."""
+    rng = np.random.default_rng(11)
+    b, t, d, k = 4, 5, 2, 4
+    empty = P.init(b, t, d, k)
+    first = functools.partial(_update, em_iterations=5, min_points_per_cluster=5.0)
+    fitted, _ = first(empty, rng.normal(size=(4, t, d)).astype(np.float32), np.array([1, 1, 0, 0], bool),
+                      jax.random.PRNGKey(1))  # 10 points: K = 2
+    priors = jax.tree.map(lambda *leaves: np.stack(leaves), empty, fitted, fitted)
+    points = rng.normal(size=(3, 2, t, d)).astype(np.float32)
+    # The second pushes nothing (10 points, K stays 2); the third pushes two (20 points, K 4).
+    valid = np.array([[True, True], [False, False], [True, True]])
+    return priors, points, valid
+
+
+def test_refitting_conditions_together_gives_each_its_refit_alone():
+    priors, points, valid = _three_priors_in_three_states()
+    key = jax.random.PRNGKey(4)
+    options = dict(em_iterations=5, min_points_per_cluster=5.0)
+    together, info, _ = jax.jit(functools.partial(P.condition_step_priors, **options))(
+        priors, points, valid, 1.0, key)
+    np.testing.assert_array_equal(info["reinitialized"], [True, False, True])
+    for n, condition_key in enumerate(jax.random.split(key, 3)):
+        prior_n = jax.tree.map(lambda leaf: leaf[n], priors)
+        alone, info_n = _update(prior_n, points[n], valid[n], condition_key, **options)
+        assert bool(info_n["reinitialized"]) == bool(info["reinitialized"][n])
+        for got, want in zip(jax.tree.leaves(jax.tree.map(lambda leaf: leaf[n], together)), jax.tree.leaves(alone)):
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_the_reseed_is_one_branch_for_all_conditions_not_a_select_under_vmap():
+    # Under vmap a per-condition lax.cond computes both branches (k-means every iteration);
+    # the refit decides once for all N, so its program holds a real conditional.
+    priors, points, valid = _three_priors_in_three_states()
+    jaxpr = jax.make_jaxpr(functools.partial(P.condition_step_priors, em_iterations=5, min_points_per_cluster=5.0))(
+        priors, points, valid, 1.0, jax.random.PRNGKey(0))
+    def loops(closed):
+        return any(eq.primitive.name in ("scan", "while") or any(loops(sub) for sub in eq.params.get("branches", ()))
+                   for eq in closed.jaxpr.eqns)
+
+    # The reseed: a conditional with a branch that runs k-means' loops and one that keeps
+    # the mixtures as they are (no equation).
+    reseeds = [eq for eq in jaxpr.jaxpr.eqns if eq.primitive.name == "cond"
+               and any(not branch.jaxpr.eqns for branch in eq.params["branches"])
+               and any(loops(branch) for branch in eq.params["branches"])]
+    assert len(reseeds) == 1
