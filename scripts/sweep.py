@@ -5,8 +5,12 @@
         --run "badmm-s0=--start zero --seed 0" --run "mdgps-s0=--start zero --algorithm mdgps --seed 0"
 
 Each --run NAME=FLAGS starts ``scripts/train.py --no-progress --output OUTPUT/NAME FLAGS``
-(task finger unless FLAGS say otherwise) as its own process, all at once (a GPU is shared;
-each process gets an equal slice of its memory). When all have ended, OUTPUT/summary.md
+(task finger unless FLAGS say otherwise) as its own process (a GPU is shared; each process
+gets an equal slice of its memory). Runs whose FLAGS differ only in --seed compile the same
+programs: the first of each such group starts at once, the others when it has finished
+its first iteration (or ended), and read its programs from the compile cache instead of
+compiling them again beside it (docs/performance.md, "Start-up and per-iteration
+overhead", has what that saves); ``--no-stagger`` starts every run at once. When all have ended, OUTPUT/summary.md
 holds one row per run: the first and the last iteration's local / seen / unseen headline
 metric and unseen cost, the counted failures over the run, wall clock and exit status;
 OUTPUT/summary.json the same numbers, and OUTPUT/curves.png the runs' learning curves side
@@ -14,7 +18,9 @@ by side (local / seen / unseen headline metric per iteration, one line per run).
 their own files (metrics.jsonl, plot).
 
 A sweep stopped by --timeout (or any sweep) continues in place: the same --output with
-each run to go on given --resume (``--run "badmm-s0=--start zero --seed 0 --resume"``).
+each run to go on given --resume (``--run "badmm-s0=--start zero --seed 0 --resume"``),
+and a run that holds no run yet (stopped before its first iteration, or not started
+because the timeout came first) given as it was; the sweep prints that command.
 The new summary holds every run of the sweep (those not given again keep their rows); the
 earlier one is kept as summary.1.md, summary.1.json and curves.1.png (then .2, ...).
 
@@ -37,6 +43,7 @@ has one), last iteration and best/.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import re
@@ -421,6 +428,11 @@ def main(argv=None) -> int:
                         help="tabulate and plot a run made earlier (repeatable; instead of --run)")
     parser.add_argument("--timeout", type=positive_float, default=None,
                         help="seconds before every run still going is stopped (continue it with --resume)")
+    parser.add_argument("--stagger", action=argparse.BooleanOptionalAction, default=True,
+                        help="runs whose flags differ only in --seed share their compiled programs: start one "
+                             "of each such group first and the others once it has finished its first iteration "
+                             "(or ended), so that they read its programs from the compile cache instead of "
+                             "compiling them again at the same time (default; --no-stagger starts all at once)")
     parser.add_argument("--evaluate", type=positive_int, default=None, metavar="N",
                         help="then evaluate every run that ended well (with --existing: every run given), its "
                              "last iteration and best/, on the same N fresh unseen conditions: a column of the "
@@ -486,19 +498,23 @@ def main(argv=None) -> int:
     # others keep their rows, and the earlier summary is set aside (set_aside_summary).
     resumed = {name for name, flags in runs if gives_flag(flags, "--resume", "--r")}
     earlier = []
+    # A run of the earlier sweep that never wrote a run (stopped before its first
+    # iteration, or never started) has nothing to resume or to lose: it starts again.
+    restarted = set()
     if has_summary:
-        if len(resumed) < len(names):
-            parser.fail(f"{args.output} already holds a summary; choose another --output, or give every --run "
-                        f"--resume to continue that sweep's runs in place")
         strangers = [name for name in names if not os.path.exists(os.path.join(args.output, f"{name}.log"))]
         if strangers:
             parser.fail(f"{args.output} already holds a summary and {strangers[0]} is not one of its runs "
                         f"(no {strangers[0]}.log); choose another --output")
+        restarted = {name for name in names if name not in resumed and not _holds_run(args.output, name)}
+        if len(resumed) + len(restarted) < len(names):
+            parser.fail(f"{args.output} already holds a summary; choose another --output, or give every --run "
+                        f"--resume to continue that sweep's runs in place")
         try:
             earlier = earlier_rows(args.output)
         except ValueError as error:
             parser.fail(f"{args.output} holds a summary that cannot be continued: {error}; choose another --output")
-    taken = [name for name in names if name not in resumed and (
+    taken = [name for name in names if name not in resumed and name not in restarted and (
         os.path.exists(os.path.join(args.output, f"{name}.log")) or os.path.exists(os.path.join(args.output, name)))]
     if taken:
         parser.fail(f"{os.path.join(args.output, taken[0])} already exists (an earlier sweep's run or log); "
@@ -508,19 +524,48 @@ def main(argv=None) -> int:
     # Without this every JAX process would reserve 75% of the GPU's memory at start.
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.9 / len(runs), 0.75):.3f}")
     train = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train.py")
+    leaders = program_leaders(runs) if args.stagger else {}
+    logs = {name: os.path.join(args.output, f"{name}.log") for name in names}
+    rows_at_start = {name: _metrics_rows(os.path.join(args.output, name)) for name in names}
     processes = {}
-    for name, flags in runs:
+
+    def command_in_log(name, flags):
+        """train.py's command line for a run, written to the head of its log (opened)."""
         if "--task" not in flags:
             flags = ["--task", "finger", *flags]
-        log = open(os.path.join(args.output, f"{name}.log"), "a" if name in resumed else "w")
+        log = open(logs[name], "a" if name in resumed or name in restarted else "w")
         command = [sys.executable, train, "--no-progress", "--output", os.path.join(args.output, name), *flags]
         log.write(" ".join(shlex.quote(c) for c in command) + "\n")
         log.flush()
+        return command, log
+
+    def start(name, flags):
+        command, log = command_in_log(name, flags)
         processes[name] = (subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), time.time(), log)
-    print(f"{len(runs)} runs started; logs in {args.output}/<name>.log", flush=True)
+
+    waiting = [(name, flags) for name, flags in runs if name in leaders]
+    for name, flags in runs:
+        if name not in leaders:
+            start(name, flags)
+    print(f"{len(runs)} runs started; logs in {args.output}/<name>.log" if not waiting else
+          f"{len(processes)} runs started, {len(waiting)} waiting for the first iteration of the run that compiles "
+          f"their programs ({', '.join(sorted(set(leaders.values())))}); logs in {args.output}/<name>.log", flush=True)
     deadline = None if args.timeout is None else time.time() + args.timeout
     ended, stopped = {}, set()
-    while len(ended) < len(processes):
+    while len(ended) < len(runs):
+        for name, flags in list(waiting):
+            leader = leaders[name]
+            if leader in ended or _metrics_rows(os.path.join(args.output, leader)) > rows_at_start[leader]:
+                waiting.remove((name, flags))
+                start(name, flags)
+            elif deadline is not None and time.time() > deadline:
+                waiting.remove((name, flags))
+                _, log = command_in_log(name, flags)
+                with log:
+                    log.write(f"not started: the --timeout came before {leader}'s first iteration\n")
+                ended[name] = (None, None)
+                stopped.add(name)
+                print(f"{name}: not started (the --timeout came before {leader}'s first iteration)", flush=True)
         for name, (process, began, log) in processes.items():
             if name in ended:
                 continue
@@ -556,11 +601,58 @@ def main(argv=None) -> int:
     print(write_summary(args.output, rows, directories))
     stopped = [name for name in names if name in stopped and ended[name][0] != 0]
     if stopped:
-        resuming = {name: flags if name in resumed else [*flags, "--resume"] for name, flags in runs}
+        # train.py refuses to resume a directory that holds no run (one stopped before its
+        # first iteration leaves none): such a run is given again as it was.
+        resuming = {name: flags if name in resumed or not _holds_run(args.output, name) else [*flags, "--resume"]
+                    for name, flags in runs}
         again = " ".join(f"--run {shlex.quote(name + '=' + shlex.join(resuming[name]))}" for name in stopped)
         print(f"stopped by --timeout: {', '.join(stopped)}; continue in place with: "
               f"python scripts/sweep.py --output {shlex.quote(args.output)} {again}", flush=True)
     return 0 if evaluated and all(returncode == 0 for returncode, _ in ended.values()) else 1
+
+
+def program_leaders(runs: list[tuple[str, list[str]]]) -> dict[str, str]:
+    """{name: the run whose programs it waits for} for every run but the first of its
+    group: runs whose flags are equal once --seed and --resume are set aside compile the
+    same programs (a seed is a traced value, not a shape). Runs that turn the compile
+    cache off (--compile-cache '') have nothing to read and wait for none."""
+    leaders, first = {}, {}
+    for name, flags in runs:
+        key, skip = [], False
+        for token in flags:
+            if skip:
+                skip = False
+            elif token in ("--seed", "--see"):
+                skip = True
+            elif not token.startswith(("--seed=", "--see=")) and not gives_flag([token], "--resume", "--r"):
+                key.append(token)
+        if _cache_off(flags):
+            continue
+        leader = first.setdefault(tuple(key), name)
+        if leader != name:
+            leaders[name] = leader
+    return leaders
+
+
+def _cache_off(flags: list[str]) -> bool:
+    for index, token in enumerate(flags):
+        if token.startswith("--compile-cache="):
+            return not token.split("=", 1)[1].strip()
+        if token == "--compile-cache":
+            return index + 1 < len(flags) and not flags[index + 1].strip()
+    return False
+
+
+def _metrics_rows(directory: str) -> int:
+    try:
+        with open(os.path.join(directory, "metrics.jsonl")) as lines:
+            return sum(1 for line in lines if line.strip())
+    except OSError:
+        return 0
+
+
+def _holds_run(output: str, name: str) -> bool:
+    return os.path.isfile(os.path.join(output, name, "run.json"))
 
 
 if __name__ == "__main__":

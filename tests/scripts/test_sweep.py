@@ -280,22 +280,88 @@ def test_a_sweep_stopped_by_timeout_continues_in_place_and_keeps_the_earlier_sum
     monkeypatch.setattr(_Process, "runs", True)
     monkeypatch.setattr(_Process, "started", [])
     assert sweep.main(["--output", str(output), "--timeout", "0.01", "--run", "a=--task pointmass",
-                       "--run", "b=--task pointmass --seed 1"]) == 1
+                       "--run", "b=--task pointmass --seed 1", "--run", "c=--task pointmass --seed 2 --iterations 5"
+                       ]) == 1
     out = capsys.readouterr().out
-    assert "stopped by --timeout: a, b" in out and "--run 'a=--task pointmass --resume'" in out
+    # b waits for a's first iteration (the same programs), which the timeout came before.
+    assert [command[-2:] for command in _Process.started] == [["--task", "pointmass"], ["--iterations", "5"]]
+    assert "b: not started" in out and "not started" in (output / "b.log").read_text()
+    # Stopped before a first iteration, a and b hold no run to resume: given again as they were.
+    assert "stopped by --timeout: a, b, c" in out and "--run 'a=--task pointmass' --run 'b=--task pointmass --seed 1'" in out
     earlier = (output / "summary.md").read_text()
     assert "| a |" in earlier and "| -15 |" in earlier
-    # b's run wrote one iteration before it was stopped; a continues alone and b keeps its row.
-    _fake_run(str(output / "b"), [_row(0, 1.0, 0)], best_iteration=0)
+    # a and c wrote one iteration each before they were stopped (as if later); a continues,
+    # b starts (it has nothing to resume), c keeps its row.
+    _fake_run(str(output / "a"), [_row(0, 1.0, 0)], best_iteration=0)
+    _fake_run(str(output / "c"), [_row(0, 1.0, 0)], best_iteration=0)
     monkeypatch.setattr(_Process, "runs", False)
-    assert sweep.main(["--output", str(output), "--run", "a=--task pointmass --resume"]) == 0
-    assert _Process.started[-1][-3:] == ["--task", "pointmass", "--resume"]
+    assert sweep.main(["--output", str(output), "--run", "a=--task pointmass --resume",
+                       "--run", "b=--task pointmass --seed 1"]) == 0
+    assert [command[-3:] for command in _Process.started[-2:]] == [["--task", "pointmass", "--resume"],
+                                                                    ["pointmass", "--seed", "1"]]
     assert (output / "summary.1.md").read_text() == earlier and (output / "summary.1.json").exists()
     assert (output / "curves.1.png").exists() and (output / "curves.png").exists()
     rows = json.load(open(output / "summary.json"))
-    assert [(r["run"], r["returncode"]) for r in rows] == [("a", 0), ("b", -15)]
-    assert rows[1]["iterations"] == 1
+    assert [(r["run"], r["returncode"]) for r in rows] == [("a", 0), ("b", 0), ("c", -15)]
+    assert rows[2]["iterations"] == 1
     assert len((output / "a.log").read_text().splitlines()) == 2  # appended, not rewritten
+    assert len((output / "b.log").read_text().splitlines()) == 3  # its first command, "not started", this one
     # A run not resumed, or not of that sweep, would still replace what is there: refused.
     assert "give every --run --resume" in _refused(["--output", str(output), "--run", "a=--task pointmass"], capsys)
-    assert "c is not one of its runs" in _refused(["--output", str(output), "--run", "c=--resume"], capsys)
+    assert "d is not one of its runs" in _refused(["--output", str(output), "--run", "d=--resume"], capsys)
+
+
+class _FirstIterationAfter:  # train.py's stand-in whose first metrics row appears after `polls` polls
+    polls = 3
+    started = []
+    sweep = ""
+
+    def __init__(self, command, stdout, **_):
+        self.output = command[command.index("--output") + 1]
+        self.left = self.polls
+        _FirstIterationAfter.started.append((os.path.basename(self.output), self._leader_rows()))
+        self.returncode = None
+
+    @staticmethod
+    def _leader_rows():
+        leader = os.path.join(_FirstIterationAfter.sweep, "a", "metrics.jsonl")
+        return sum(1 for _ in open(leader)) if os.path.exists(leader) else 0
+
+    def poll(self):
+        self.left -= 1
+        if self.left == 0:
+            os.makedirs(self.output, exist_ok=True)
+            with open(os.path.join(self.output, "metrics.jsonl"), "a") as handle:
+                handle.write(json.dumps(_row(0, 1.0, 0)) + "\n")
+        if self.left <= -2:
+            self.returncode = 0
+        return self.returncode
+
+    def terminate(self):
+        self.returncode = -15
+
+
+@pytest.mark.parametrize("stagger", [True, False])
+def test_seeds_of_one_setting_start_after_the_first_has_compiled_their_programs(stagger, tmp_path, monkeypatch):
+    output = tmp_path / "sweep"
+    monkeypatch.setattr(sweep.subprocess, "Popen", _FirstIterationAfter)
+    monkeypatch.setattr(sweep.time, "sleep", lambda _: None)
+    monkeypatch.setattr(_FirstIterationAfter, "started", [])
+    monkeypatch.setattr(_FirstIterationAfter, "sweep", str(output))
+    flags = ["--run", "a=--task cylinder --seed 0", "--run", "b=--task cylinder --seed=1",
+             "--run", "c=--task cylinder --see 2", "--run", "d=--task cylinder --set memory_states=8"]
+    sweep.main(["--output", str(output), *flags, *([] if stagger else ["--no-stagger"])])
+    started = dict(_FirstIterationAfter.started)
+    assert list(started)[:2] == (["a", "d"] if stagger else ["a", "b"])
+    # (The stand-in writes each run's metrics; the table of these fakes is not what is tested.)
+    assert started["d"] == 0 and started["a"] == 0
+    assert started["b"] == started["c"] == (1 if stagger else 0)
+
+
+def test_runs_share_programs_when_only_their_seeds_differ_and_the_cache_is_on():
+    runs = [("a", ["--task", "cylinder"]), ("b", ["--task", "cylinder", "--seed", "1", "--resume"]),
+            ("c", ["--task", "cylinder", "--set", "policy_history=10", "--seed=2"]),
+            ("d", ["--task", "cylinder", "--set", "policy_history=10"]),
+            ("e", ["--task", "cylinder", "--compile-cache", "", "--seed", "3"]),
+            ("f", ["--task", "cuboid", "--seed", "1"])]
+    assert sweep.program_leaders(runs) == {"b": "a", "d": "c"}
