@@ -57,7 +57,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from scripts.cli import OneLineParser, directory_problem, non_negative_int, positive_float, positive_int  # noqa: E402
 
-SUMMARY_FILES = ("summary.md", "summary.json", "curves.png")  # summary.md last written: "there is a summary"
+SUMMARY_FILES = ("summary.md", "summary.json", "curves.png")
+NOT_STARTED = "not started"  # the exit-status cell of a run the --timeout came before  # summary.md last written: "there is a summary"
 
 
 def parse_run(text: str) -> tuple[str, list[str]]:
@@ -427,7 +428,8 @@ def main(argv=None) -> int:
     parser.add_argument("--existing", action="append", default=[], metavar="RUN_DIR",
                         help="tabulate and plot a run made earlier (repeatable; instead of --run)")
     parser.add_argument("--timeout", type=positive_float, default=None,
-                        help="seconds before every run still going is stopped (continue it with --resume)")
+                        help="seconds before every run still going is stopped (the sweep then prints the command "
+                             "that continues it)")
     parser.add_argument("--stagger", action=argparse.BooleanOptionalAction, default=True,
                         help="runs whose flags differ only in --seed share their compiled programs: start one "
                              "of each such group first and the others once it has finished its first iteration "
@@ -509,7 +511,7 @@ def main(argv=None) -> int:
         restarted = {name for name in names if name not in resumed and not _holds_run(args.output, name)}
         if len(resumed) + len(restarted) < len(names):
             parser.fail(f"{args.output} already holds a summary; choose another --output, or give every --run "
-                        f"--resume to continue that sweep's runs in place")
+                        f"that holds a run --resume to continue that sweep's runs in place")
         try:
             earlier = earlier_rows(args.output)
         except ValueError as error:
@@ -555,17 +557,17 @@ def main(argv=None) -> int:
     while len(ended) < len(runs):
         for name, flags in list(waiting):
             leader = leaders[name]
-            if leader in ended or _metrics_rows(os.path.join(args.output, leader)) > rows_at_start[leader]:
-                waiting.remove((name, flags))
-                start(name, flags)
-            elif deadline is not None and time.time() > deadline:
+            if deadline is not None and time.time() > deadline:
                 waiting.remove((name, flags))
                 _, log = command_in_log(name, flags)
                 with log:
                     log.write(f"not started: the --timeout came before {leader}'s first iteration\n")
-                ended[name] = (None, None)
+                ended[name] = (NOT_STARTED, None)
                 stopped.add(name)
                 print(f"{name}: not started (the --timeout came before {leader}'s first iteration)", flush=True)
+            elif leader in ended or _metrics_rows(os.path.join(args.output, leader)) > rows_at_start[leader]:
+                waiting.remove((name, flags))
+                start(name, flags)
         for name, (process, began, log) in processes.items():
             if name in ended:
                 continue
@@ -635,12 +637,15 @@ def program_leaders(runs: list[tuple[str, list[str]]]) -> dict[str, str]:
 
 
 def _cache_off(flags: list[str]) -> bool:
+    """Whether train.py, given ``flags``, runs without the compile cache: its last
+    --compile-cache (or an abbreviation argparse accepts) is '', or there is none and
+    GPSJAX_COMPILE_CACHE is set to ''."""
+    value = os.environ.get("GPSJAX_COMPILE_CACHE")
     for index, token in enumerate(flags):
-        if token.startswith("--compile-cache="):
-            return not token.split("=", 1)[1].strip()
-        if token == "--compile-cache":
-            return index + 1 < len(flags) and not flags[index + 1].strip()
-    return False
+        name, equals, given = token.partition("=")
+        if gives_flag([name], "--compile-cache", "--com"):
+            value = given if equals else (flags[index + 1] if index + 1 < len(flags) else None)
+    return value == ""
 
 
 def _metrics_rows(directory: str) -> int:

@@ -307,7 +307,8 @@ def test_a_sweep_stopped_by_timeout_continues_in_place_and_keeps_the_earlier_sum
     assert len((output / "a.log").read_text().splitlines()) == 2  # appended, not rewritten
     assert len((output / "b.log").read_text().splitlines()) == 3  # its first command, "not started", this one
     # A run not resumed, or not of that sweep, would still replace what is there: refused.
-    assert "give every --run --resume" in _refused(["--output", str(output), "--run", "a=--task pointmass"], capsys)
+    assert "give every --run that holds a run --resume" in _refused(["--output", str(output), "--run",
+                                                                      "a=--task pointmass"], capsys)
     assert "d is not one of its runs" in _refused(["--output", str(output), "--run", "d=--resume"], capsys)
 
 
@@ -365,3 +366,29 @@ def test_runs_share_programs_when_only_their_seeds_differ_and_the_cache_is_on():
             ("e", ["--task", "cylinder", "--compile-cache", "", "--seed", "3"]),
             ("f", ["--task", "cuboid", "--seed", "1"])]
     assert sweep.program_leaders(runs) == {"b": "a", "d": "c"}
+    # train.py's abbreviations of --compile-cache, its last value, and the environment's
+    # default turn the cache off as they do in train.py.
+    assert sweep.program_leaders([("a", ["--com", "", "--seed", "0"]), ("b", ["--com", "", "--seed", "1"])]) == {}
+    assert sweep.program_leaders([("a", ["--compile-c=", "--seed", "0"]), ("b", ["--compile-c=", "--seed", "1"])]) == {}
+    twice = ["--compile-cache", "", "--compile-cache", "/tmp/c"]
+    assert sweep.program_leaders([("a", twice), ("b", [*twice, "--seed", "1"])]) == {"b": "a"}
+
+
+def test_a_run_whose_leader_ended_after_the_timeout_is_not_started(tmp_path, monkeypatch, capsys):
+    output = tmp_path / "sweep"
+    monkeypatch.setattr(sweep.subprocess, "Popen", _Process)
+    monkeypatch.setattr(_Process, "runs", False)  # a ends at its first poll
+    monkeypatch.setattr(_Process, "started", [])
+    real_sleep = sweep.time.sleep
+    monkeypatch.setattr(sweep.time, "sleep", lambda _: real_sleep(0.05))
+    assert sweep.main(["--output", str(output), "--timeout", "0.01", "--run", "a=--task pointmass",
+                       "--run", "b=--task pointmass --seed 1"]) == 1
+    assert len(_Process.started) == 1 and "b: not started" in capsys.readouterr().out
+    assert "| not started |" in (output / "summary.md").read_text()
+
+
+def test_the_environments_empty_compile_cache_turns_the_stagger_off(monkeypatch):
+    monkeypatch.setenv("GPSJAX_COMPILE_CACHE", "")
+    assert sweep.program_leaders([("a", ["--seed", "0"]), ("b", ["--seed", "1"])]) == {}
+    monkeypatch.setenv("GPSJAX_COMPILE_CACHE", "/tmp/c")
+    assert sweep.program_leaders([("a", ["--seed", "0"]), ("b", ["--seed", "1"])]) == {"b": "a"}
