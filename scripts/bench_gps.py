@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     parser.add_argument("--test-conditions", type=positive_int, default=100)
     parser.add_argument("--repeat", type=positive_int, default=3)
     parser.add_argument("--phases", action="store_true", help="time each phase of the iteration apart")
-    parser.add_argument("--warm-iterations", type=positive_int, default=1, metavar="K",
+    parser.add_argument("--warm-iterations", type=positive_int, default=None, metavar="K",
                         help="with --phases: run K whole iterations before timing the phases (default 1; "
                              "the priors' buffers fill in the first few, and while they fill the mixtures "
                              "are reseeded with k-means every iteration)")
@@ -61,6 +61,9 @@ def main(argv=None) -> int:
 
     import tasks
 
+    if args.warm_iterations is not None and not args.phases:
+        parser.fail("--warm-iterations sets the state --phases times its phases from; give --phases too")
+    args.warm_iterations = args.warm_iterations or 1
     problem = new_file_problem("--json", args.json)  # before minutes of compiling, not after
     if problem:
         parser.fail(problem)

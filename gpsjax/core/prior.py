@@ -111,6 +111,8 @@ def refit_many(
     under vmap a ``lax.cond`` with a per-condition predicate becomes a select that
     computes both branches, so k-means would run in every iteration; here it runs only in
     an iteration where some condition reseeds (once its buffer has filled, in none).
+    (Under a further vmap, over seeds say, the choice is batched again and becomes a
+    select: the results stay the same, the saving is lost.)
 
     Args:
       priors: MixturePrior with a leading [N] axis; keys: [N] PRNG keys (k-means++ draws).

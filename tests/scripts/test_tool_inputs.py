@@ -89,3 +89,8 @@ def test_bench_settle_refuses_bad_input_before_building_anything(argv, says, cap
 
     monkeypatch.setattr("tasks.get", lambda name: pytest.fail("built a task"))
     assert says in _refused(bench_settle.main, argv, capsys)
+
+
+def test_bench_gps_refuses_warm_iterations_without_phases(capsys):
+    # It sets only the state --phases starts from; without --phases it was silently ignored.
+    assert "give --phases too" in _refused(bench_gps.main, ["--task", "pointmass", "--warm-iterations", "4"], capsys)
