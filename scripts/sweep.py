@@ -10,8 +10,8 @@ gets an equal slice of its memory). Runs whose FLAGS differ only in --seed compi
 programs: the first of each such group starts at once, the others when it has finished
 its first iteration (or ended), and read its programs from the compile cache instead of
 compiling them again beside it (docs/performance.md, "Start-up and per-iteration
-overhead", has what that saves); ``--no-stagger`` starts every run at once. When all have ended, OUTPUT/summary.md
-holds one row per run: the first and the last iteration's local / seen / unseen headline
+overhead", has what that saves); ``--no-stagger`` starts every run at once. When all
+have ended, OUTPUT/summary.md holds one row per run: the first and the last iteration's local / seen / unseen headline
 metric and unseen cost, the counted failures over the run, wall clock and exit status;
 OUTPUT/summary.json the same numbers, and OUTPUT/curves.png the runs' learning curves side
 by side (local / seen / unseen headline metric per iteration, one line per run). Runs keep
@@ -32,7 +32,8 @@ a run whose files are damaged is refused, naming the file.
 ``--evaluate N`` (with ``--evaluate-seed S``, default 1) then evaluates every run that
 ended well (with --existing: every run given), its latest checkpoint and its best/, on
 the same N fresh unseen conditions (``scripts/evaluate.py RUN --conditions N --seed S
---json ...``, up to six at once, under the same --timeout as the runs): one fixed set for
+--json ...``, up to six at once, those of one setting after its first, as the runs;
+under the same --timeout as the runs): one fixed set for
 every run and setting, as docs/results.md's 1,000-condition tables. Each table goes to
 OUTPUT/NAME-{last,best}<iteration>-fixed<N>s<S>.json with its console output beside it
 (.log); a sweep continued in place evaluates only what is new, and a file there that is
@@ -211,12 +212,15 @@ def read_fixed_set(path: str, directory: str, which: str, iteration: int, condit
 
 
 def evaluate_fixed_set(output: str, targets: list, conditions: int, seed: int, env: dict,
-                       deadline: Optional[float] = None) -> bool:
+                       deadline: Optional[float] = None, stagger: bool = True) -> bool:
     """Runs scripts/evaluate.py on every target (``fixed_set_targets``) with no file yet,
     at most FIXED_SET_PARALLEL at once (a GPU is shared, as by the runs), each stopped at
-    ``deadline`` (time.time()) if one is given; says how each ended. A file already there
-    is never overwritten: reused if it is this evaluation, else named as not reused. True
-    when every evaluation the summary needs is there and this run's."""
+    ``deadline`` (time.time()) if one is given; says how each ended. With ``stagger`` (and
+    the compile cache on), the evaluations of runs whose records differ only in their seed
+    (the same programs; a run's last and best/ too) wait for the first of them to end and
+    read its programs from the compile cache. A file already there is never overwritten:
+    reused if it is this evaluation, else named as not reused. True when every evaluation
+    the summary needs is there and this run's."""
     evaluate = os.path.join(os.path.dirname(os.path.abspath(__file__)), "evaluate.py")
     todo, complete = [], True
     for name, directory, which, iteration, path in targets:
@@ -238,22 +242,32 @@ def evaluate_fixed_set(output: str, targets: list, conditions: int, seed: int, e
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.9 / parallel, 0.75):.3f}")
     print(f"evaluating {len(todo)} policies on {conditions} fixed unseen conditions (seed {seed}), {parallel} at "
           f"once; logs beside their tables in {output}", flush=True)
-    waiting, running = list(todo), []
+    stagger = stagger and env.get("GPSJAX_COMPILE_CACHE") != ""
+    program = {path: _program_key(directory) if stagger else path for _, directory, _, path in todo}
+    waiting, running, compiled = list(todo), [], set()
     while waiting or running:
-        while waiting and len(running) < parallel:
-            name, directory, which, path = waiting.pop(0)
+        for target in list(waiting):
+            if len(running) >= parallel:
+                break
+            name, directory, which, path = target
+            key = program[path]
+            if key not in compiled and any(program[entry[4]] == key for entry in running):
+                continue  # its programs are being compiled by another evaluation: read them after
+            waiting.remove(target)
             log = open(os.path.splitext(path)[0] + ".log", "a")
             command = [sys.executable, evaluate, directory, "--conditions", str(conditions), "--seed", str(seed),
                        "--json", path, *(["--best"] if which == "best" else [])]
             log.write(" ".join(shlex.quote(c) for c in command) + "\n")
             log.flush()
-            running.append((name, which, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+            running.append((name, which, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), log,
+                            path))
         for entry in list(running):
-            name, which, process, log = entry
+            name, which, process, log, path = entry
             if deadline is not None and time.time() > deadline and process.poll() is None:
                 process.terminate()
             if process.poll() is not None:
                 running.remove(entry)
+                compiled.add(program[path])
                 log.close()
                 if process.returncode:
                     complete = False
@@ -261,6 +275,17 @@ def evaluate_fixed_set(output: str, targets: list, conditions: int, seed: int, e
                           f"{_last_error(log.name)}", flush=True)
         time.sleep(0.5)
     return complete
+
+
+def _program_key(directory: str) -> str:
+    """Runs whose run.json are equal but for the seed evaluate with the same programs."""
+    try:
+        record = json.load(open(os.path.join(directory, "run.json")))
+    except (OSError, ValueError):
+        return directory
+    if not isinstance(record, dict):
+        return directory
+    return json.dumps({key: value for key, value in record.items() if key != "seed"}, sort_keys=True, default=str)
 
 
 def fixed_set_summary(targets: list, name: str, conditions: int, seed: int) -> dict:
@@ -476,7 +501,8 @@ def main(argv=None) -> int:
         targets = fixed_set_targets(args.output, directories, args.evaluate, args.evaluate_seed) \
             if args.evaluate else []
         evaluated = not args.evaluate or evaluate_fixed_set(args.output, targets, args.evaluate,
-                                                            args.evaluate_seed, dict(os.environ))
+                                                            args.evaluate_seed, dict(os.environ),
+                                                            stagger=args.stagger)
         # The exit status of an earlier run is not known here: "-" in the table.
         rows = [with_fixed_set(args, summarise(d, name, "-", None), targets) for name, d in directories.items()]
         print(write_summary(args.output, rows, directories))
@@ -589,7 +615,8 @@ def main(argv=None) -> int:
         targets = fixed_set_targets(args.output, {name: os.path.join(args.output, name) for name in order},
                                     args.evaluate, args.evaluate_seed)
         well = [target for target in targets if ending[target[0]][0] == 0]
-        evaluated = evaluate_fixed_set(args.output, well, args.evaluate, args.evaluate_seed, env, deadline)
+        evaluated = evaluate_fixed_set(args.output, well, args.evaluate, args.evaluate_seed, env, deadline,
+                                       args.stagger)
     rows = [with_fixed_set(args, summarise(os.path.join(args.output, name), name, *ending[name]), targets)
             for name in order]
     for name in names:

@@ -392,3 +392,47 @@ def test_the_environments_empty_compile_cache_turns_the_stagger_off(monkeypatch)
     assert sweep.program_leaders([("a", ["--seed", "0"]), ("b", ["--seed", "1"])]) == {}
     monkeypatch.setenv("GPSJAX_COMPILE_CACHE", "/tmp/c")
     assert sweep.program_leaders([("a", ["--seed", "0"]), ("b", ["--seed", "1"])]) == {"b": "a"}
+
+
+class _EndsAfterTwoPolls:  # evaluate.py's stand-in: records who else runs when it starts
+    started = []
+    alive = []
+
+    def __init__(self, command, stdout, **_):
+        self.name = os.path.basename(command[command.index("--json") + 1])
+        _EndsAfterTwoPolls.started.append((self.name, sorted(p.name for p in _EndsAfterTwoPolls.alive)))
+        _EndsAfterTwoPolls.alive.append(self)
+        self.left, self.returncode = 2, None
+
+    def poll(self):
+        self.left -= 1
+        if self.left <= 0 and self.returncode is None:
+            self.returncode = 0
+            _EndsAfterTwoPolls.alive.remove(self)
+        return self.returncode
+
+    def terminate(self):
+        self.returncode = -15
+
+
+@pytest.mark.parametrize("stagger", [True, False])
+def test_evaluations_of_one_setting_wait_for_the_first_to_compile(stagger, tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep.subprocess, "Popen", _EndsAfterTwoPolls)
+    monkeypatch.setattr(sweep.time, "sleep", lambda _: None)
+    monkeypatch.setattr(_EndsAfterTwoPolls, "started", [])
+    monkeypatch.setattr(_EndsAfterTwoPolls, "alive", [])
+    targets = []
+    for name, seed, history in (("a", 0, 3), ("b", 1, 3), ("c", 0, 10)):
+        directory = tmp_path / name
+        directory.mkdir()
+        json.dump({"task": "cylinder", "seed": seed, "config": {"policy_history": history}},
+                  open(directory / "run.json", "w"))
+        targets.append((name, str(directory), "last", 50, str(tmp_path / f"{name}.json")))
+    sweep.evaluate_fixed_set(str(tmp_path), targets, 1000, 1, {}, stagger=stagger)
+    order = [name for name, _ in _EndsAfterTwoPolls.started]
+    started = dict(_EndsAfterTwoPolls.started)
+    if stagger:  # c (another setting) runs beside a; b (a's setting, another seed) only after a has ended
+        assert order == ["a.json", "c.json", "b.json"] and started["c.json"] == ["a.json"]
+        assert "a.json" not in started["b.json"]
+    else:
+        assert order == ["a.json", "b.json", "c.json"] and started["b.json"] == ["a.json"]
