@@ -279,8 +279,10 @@ def evaluate_fixed_set(output: str, targets: list, conditions: int, seed: int, e
 
 def _program_key(directory: str) -> str:
     """Runs whose run.json are equal but for the seed evaluate with the same programs."""
+    from gpsjax.run import run_files
+
     try:
-        record = json.load(open(os.path.join(directory, "run.json")))
+        record = json.load(open(os.path.join(directory, run_files.RUN_RECORD)))
     except (OSError, ValueError):
         return directory
     if not isinstance(record, dict):
@@ -676,15 +678,19 @@ def _cache_off(flags: list[str]) -> bool:
 
 
 def _metrics_rows(directory: str) -> int:
+    from gpsjax.run import run_files
+
     try:
-        with open(os.path.join(directory, "metrics.jsonl")) as lines:
+        with open(os.path.join(directory, run_files.METRICS)) as lines:
             return sum(1 for line in lines if line.strip())
     except OSError:
         return 0
 
 
 def _holds_run(output: str, name: str) -> bool:
-    return os.path.isfile(os.path.join(output, name, "run.json"))
+    from gpsjax.run import run_files
+
+    return run_files.is_run_directory(os.path.join(output, name))
 
 
 if __name__ == "__main__":
