@@ -49,7 +49,8 @@ def main(argv=None) -> int:
                              "instead of the last")
     parser.add_argument("--last-fit", action="store_true",
                         help="the S-step's last fit instead of the deployed policy, where the run keeps a "
-                             "moving average of its fits (policy_average_decay > 0)")
+                             "moving average of its fits (policy_average_decay > 0) or an ensemble of them "
+                             "(policy_ensemble > 1)")
     parser.add_argument("--per-condition", metavar="CSV",
                         help="also write one row per rollout of the table (local and policy on each training "
                              "condition, policy on each unseen one: its values, cost, diverged, each metric) "
@@ -75,6 +76,7 @@ def main(argv=None) -> int:
 
     from gpsjax.run import experiment, report
     from gpsjax.iteration.gps import evaluate
+    from gpsjax.iteration.phases import deploys_another_policy, without_deployed
 
     with Heartbeat("loading the run"):  # its scene and conditions are built (compiled) again
         run = load_run_or_fail(parser, args.run_dir, args.best, args.compile_cache, args.checkpoint)
@@ -86,18 +88,20 @@ def main(argv=None) -> int:
     conditions = run.task.fresh_conditions(args.seed, args.conditions)
     state = run.state
     if args.last_fit:
-        if state.policy_average is None:
-            parser.fail(f"{args.run_dir} keeps no moving average of its policy (policy_average_decay is 0): "
-                        "its policy is the last fit already")
-        state = state.replace(policy_average=None)
+        if not deploys_another_policy(state):
+            parser.fail(f"{args.run_dir} keeps no moving average or ensemble of its policy "
+                        "(policy_average_decay 0, policy_ensemble 0): its policy is the last fit already")
+        state = without_deployed(state)
     # The evaluation compiles first: minutes for a contact task on a CPU.
     with Heartbeat(f"evaluating on {args.conditions} unseen conditions, compile included"):
         result = jax.block_until_ready(evaluate(run.problem, state, jnp.asarray(conditions)))
     summary = experiment.evaluation_summary(run.task, result)
     iteration = int(run.state.iteration)
     trained = int(run.config.conditions)
-    which = ("the S-step's last fit" if state.policy_average is None
-             else f"the moving average of its fits (decay {run.config.policy_average_decay:g})")
+    which = ("the S-step's last fit" if not deploys_another_policy(state)
+             else f"the moving average of its fits (decay {run.config.policy_average_decay:g})"
+             if state.policy_average is not None
+             else f"the mean action of its last {run.config.policy_ensemble} fits (an ensemble)")
     print(f"{run.task.name} run {args.run_dir} after {iteration} iterations; global policy: {which}")
     print(f"  seen: the run's {trained} training conditions (its seed {run.seed}; fixed by the run, "
           f"--conditions and --seed do not change them)")
@@ -106,7 +110,7 @@ def main(argv=None) -> int:
     sources = {"local": f"{trained} seen", "policy_train": f"{trained} seen",
                "policy_test": f"{args.conditions} unseen", "last_fit_train": f"{trained} seen",
                "last_fit_test": f"{args.conditions} unseen"}
-    # Beside a deployed average, the S-step's last fit on the same conditions.
+    # Beside a deployed average or ensemble, the S-step's last fit on the same conditions.
     rows_shown = report.CURVES + ((("last_fit_train", "last fit, seen"), ("last_fit_test", "last fit, unseen"))
                                   if "last_fit_test_cost" in summary else ())
     # The means, the rollouts that diverged, then the median of the headline metric: a few

@@ -456,8 +456,9 @@ def write_video(path: str, frames, fps: float, overwrite: bool = False) -> int:
 
 
 # --------------------------------------------------------------------------- rollout
-def record_policy(env, network, policy, conditions, T: int):
-    """Mean-action rollouts of the global policy on conditions [K, dC] (``gpsjax.core.rollout``,
+def record_policy(env, network, state, conditions, T: int):
+    """Mean-action rollouts of the global policy a GPS ``state`` deploys
+    (``gpsjax.iteration.phases.deployed_mean``) on conditions [K, dC] (``gpsjax.core.rollout``,
     the loop GPS evaluates with), keeping the simulator state: a dict of arrays with
     leading axes [K, T + 1] (qpos, mocap_pos, mocap_quat, time, taxels: the initial state, then
     after each action), [K, T] (X, U: state and applied action before each step, for the
@@ -467,6 +468,7 @@ def record_policy(env, network, policy, conditions, T: int):
 
     from gpsjax.core.rollout import rollout_policy
 
+    from gpsjax.iteration.phases import deployed_mean
     from gpsjax.iteration.policy_inputs import inner_state
 
     def snapshot(sim_state):
@@ -475,14 +477,14 @@ def record_policy(env, network, policy, conditions, T: int):
         return {"qpos": data.qpos, "mocap_pos": data.mocap_pos, "mocap_quat": data.mocap_quat,
                 "time": data.time, "taxels": sim_state.readings}
 
-    def recorder(env, policy, conditions):
+    def recorder(env, state, conditions):
         noise = jnp.zeros((conditions.shape[0], 1, T, env.dU))
-        samples, states = rollout_policy(env, conditions, lambda o: network.mean(policy, o), noise, record=snapshot)
+        samples, states = rollout_policy(env, conditions, deployed_mean(network, state), noise, record=snapshot)
         first_sample = lambda a: a[:, 0]
         return {**jax.tree.map(first_sample, states), "X": samples.X[:, 0], "U": samples.U[:, 0],
                 "valid": samples.valid[:, 0]}
 
-    return jax.device_get(jax.jit(recorder)(env, policy, jnp.asarray(conditions)))
+    return jax.device_get(jax.jit(recorder)(env, state, jnp.asarray(conditions)))
 
 
 def _hold_non_finite(qpos, mocap_pos, mocap_quat):
@@ -588,7 +590,7 @@ def _simulate(parser: OneLineParser, args, task):
     of ROLLOUT_ARRAYS), the clips' metric lines printed."""
     import numpy as np
 
-    from gpsjax.iteration.phases import deployed_policy, policy_network
+    from gpsjax.iteration.phases import policy_network
     from gpsjax.run import checkpoint, experiment, run_config
 
     try:
@@ -600,7 +602,7 @@ def _simulate(parser: OneLineParser, args, task):
     iteration = int(run.state.iteration)
     print(f"{task.name} run {args.source} after {iteration} iterations: rolling out the global policy "
           f"(mean action) on {args.conditions} fresh unseen conditions (seed {args.seed}), T={T}", flush=True)
-    recorded = record_policy(env, policy_network(run.state.config, env), deployed_policy(run.state), conditions, T)
+    recorded = record_policy(env, policy_network(run.state.config, env), run.state, conditions, T)
     metrics = run.task.metrics(np.asarray(recorded["X"]), np.asarray(recorded["U"]))
     lines = [(" ".join(f"{name}={float(values[k]):.4g}" for name, values in metrics.items())
               if recorded["valid"][k] else "no metrics: the rollout went non-finite") for k in range(args.conditions)]

@@ -78,6 +78,14 @@ class GPSConfig:
     # without only in what is evaluated. The thesis deploys the last fit: 0. Static: at 0
     # the state carries no average (the checkpoint's tree is the thesis').
     policy_average_decay: float = static(0.0)
+    # Size K of the policy the run deploys as an ensemble: the mean action of the S-steps'
+    # last K fits, mu(o) = 1/K sum_k mu_k(o) (of the n < K fits so far in the first
+    # iterations), kept in ``GPSState.policy_ensemble``. Unlike the moving average above,
+    # it averages what the fits do, not their weights, which successive fits need not share
+    # (docs/experiments.md). As the average, only evaluation, best/, evaluate.py and
+    # render.py read it. The thesis deploys the last fit: 0 (1 is the same). Static: K
+    # parameter sets in the state, K networks per evaluation step.
+    policy_ensemble: int = static(0)
     # A pull of the S-step's fit toward the previous fit's actions on the same samples
     # (policy.proximal_targets: + p ||mu(o) - mu_prev(o)||^2 per sample, p this value times
     # the sample's mean precision): a trust region for the policy in action space, against
@@ -164,7 +172,7 @@ class GPSConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 problems.append(f"{name} must be a positive integer, got {value!r}")
-        for name in ("policy_samples", "policy_history", "memory_states"):
+        for name in ("policy_samples", "policy_history", "memory_states", "policy_ensemble"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 problems.append(f"{name} must be a non-negative integer, got {value!r}")
@@ -207,6 +215,14 @@ class GPSConfig:
             # The policy's own samples and the evaluation share one batch and one policy.
             problems.append("policy_average_decay and policy_samples cannot both be on: the policy's samples "
                             "would roll out the average, not the policy the S-step fits")
+        ensemble = self.policy_ensemble
+        if isinstance(ensemble, int) and ensemble > 1:
+            if _is_concrete_number(decay) and decay > 0:
+                problems.append("policy_ensemble and policy_average_decay cannot both be on: the run deploys "
+                                "one policy")
+            if isinstance(self.policy_samples, int) and self.policy_samples > 0:
+                problems.append("policy_ensemble and policy_samples cannot both be on: the policy's samples "
+                                "would roll out the ensemble, not the policy the S-step fits")
         if problems:
             raise ValueError("; ".join(problems))
 

@@ -197,6 +197,7 @@ def _init_gps_state(problem: GPSProblem, config: GPSConfig, key: jax.Array,
                                    available=jnp.zeros((), bool)),
         # A placeholder of the right tree until the first S-step's fit replaces it.
         policy_average=policy_state.params if config.policy_average_decay else None,
+        policy_ensemble=phases.empty_ensemble(config, policy_state.params),
     )
 
 
@@ -312,6 +313,7 @@ def _iterate(problem: GPSProblem, state: GPSState, key: jax.Array, test_conditio
         # 9. The policy the run deploys (beyond the thesis; training does not read it).
         policy_average=phases.average_policy(config, state.policy_average, update.s_step.policy.params,
                                              first=state.iteration == 0),
+        policy_ensemble=phases.ensemble_with(state.policy_ensemble, update.s_step.policy.params, state.iteration),
     )
     return new_state, metrics, evaluation
 

@@ -362,18 +362,62 @@ def average_policy(config: GPSConfig, average, params, first: jax.Array):
     return jax.tree.map(lambda a, p: jnp.where(first, p, decay * a + (1 - decay) * p), average, params)
 
 
-def deployed_policy(state: GPSState) -> policy_lib.PolicyState:
-    """The global policy a run evaluates and ships: the S-step's last fit, with its
-    parameters replaced by their moving average where the state keeps one."""
-    if state.policy_average is None:
-        return state.policy
-    return state.policy.replace(params=state.policy_average)
+def empty_ensemble(config: GPSConfig, params):
+    """The ensemble's slots before the first fit (``config.policy_ensemble`` = K > 1): K
+    copies of the initial ``params`` (tree with leading axis [K]), so that the mean action of
+    the one slot in use is the initial network's; None when off."""
+    K = config.policy_ensemble
+    if K < 2:
+        return None
+    return jax.tree.map(lambda p: jnp.broadcast_to(p, (K,) + p.shape), params)
+
+
+def ensemble_with(ensemble, params, iteration: jax.Array):
+    """The ensemble after the S-step of iteration ``iteration`` (a [] int, from 0): its fit
+    ``params`` replaces slot iteration mod K, the oldest of the last K fits. None stays None."""
+    if ensemble is None:
+        return None
+    K = jax.tree.leaves(ensemble)[0].shape[0]
+    return jax.tree.map(lambda e, p: e.at[iteration % K].set(p), ensemble, params)
+
+
+def deploys_another_policy(state: GPSState) -> bool:
+    """Whether the deployed policy differs from the S-step's last fit (a moving average or
+    an ensemble is kept; static): then evaluation rolls out both."""
+    return state.policy_average is not None or state.policy_ensemble is not None
+
+
+def deployed_mean(network: policy_lib.PolicyNetwork, state: GPSState):
+    """o [dO] -> the mean action [dU] of the global policy a run evaluates and ships: the
+    S-step's last fit; the moving average of its fits' parameters where the state keeps
+    one; where it keeps an ensemble, the mean of its fits' actions, 1/n sum_k mu_k(o) over
+    the n = min(iterations so far, K) slots filled (the initial network's before the
+    first fit)."""
+    if state.policy_average is not None:
+        average = state.policy.replace(params=state.policy_average)
+        return lambda o: network.mean(average, o)
+    if state.policy_ensemble is None:
+        return lambda o: network.mean(state.policy, o)
+    K = jax.tree.leaves(state.policy_ensemble)[0].shape[0]
+    filled = jnp.clip(state.iteration, 1, K)
+    weights = (jnp.arange(K) < filled) / filled
+
+    def mean(o):
+        actions = jax.vmap(lambda params: network.mean(state.policy.replace(params=params), o))(state.policy_ensemble)
+        return jnp.tensordot(weights.astype(actions.dtype), actions, axes=1)
+
+    return mean
+
+
+def without_deployed(state: GPSState) -> GPSState:
+    """The state whose deployed policy is the S-step's last fit (no average, no ensemble)."""
+    return state.replace(policy_average=None, policy_ensemble=None)
 
 
 def evaluate(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     """Noise-free rollouts with the mean action (thesis 5): local controllers and global
-    policy (``deployed_policy``) on the training conditions, the global policy on
-    ``test_conditions`` [P, dC] (or ``Starts`` of them); where the state keeps a moving average, the S-step's last
+    policy (``deployed_mean``) on the training conditions, the global policy on
+    ``test_conditions`` [P, dC] (or ``Starts`` of them); where the state keeps a moving average or an ensemble, the S-step's last
     fit on both sets too (``last_fit_train``, ``last_fit_test``), so a run shows what the
     average changed at every iteration.
 
@@ -391,8 +435,9 @@ def rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, co
                   use_policy: jax.Array, noise: jax.Array, policy_noise: bool = False,
                   last_fit: Optional[jax.Array] = None) -> Samples:
     """One MJX batch of R rollouts, each its own condition with one sample: row r acts
-    with the global policy's mean where ``use_policy[r]`` (``deployed_policy``; the
-    S-step's last fit where also ``last_fit[r]``, [R] bool, if the state keeps an average),
+    with the global policy's mean where ``use_policy[r]`` (``deployed_mean``; the
+    S-step's last fit where also ``last_fit[r]``, [R] bool, if the state keeps an average
+    or an ensemble),
     else with its local controller and its noise (zero noise: the controller's mean
     action). With ``policy_noise`` (static) the policy rows add their noise too, shaped by
     the policy's covariance: u = mu(o) + chol(Sigma^pi) eps (``config.policy_samples``).
@@ -400,14 +445,15 @@ def rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, co
     Under vmap every action is computed on every row (the policy is one small MLP per
     step beside the physics). -> Samples [R, 1, ...]."""
     network = policy_network(state.config, problem.env)
-    deployed = deployed_policy(state)
-    # Without an average the deployed policy is the last fit: one MLP, whatever the flags.
-    two_policies = last_fit is not None and state.policy_average is not None
+    deployed = deployed_mean(network, state)
+    # Without an average or an ensemble the deployed policy is the last fit: one MLP,
+    # whatever the flags.
+    two_policies = last_fit is not None and deploys_another_policy(state)
     fit_rows = last_fit if two_policies else jnp.zeros_like(use_policy)
 
     def act(args, t, x, o, eps):
         controller, policy_row, fit_row = args
-        policy_action = network.mean(deployed, o)
+        policy_action = deployed(o)
         if two_policies:  # static
             policy_action = jnp.where(fit_row, network.mean(state.policy, o), policy_action)
         if policy_noise:  # static: the evaluation's program carries no product with zero noise
@@ -419,13 +465,13 @@ def rollout_rows(problem: GPSProblem, state: GPSState, conditions: jax.Array, co
 
 def _evaluation_rows(problem: GPSProblem, state: GPSState, test_conditions: jax.Array):
     """The 2N + P evaluation rollouts, and N + P more of the last fit where the state keeps
-    an average: conditions [R, dC], controllers (the local ones for the first N rows, zeros
-    never used on the policy rows), the policy-row flags [R] and the last-fit flags [R]
-    (all False without an average)."""
+    an average or an ensemble: conditions [R, dC], controllers (the local ones for the
+    first N rows, zeros never used on the policy rows), the policy-row flags [R] and the
+    last-fit flags [R] (all False without either)."""
     N, P = state.config.conditions, start_conditions(test_conditions).shape[0]
     tests = _as_dtype(test_conditions, problem.conditions.dtype)
     conditions = [problem.starts, problem.starts, tests]
-    if state.policy_average is not None:
+    if deploys_another_policy(state):
         conditions += [problem.starts, tests]
     conditions = concatenate_starts(problem.env, conditions)
     R = start_conditions(conditions).shape[0]

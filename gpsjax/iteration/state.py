@@ -91,4 +91,8 @@ class GPSState:
     # The deployed policy's MLP parameters (the tree of ``policy.params``): the moving
     # average of the S-steps' fits (``GPSConfig.policy_average_decay``); None when off.
     policy_average: Any = None
+    # The deployed ensemble's parameters (``GPSConfig.policy_ensemble`` = K > 1): the tree
+    # of ``policy.params`` with a leading axis [K]; the fit of iteration i (from 0) in slot
+    # i mod K. None when off.
+    policy_ensemble: Any = None
 

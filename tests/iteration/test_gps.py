@@ -586,9 +586,58 @@ def test_the_deployed_policy_is_the_moving_average_of_the_fits_and_training_neve
         np.testing.assert_allclose(fused[name].U, deployed[name].U, **rollout_tolerance)
 
 
+def test_the_deployed_ensemble_acts_with_the_mean_of_the_last_fits_and_training_never_reads_it():
+    """GPSConfig.policy_ensemble = K: slot i mod K holds the fit of iteration i; an
+    iteration from a state whose ensemble is replaced by garbage trains the same
+    controllers and fit bit for bit (training never reads it); the evaluation's policy rows
+    act, at every observation they saw, with the mean of the last K fits' actions computed
+    here from those fits; after one iteration the ensemble is that one fit."""
+    K, iterations = 2, 3
+    fits, after_one = [], []
+
+    def record(i, state):
+        if i:
+            fits.append(jax.device_get(state.policy.params))
+        if i == 1:
+            after_one.append(state)
+        return state
+
+    problem, ensemble, _ = _train("badmm", iterations=iterations, on_iteration=record, policy_ensemble=K)
+    fits.append(jax.device_get(ensemble.policy.params))
+    assert ensemble.policy_average is None
+    for slot, fit in ((0, fits[2]), (1, fits[1])):  # iterations 0, 1, 2 wrote slots 0, 1, 0
+        for want, got in zip(jax.tree.leaves(fit), jax.tree.leaves(ensemble.policy_ensemble)):
+            np.testing.assert_array_equal(np.asarray(got)[slot], want)
+
+    state, key = after_one[0], jax.random.PRNGKey(1)
+    garbage = state.replace(policy_ensemble=jax.tree.map(lambda e: e * 3.0 + 7.0, state.policy_ensemble))
+    for a, b in zip(jax.tree.leaves(gps_iteration(problem, state, key)[0].replace(policy_ensemble=None)),
+                    jax.tree.leaves(gps_iteration(problem, garbage, key)[0].replace(policy_ensemble=None))):
+        np.testing.assert_array_equal(a, b)
+
+    unseen = jnp.asarray(pointmass.TASK.test_conditions(0, 6))
+    deployed = evaluate(problem, ensemble, unseen)
+    network = phases.policy_network(ensemble.config, problem.env)
+    observed = deployed["policy_test"].O[:, 0]  # [P, T, dO]
+    act = lambda params: np.asarray(network.mean(ensemble.policy.replace(params=params), observed), np.float64)
+    np.testing.assert_allclose(deployed["policy_test"].U[:, 0], (act(fits[1]) + act(fits[2])) / 2,
+                               rtol=1e-5, atol=1e-6)
+    last_fit = evaluate(problem, phases.without_deployed(ensemble), unseen)
+    assert "last_fit_test" not in last_fit
+    assert np.abs(np.asarray(deployed["policy_test"].U) - np.asarray(last_fit["policy_test"].U)).max() > 1e-3
+    for name in ("train", "test"):  # the same batch rolls out the last fit too
+        np.testing.assert_allclose(deployed[f"last_fit_{name}"].U, last_fit[f"policy_{name}"].U,
+                                   rtol=1e-4, atol=1e-5)
+    early = evaluate(problem, after_one[0], unseen)
+    np.testing.assert_allclose(early["policy_test"].U, early["last_fit_test"].U, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("changes, message", [
     (dict(policy_average_decay=1.0), "policy_average_decay must be a number in [0, 1)"),
     (dict(policy_average_decay=0.5, policy_samples=2), "cannot both be on"),
+    (dict(policy_ensemble=-1), "policy_ensemble must be a non-negative integer"),
+    (dict(policy_ensemble=3, policy_average_decay=0.5), "policy_ensemble and policy_average_decay cannot"),
+    (dict(policy_ensemble=3, policy_samples=2), "policy_ensemble and policy_samples cannot"),
 ])
 def test_a_policy_average_that_cannot_work_is_refused(changes, message):
     with pytest.raises(ValueError, match=re.escape(message)):

@@ -366,8 +366,8 @@ def test_best_rolls_out_the_best_validation_iterations_policy(finger_run, tmp_pa
     checkpoint.save(os.path.join(directory, run_files.CHECKPOINTS), 2, zeroed, run.identity)
     run_files.save_best(directory, 1, 0.5)
 
-    def recorded(env, network, policy, conditions, T):
-        raise _Recorded(policy.params)
+    def recorded(env, network, state, conditions, T):
+        raise _Recorded(state.policy.params)
 
     monkeypatch.setattr(render, "record_policy", recorded)
     rolled = {}
