@@ -184,11 +184,21 @@ def batch_bytes(config, env, evaluated: int) -> int:
     """A lower bound on the memory an iteration holds at once: the float32 trajectories
     [.., T, dX + dU + dO] of the larger of its two rollout batches, the N x M samples or
     the evaluation's (local and policy on the N training conditions, the policy on
-    ``evaluated`` more). The default loop simulates both as one batch, which holds their
-    sum; the two-program loop (``one_rollout=False``) one after the other. The simulator's
-    own state per rollout, the dynamics fit and the S-step come on top."""
+    ``evaluated`` more; where the run deploys a moving average or an ensemble of its fits,
+    the last fit on those N + ``evaluated`` too). The default loop simulates both as one
+    batch, which holds their sum; the two-program loop (``one_rollout=False``) one after the
+    other. The simulator's own state per rollout, the dynamics fit and the S-step come on top."""
     per_rollout = 4 * (env.dX + env.dU + env.dO) * config.T
-    return per_rollout * max(config.conditions * config.samples, 2 * config.conditions + evaluated)
+    return per_rollout * max(config.conditions * config.samples, evaluation_rollouts(config, evaluated))
+
+
+def evaluation_rollouts(config, evaluated: int) -> int:
+    """The evaluation's rollouts: 2N + ``evaluated``, and N + ``evaluated`` more of the last
+    fit where the run deploys a moving average or an ensemble of its fits."""
+    rollouts = 2 * config.conditions + evaluated
+    if getattr(config, "policy_average_decay", 0) > 0 or getattr(config, "policy_ensemble", 0) > 1:
+        rollouts += config.conditions + evaluated
+    return rollouts
 
 
 def device_memory_bytes() -> Optional[int]:
@@ -215,7 +225,7 @@ def check_memory(config, env, evaluated: int, available: Optional[int] = None,
     if available and needed > available:
         gib = lambda n: f"{n / 2 ** 30:,.1f} GiB"
         raise RunError(f"this batch needs more than {gib(needed)} ({config.conditions} conditions x "
-                       f"{config.samples} samples, or {2 * config.conditions + evaluated} evaluation rollouts, "
+                       f"{config.samples} samples, or {evaluation_rollouts(config, evaluated)} evaluation rollouts, "
                        f"of T = {config.T}), the {jax.devices()[0].platform} has {gib(available)}; {advice}")
 
 

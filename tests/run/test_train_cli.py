@@ -612,6 +612,12 @@ def test_the_memory_check_is_a_lower_bound_on_the_trajectories():
     experiment.check_memory(config, env, 120, available=expected)  # fits exactly: no error
     with pytest.raises(run_config.RunError, match="4 conditions x 30 samples"):
         experiment.check_memory(config, env, 120, available=expected - 1)
+    # A deployed average or ensemble rolls the last fit out beside it: N + 120 more rows.
+    for deployed in (dict(policy_average_decay=0.5), dict(policy_ensemble=3)):
+        both = SimpleNamespace(conditions=4, samples=30, T=100, **deployed)
+        assert experiment.batch_bytes(both, env, 120) == 4 * (14 + 6 + 60) * 100 * (3 * 4 + 2 * 120)
+    assert experiment.batch_bytes(SimpleNamespace(conditions=4, samples=30, T=100, policy_ensemble=1),
+                                  env, 120) == expected
 
 
 
