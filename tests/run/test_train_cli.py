@@ -621,16 +621,23 @@ def test_the_memory_check_is_a_lower_bound_on_the_trajectories():
 
 
 
-def test_a_run_deploying_the_average_resumes_to_the_same_rows_and_evaluates_either_policy(runs, tmp_path, capsys):
-    """With policy_average_decay the per-iteration rows are the average's: a resumed run
-    writes the rows an uninterrupted one does (the checkpoint holds the average), and
-    evaluate.py rolls out the average by default and the last fit with --last-fit, whose
-    table is the one of the same run's checkpoint with the average left out."""
+@pytest.mark.parametrize("deployed_flag, deployed_name", [
+    ("policy_average_decay=0.5", "moving average of its fits (decay 0.5)"),
+    ("policy_ensemble=2", "mean action of its last 2 fits"),
+])
+def test_a_run_deploying_the_average_resumes_to_the_same_rows_and_evaluates_either_policy(
+        runs, tmp_path, capsys, deployed_flag, deployed_name):
+    """With policy_average_decay (or policy_ensemble) the per-iteration rows are the
+    average's (the ensemble's): a resumed run writes the rows an uninterrupted one does
+    (the checkpoint holds the average or the ensemble), and evaluate.py rolls out the
+    deployed policy by default and the last fit with --last-fit, whose table is the one of
+    the same run's checkpoint with the deployed policy left out."""
     from gpsjax.iteration.gps import evaluate, place_state
+    from gpsjax.iteration.phases import without_deployed
     from gpsjax.run import experiment
 
     straight, resumed = str(tmp_path / "straight"), str(tmp_path / "resumed")
-    average = ("--set", "policy_average_decay=0.5")
+    average = ("--set", deployed_flag)
     assert _train("--iterations", "3", "--output", straight, *average) == 0
     assert _train("--iterations", "2", "--output", resumed, *average) == 0
     assert _train("--iterations", "3", "--output", resumed, "--resume") == 0
@@ -648,14 +655,14 @@ def test_a_run_deploying_the_average_resumes_to_the_same_rows_and_evaluates_eith
     deployed = capsys.readouterr().out
     assert evaluate_script.main([straight, "--conditions", "5", "--last-fit"]) == 0
     last_fit = capsys.readouterr().out
-    assert "moving average of its fits (decay 0.5)" in deployed and "the S-step's last fit" in last_fit
+    assert deployed_name in deployed and "the S-step's last fit" in last_fit
     # The deployed run's table also holds the last fit's rows: those of --last-fit's table.
     lines = lambda out, label: next(line for line in out.splitlines() if line.startswith(label))[24:].split()[2:]
     assert lines(deployed, "last fit, unseen") == lines(last_fit, "global policy, unseen")
     assert not any(line.startswith("last fit") for line in last_fit.splitlines())
     run = experiment.load_run(straight, tasks.get("pointmass"))
     conditions = jnp.asarray(run.task.fresh_conditions(1, 5))
-    for state, out in ((run.state, deployed), (run.state.replace(policy_average=None), last_fit)):
+    for state, out in ((run.state, deployed), (without_deployed(run.state), last_fit)):
         cost = float(np.mean(evaluate(run.problem, place_state(state), conditions)["policy_test_cost"]))
         row = next(line for line in out.splitlines() if line.startswith("global policy, unseen"))
         np.testing.assert_allclose(float(row[24:].split()[2]), cost, rtol=1e-3)
