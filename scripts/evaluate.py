@@ -98,10 +98,12 @@ def main(argv=None) -> int:
     summary = experiment.evaluation_summary(run.task, result)
     iteration = int(run.state.iteration)
     trained = int(run.config.conditions)
-    which = ("the S-step's last fit" if not deploys_another_policy(state)
-             else f"the moving average of its fits (decay {run.config.policy_average_decay:g})"
-             if state.policy_average is not None
-             else f"the mean action of its last {run.config.policy_ensemble} fits (an ensemble)")
+    if state.policy_average is not None:
+        which = f"the moving average of its fits (decay {run.config.policy_average_decay:g})"
+    elif state.policy_ensemble is not None:
+        which = f"the mean action of its last {run.config.policy_ensemble} fits (an ensemble)"
+    else:
+        which = "the S-step's last fit"
     print(f"{run.task.name} run {args.run_dir} after {iteration} iterations; global policy: {which}")
     print(f"  seen: the run's {trained} training conditions (its seed {run.seed}; fixed by the run, "
           f"--conditions and --seed do not change them)")
